@@ -1,0 +1,197 @@
+"""The tick, and the one place where its stages are wired together.
+
+One tick, at tick time ``t`` (s since the run started):
+
+    pose      newest pose from the PoseSource into the record
+    estimate  velocity and rate from successive poses (flightsw.estimator)
+    guidance  desired pose and rate on the circle (flightsw.guidance)
+    position  PD or SAC force, table frame (flightsw.control)
+    attitude  attitude PD torque (flightsw.control.attitude)
+    frame     table-frame force into the body frame, with the estimated attitude
+    allocate  body force and torque to thrusts and duty cycles (flightsw.allocation)
+    actuate   duty cycles to the Actuator
+    telemetry the record to the TelemetrySink
+
+Until the first valid pose of a run, only pose, estimate, actuate and telemetry run,
+and the duties stay zero. The first valid pose starts the run: the guidance takes
+its bearing, SAC starts its ideal model there.
+
+Every stage reads and writes memoryview slices of one tick record
+(:mod:`flightsw.record`), made here once. After construction a tick allocates
+nothing (tests/test_alloc.py) and raises nothing for any input a port can deliver.
+
+Requirements: PIPE-1 duties are zero until the first valid pose; PIPE-2 calling the
+stages of :attr:`Pipeline.stages` in order is the same as :meth:`Pipeline.tick`
+(the benchmark times exactly the tick); PIPE-3 no allocation per tick.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .allocation import ThrusterAllocator, ThrusterLayout
+from .config import FlightConfig
+from .control.attitude import AttitudePD
+from .control.pd import PositionPD
+from .control.sac import SAC
+from .estimator import Estimator
+from .guidance import CircleGuidance
+from .ports import NullActuator, NullTelemetry
+from .record import RecordLayout
+
+__all__ = ["Pipeline", "TableToBody"]
+
+
+class TableToBody:
+    """Rotate the commanded force from the table frame into the body frame.
+
+    Reads ``est`` (6 values; theta at offset 2, rad) and ``cmd`` (fx N, fy N, tau N m,
+    table frame), writes ``body`` (fx, fy, tau, body frame):
+    ``f_body = R(theta)^T f_table``.
+    """
+
+    def __init__(self, est, cmd, body):
+        self._est = est
+        self._cmd = cmd
+        self._body = body
+        self._cos = math.cos
+        self._sin = math.sin
+
+    def update(self, t: float) -> None:
+        th = self._est[2]
+        c = self._cos(th)
+        s = self._sin(th)
+        cmd = self._cmd
+        b = self._body
+        fx = cmd[0]
+        fy = cmd[1]
+        b[0] = c * fx + s * fy
+        b[1] = c * fy - s * fx
+        b[2] = cmd[2]
+
+
+class Pipeline:
+    """The flight tick for one configuration and one set of ports.
+
+    Attributes:
+        cfg: the :class:`~flightsw.config.FlightConfig`
+        layout: the :class:`~flightsw.record.RecordLayout` of :attr:`record`
+        record: the tick record, ``array('d')`` of ``layout.size`` doubles
+        values: the record as a numpy float64 view, shape (layout.size,)
+        thruster_layout: the nozzle geometry
+        position: the position controller (PositionPD or SAC)
+        stages: ((name, callable(t)), ...) in tick order, for the benchmark
+    """
+
+    def __init__(self, cfg: FlightConfig, poses, actuator=None, telemetry=None,
+                 controller: str | None = None):
+        self.cfg = cfg
+        self.thruster_layout = ThrusterLayout.from_config(cfg.thrusters)
+        self.layout = RecordLayout(self.thruster_layout.n)
+        self.record = self.layout.new_buffer()
+        self.values = self.layout.as_numpy(self.record)
+        mv = memoryview(self.record)
+        self._mv = mv
+        g = self.layout.group
+        self._pose = g(mv, "pose")
+        est_group = g(mv, "est")
+        est = est_group[1:7]   # x, y, theta, vx, vy, omega
+        des = g(mv, "des")
+        cmd = g(mv, "cmd")
+        self.duties = g(mv, "duty")
+        self.thrusts = g(mv, "thrust")
+
+        self._poses = poses
+        self._actuator = actuator if actuator is not None else NullActuator()
+        self._telemetry = telemetry if telemetry is not None else NullTelemetry()
+
+        unit = cfg.control.gain_length_unit_m
+        which = controller or cfg.control.position
+        self.estimator = Estimator(cfg.estimator, self._pose, est_group)
+        self.guidance = CircleGuidance(cfg.guidance, des)
+        if which == "pd":
+            self.position = PositionPD(cfg.control.pd, unit, est, des, cmd[0:2])
+        elif which == "sac":
+            self.position = SAC(cfg.control.sac, unit, est, des, cmd[0:2], g(mv, "sac"))
+        else:
+            raise ValueError(f"Pipeline: controller: expected 'pd' or 'sac', got {which!r}")
+        self.attitude = AttitudePD(cfg.control.attitude, est, des, cmd[2:3])
+        self.frame = TableToBody(est, cmd, g(mv, "body"))
+        self.allocator = ThrusterAllocator(self.thruster_layout, g(mv, "body"),
+                                           g(mv, "alloc"), self.thrusts, self.duties)
+
+        # Bound methods, looked up once.
+        self._s_estimate = self.estimator.update
+        self._s_guidance = self.guidance.update
+        self._s_position = self.position.update
+        self._s_attitude = self.attitude.update
+        self._s_frame = self.frame.update
+        self._s_allocate = self.allocator.update
+        self._poll = self._poses.poll
+        self._write_duties = self._actuator.write
+        self._write_telemetry = self._telemetry.write
+        self.stages = (
+            ("pose", self._s_pose),
+            ("estimate", self._s_estimate),
+            ("guidance", self._s_guidance),
+            ("position", self._s_position),
+            ("attitude", self._s_attitude),
+            ("frame", self._s_frame),
+            ("allocate", self._s_allocate),
+            ("actuate", self._s_actuate),
+            ("telemetry", self._s_telemetry),
+        )
+        self.reset()
+
+    @property
+    def controller(self) -> str:
+        return self.position.name
+
+    def reset(self) -> None:
+        """Prepare a new run: zero the record, forget the last pose."""
+        v = self.values
+        v[:] = 0.0
+        self.estimator.reset()
+        self.guidance.reset()
+        self.position.reset()
+        self.attitude.reset()
+        self.allocator.reset()
+        self.started = False
+
+    def _start(self, t: float) -> None:
+        est = self.values
+        i = self.layout.index
+        x0 = float(est[i["est_x"]])
+        y0 = float(est[i["est_y"]])
+        self.guidance.start(t, x0, y0)
+        self.position.start(t, x0, y0)
+        self.started = True
+
+    # Stages that talk to ports.
+    def _s_pose(self, t: float) -> None:
+        self._poll(self._pose)
+
+    def _s_actuate(self, t: float) -> None:
+        self._write_duties(self.duties)
+
+    def _s_telemetry(self, t: float) -> None:
+        self._write_telemetry(self.record)
+
+    def tick(self, t: float) -> None:
+        """Run one tick at tick time ``t`` (s since the run started)."""
+        self._mv[0] = t
+        self._s_pose(t)
+        self._s_estimate(t)
+        if not self.started:
+            if not self.estimator.ready:
+                self._s_actuate(t)
+                self._s_telemetry(t)
+                return
+            self._start(t)
+        self._s_guidance(t)
+        self._s_position(t)
+        self._s_attitude(t)
+        self._s_frame(t)
+        self._s_allocate(t)
+        self._s_actuate(t)
+        self._s_telemetry(t)
