@@ -1,0 +1,185 @@
+"""``flightsw bench``: what one tick costs, stage by stage, and what it allocates.
+
+The pipeline is fed synthetic poses of a chaser flying the guidance circle 5 mm
+outside it, with 0.1 mm of noise, so every stage does its real work (nothing
+saturates, SAC adapts). Poses are precomputed; feeding them is outside the timing.
+
+Three passes after a warm-up:
+
+1. whole ticks, timed with ``perf_counter_ns`` around ``Pipeline.tick`` (the figures
+   ``tick_median_us``, ``tick_p99_us``);
+2. the same stages called one by one from ``Pipeline.stages`` with a timestamp
+   between each (per-stage medians and p99; their sum exceeds the whole tick by the
+   timer calls);
+3. tracemalloc: for every tick, the peak of traced memory above what was traced
+   when the tick began, less the same for an empty function; averaged over ticks
+   (``alloc_bytes_per_tick``, 0 when the tick allocates nothing).
+
+Figures are measured, never asserted: tests check the shape of the output only.
+"""
+
+from __future__ import annotations
+
+import array
+import math
+import platform
+import time
+import tracemalloc
+
+import numpy as np
+
+from .config import FlightConfig
+from .pipeline import Pipeline
+from .ports import LockstepPoses
+from .rt import gc_paused
+
+__all__ = ["run_bench", "format_bench"]
+
+
+def _poses(cfg: FlightConfig, n: int, seed: int = 1) -> tuple[list, list, list, list]:
+    g = cfg.guidance
+    dt = cfg.period_s
+    w = (1.0 if g.direction == "ccw" else -1.0) * 2.0 * math.pi / g.period_s
+    t = np.arange(n) * dt
+    phi = -0.5 * math.pi + w * t
+    r = g.radius_m + 0.005
+    rng = np.random.default_rng(seed)
+    x = g.center_m[0] + r * np.cos(phi) + rng.normal(0.0, 1e-4, n)
+    y = g.center_m[1] + r * np.sin(phi) + rng.normal(0.0, 1e-4, n)
+    th = np.remainder(phi + math.pi + math.pi, 2 * math.pi) - math.pi
+    return t.tolist(), x.tolist(), y.tolist(), th.tolist()
+
+
+def _stats_us(ns: array.array) -> tuple[float, float, float]:
+    a = np.frombuffer(ns, dtype=np.int64) / 1000.0
+    return float(np.median(a)), float(np.percentile(a, 99)), float(a.max())
+
+
+def run_bench(cfg: FlightConfig, controller: str | None = None, ticks: int = 50_000,
+              warmup: int = 2_000, alloc_ticks: int = 10_000) -> dict:
+    """Measure; returns the figures as a dict (the ``--json`` document)."""
+    if ticks < 1 or warmup < 200 or alloc_ticks < 1:
+        raise ValueError(f"run_bench: expected ticks >= 1, warmup >= 200, alloc_ticks >= 1, "
+                         f"got {ticks}, {warmup}, {alloc_ticks}")
+    total = warmup + max(ticks, alloc_ticks)
+    ts, xs, ys, ths = _poses(cfg, total)
+    poses = LockstepPoses()
+    pipe = Pipeline(cfg, poses, controller=controller)
+    put = poses.put
+    tick = pipe.tick
+    clock = time.perf_counter_ns
+
+    for k in range(warmup):
+        put(k + 1, ts[k], xs[k], ys[k], ths[k])
+        tick(ts[k])
+
+    # 1. Whole ticks.
+    whole = array.array("q", bytes(8 * ticks))
+    with gc_paused():
+        for k in range(warmup, warmup + ticks):
+            put(k + 1, ts[k], xs[k], ys[k], ths[k])
+            t = ts[k]
+            a = clock()
+            tick(t)
+            whole[k - warmup] = clock() - a
+
+    # 2. Stage by stage: the same calls, in the same order, from Pipeline.stages.
+    pipe.reset()
+    for k in range(warmup):
+        put(k + 1, ts[k], xs[k], ys[k], ths[k])
+        tick(ts[k])
+    names = [name for name, _ in pipe.stages]
+    fns = [fn for _, fn in pipe.stages]
+    per = [array.array("q", bytes(8 * ticks)) for _ in fns]
+    n_st = len(fns)
+    with gc_paused():
+        for k in range(warmup, warmup + ticks):
+            put(k + 1, ts[k], xs[k], ys[k], ths[k])
+            t = ts[k]
+            pipe._mv[0] = t
+            i = 0
+            a = clock()
+            while i < n_st:
+                fns[i](t)
+                b = clock()
+                per[i][k - warmup] = b - a
+                a = b
+                i += 1
+
+    # 3. Allocation, against an empty function.
+    def empty(t):
+        pass
+
+    def traced(fn, start: int) -> float:
+        acc = 0
+        get = tracemalloc.get_traced_memory
+        reset = tracemalloc.reset_peak
+        for k in range(start - 100, start):   # settle under tracing first
+            put(k + 1, ts[k], xs[k], ys[k], ths[k])
+            fn(ts[k])
+        for k in range(start, start + alloc_ticks):
+            put(k + 1, ts[k], xs[k], ys[k], ths[k])
+            t = ts[k]
+            reset()
+            cur0 = get()[0]
+            fn(t)
+            acc += get()[1] - cur0
+        return acc / alloc_ticks
+
+    pipe.reset()
+    for k in range(warmup - 100):
+        put(k + 1, ts[k], xs[k], ys[k], ths[k])
+        tick(ts[k])
+    tracemalloc.start()
+    try:
+        with gc_paused():
+            base = traced(empty, warmup)
+            pipe_bytes = traced(tick, warmup)
+    finally:
+        tracemalloc.stop()
+
+    med, p99, mx = _stats_us(whole)
+    stages = {}
+    stages_p99 = {}
+    for name, ns in zip(names, per):
+        s_med, s_p99, _ = _stats_us(ns)
+        stages[name] = round(s_med, 3)
+        stages_p99[name] = round(s_p99, 3)
+    return {
+        "controller": pipe.controller,
+        "ticks": ticks,
+        "warmup_ticks": warmup,
+        "tick_median_us": round(med, 3),
+        "tick_p99_us": round(p99, 3),
+        "tick_max_us": round(mx, 3),
+        "alloc_bytes_per_tick": round(max(0.0, pipe_bytes - base), 3),
+        "alloc_ticks": alloc_ticks,
+        "stages": stages,
+        "stages_p99": stages_p99,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "machine": platform.machine(),
+        "budget_us": round(1e6 * cfg.period_s, 1),
+    }
+
+
+def format_bench(r: dict) -> str:
+    lines = [
+        f"flightsw bench: {r['controller']} controller, {r['ticks']} ticks after "
+        f"{r['warmup_ticks']} warm-up (Python {r['python']}, numpy {r['numpy']}, "
+        f"{r['machine']})",
+        "",
+        f"{'stage':<12}{'median us':>11}{'p99 us':>10}",
+    ]
+    for name, med in r["stages"].items():
+        lines.append(f"{name:<12}{med:>11.2f}{r['stages_p99'][name]:>10.2f}")
+    lines += [
+        "-" * 33,
+        f"{'tick':<12}{r['tick_median_us']:>11.2f}{r['tick_p99_us']:>10.2f}"
+        f"   max {r['tick_max_us']:.1f} us, budget {r['budget_us']:g} us",
+        "",
+        f"allocated per tick: {r['alloc_bytes_per_tick']:g} bytes "
+        f"(tracemalloc over {r['alloc_ticks']} ticks, against an empty function)",
+    ]
+    return "\n".join(lines)
+
