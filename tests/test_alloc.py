@@ -1,0 +1,173 @@
+"""PIPE-3: the tick allocates nothing (tracemalloc) and the GC stays out of a run.
+
+Allocation is deterministic, so it is asserted; time is not.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import tracemalloc
+
+import pytest
+
+from flightsw.pipeline import Pipeline
+from flightsw.ports import LockstepPoses
+from flightsw.rt import gc_paused
+
+N = 10_000
+
+
+def _poses(n):
+    xs, ys, ths, ts = [], [], [], []
+    for k in range(n):
+        t = k * 0.002
+        phi = -math.pi / 2 + 2 * math.pi * t / 180.0
+        ts.append(t)
+        # 3 mm outside the circle plus a wobble, so every branch of the kernels runs
+        r = 0.803 + 0.002 * math.sin(7 * t)
+        xs.append(1.752 + r * math.cos(phi))
+        ys.append(1.206 + r * math.sin(phi))
+        ths.append(math.remainder(phi + math.pi + 0.05 * math.sin(3 * t), 2 * math.pi))
+    return ts, xs, ys, ths
+
+
+def _peak_over(fn, put, ts, xs, ys, ths, start):
+    """tracemalloc peak above the start, over N calls of ``fn`` with a pose put first."""
+    tracemalloc.start()
+    try:
+        for k in range(start - 200, start):           # settle under tracing
+            put(k + 1, ts[k], xs[k], ys[k], ths[k])
+            fn(ts[k])
+        tracemalloc.reset_peak()
+        before = tracemalloc.get_traced_memory()[0]
+        for k in range(start, start + N):
+            put(k + 1, ts[k], xs[k], ys[k], ths[k])
+            fn(ts[k])
+        return tracemalloc.get_traced_memory()[1] - before
+    finally:
+        tracemalloc.stop()
+
+
+@pytest.mark.parametrize("controller", ["pd", "sac"])
+def test_tick_peak_is_no_higher_than_an_empty_function(cfg, controller):
+    ts, xs, ys, ths = _poses(2000 + N + 400)
+    poses = LockstepPoses()
+    p = Pipeline(cfg, poses, controller=controller)
+    for k in range(1500):   # warm-up: the run starts, SAC adapts, caches fill
+        poses.put(k + 1, ts[k], xs[k], ys[k], ths[k])
+        p.tick(ts[k])
+
+    def empty(t):
+        pass
+
+    with gc_paused():
+        base = _peak_over(empty, poses.put, ts, xs, ys, ths, 1700)
+        peak = _peak_over(p.tick, poses.put, ts, xs, ys, ths, 1700 + 200)
+    assert peak <= base, (peak, base)
+    # and the tick did real work in that time
+    assert p.values[p.layout.index["pose_accepted"]] >= N
+
+
+def test_tick_with_saturation_and_bad_poses_allocates_nothing(cfg):
+    """The rare paths too: saturated allocation, missing, repeated, NaN poses."""
+    poses = LockstepPoses()
+    p = Pipeline(cfg, poses, controller="sac")
+    nan = float("nan")
+
+    def feed(k):
+        t = k * 0.002
+        m = k % 10
+        if m == 3:
+            return t           # missing
+        if m == 5:
+            poses.put(k, t, nan, 0.0, 0.0)   # non-finite
+        elif m == 7:
+            poses.put(1, t, 1.0, 1.0, 0.0)   # repeated (old sequence)
+        else:
+            # far from the circle: the force saturates
+            poses.put(k + 10, t, 1.0 + 0.001 * math.sin(k), 0.5, 0.2 * math.sin(0.01 * k))
+        return t
+
+    for k in range(1, 2000):
+        p.tick(feed(k))
+
+    def empty(t):
+        pass
+
+    def loop(fn, start):
+        tracemalloc.start()
+        try:
+            for k in range(start - 200, start):
+                fn(feed(k))
+            tracemalloc.reset_peak()
+            before = tracemalloc.get_traced_memory()[0]
+            for k in range(start, start + N):
+                fn(feed(k))
+            return tracemalloc.get_traced_memory()[1] - before
+        finally:
+            tracemalloc.stop()
+
+    with gc_paused():
+        base = loop(empty, 2200)
+        peak = loop(p.tick, 2400)
+    assert peak <= base, (peak, base)
+    i = p.layout.index
+    assert p.values[i["sat_force"]] > 1000
+    assert p.values[i["pose_invalid"]] > 1000 and p.values[i["pose_repeated"]] > 1000
+    assert p.values[i["pose_missing"]] > 1000
+
+
+def test_gc_does_not_run_during_a_simulated_run(cfg, monkeypatch):
+    import contextlib
+
+    import hil.runner
+    from hil.scenario import builtin_scenarios
+
+    inside = []
+    events = []
+    real = hil.runner.gc_paused
+
+    @contextlib.contextmanager
+    def marked():
+        with real():
+            inside.append(True)        # after its explicit collect
+            try:
+                yield
+            finally:
+                inside.append(False)
+
+    def watch(phase, info):
+        if inside and inside[-1]:
+            events.append((phase, info.get("generation")))
+
+    monkeypatch.setattr(hil.runner, "gc_paused", marked)
+    # A low threshold makes collections likely if the loop created containers.
+    old = gc.get_threshold()
+    gc.set_threshold(10, 1, 1)
+    gc.callbacks.append(watch)
+    try:
+        res = hil.runner.run_scenario(cfg, builtin_scenarios()["nominal"], "sac",
+                                      duration_s=20.0)
+    finally:
+        gc.callbacks.remove(watch)
+        gc.set_threshold(*old)
+    assert inside == [True, False]
+    assert events == []
+    assert gc.isenabled()
+    assert len(res.t) == 10_000
+
+
+def test_gc_paused_restores_state():
+    assert gc.isenabled()
+    with gc_paused():
+        assert not gc.isenabled()
+        assert gc.get_freeze_count() > 0
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    gc.disable()
+    try:
+        with gc_paused():
+            pass
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
