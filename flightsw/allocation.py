@@ -137,8 +137,17 @@ class ThrusterLayout:
                 "expected a layout that can push the body in every direction (force "
                 f"and torque), got one that cannot push along (fx, fy, tau) = "
                 f"({u[0]:g}, {u[1]:g}, {u[2]:g})")
-        W = np.diag(cap)
-        P = W @ W @ B.T @ np.linalg.inv(B @ W @ W @ B.T)
+        # P is unchanged by scaling all capacities together: normalise, so that neither
+        # tiny nor huge thrusts overflow W^2.
+        cap = np.asarray(cap, dtype=float)
+        W = np.diag(cap / cap.max())
+        try:
+            P = W @ W @ B.T @ np.linalg.inv(B @ W @ W @ B.T)
+        except np.linalg.LinAlgError:
+            P = np.full((n, 3), np.nan)
+        if not np.all(np.isfinite(P)):
+            raise LayoutError("expected nozzle capacities that give a well-conditioned "
+                              "allocation, got a singular one (capacities too unequal)")
         pairs, used = [], set()
         scale = np.abs(B).max()
         for i, j in itertools.combinations(range(n), 2):

@@ -332,7 +332,8 @@ def build(cls, data: Any, *, key: str = "", source: str = "config"):
         if name not in data:
             if f.default is not dataclasses.MISSING:
                 continue
-            raise ConfigError(f"{source}: {full}: missing (expected {_expected(meta)})")
+            raise ConfigError(f"{source}: {full}: expected {_expected(meta)}, got nothing "
+                              f"(the key is missing)")
         values[name] = _convert(hints[name], meta, data[name], full, source)
     return cls(**values)
 
@@ -403,10 +404,11 @@ def _check(cfg: FlightConfig, source: str) -> None:
     from .allocation import LayoutError, ThrusterLayout  # geometry lives with allocation
 
     nozzles = cfg.thrusters.nozzle
-    if len(nozzles) < 3:
+    if len(nozzles) < 4:
+        # Pushing (never pulling) in every direction of (fx, fy, tau) takes n + 1 = 4.
         raise ConfigError(
-            f"{source}: thrusters.nozzle: expected at least 3 nozzles (3 degrees of "
-            f"freedom), got {len(nozzles)}")
+            f"{source}: thrusters.nozzle: expected at least 4 nozzles (one more than the "
+            f"3 degrees of freedom: nozzles only push), got {len(nozzles)}")
     names = [n.name for n in nozzles]
     for i, n in enumerate(nozzles):
         if names.index(n.name) != i:
@@ -435,7 +437,7 @@ def load_config_text(text_: str, source: str = "config") -> FlightConfig:
     try:
         data = tomllib.loads(text_)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+        raise ConfigError(f"{source}: expected TOML, got a syntax error: {exc}") from None
     return _from_data(data, source)
 
 
@@ -447,7 +449,7 @@ def load_config(path: str | Path | None = None) -> FlightConfig:
     try:
         text_ = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+        raise ConfigError(f"{path}: expected a readable file, got: {exc.strerror}") from None
     return load_config_text(text_, source=path.name)
 
 
@@ -476,11 +478,16 @@ def with_overrides(cfg: FlightConfig, **dotted: Any) -> FlightConfig:
     for key, value in dotted.items():
         node = data
         parts = key.split(".")
-        for p in parts[:-1]:
+        for depth, p in enumerate(parts[:-1]):
             if not isinstance(node.get(p), dict):
-                raise ConfigError(f"override: {key}: unknown key (no table {p!r}), got {key!r}")
+                where = ".".join(parts[:depth]) or "the top level"
+                tables = [k for k, v in node.items() if isinstance(v, dict)]
+                expected = (f"one of the tables of {where}: {', '.join(tables)}" if tables
+                            else f"a table, but {where} holds none")
+                raise ConfigError(f"override: {key}: unknown key (expected {expected}), "
+                                  f"got {p!r}")
             node = node[p]
-        node[parts[-1]] = value
+        node[parts[-1]] = as_dict(value)   # tuples, as the config holds them, become lists
     return _from_data(data, "override")
 
 

@@ -56,6 +56,7 @@ class PoseNoise:
 class Scenario:
     name: str = text()
     description: str = text(default="")
+    base: str = text(default="")   # the scenario this one inherits from ("": none)
     duration_s: float | None = number("s", gt=0, default=None)
     mass_kg: float | None = number("kg", gt=0, default=None)
     inertia_zz_kgm2: float | None = number("kg m^2", gt=0, default=None)
@@ -98,7 +99,7 @@ def _parse(text_: str, source: str, known: dict[str, dict]
     try:
         data = tomllib.loads(text_)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+        raise ConfigError(f"{source}: expected TOML, got a syntax error: {exc}") from None
     extra = set(data) - {"scenario"}
     if extra:
         key = sorted(extra)[0]
@@ -106,27 +107,38 @@ def _parse(text_: str, source: str, known: dict[str, dict]
                           f"got {key!r}")
     items = data.get("scenario")
     if not isinstance(items, list) or not items or not all(isinstance(i, dict) for i in items):
+        got = "nothing (no [[scenario]] table)" if items is None else _short(items)
         raise ConfigError(f"{source}: scenario: expected an array of tables "
-                          f"([[scenario]]), got {_short(items)}")
+                          f"([[scenario]]), got {got}")
     raw = dict(known)
     out: dict[str, Scenario] = {}
     for i, item in enumerate(items):
         key = f"scenario[{i}]"
         name = item.get("name")
         if not isinstance(name, str) or not name:
-            raise ConfigError(f"{source}: {key}.name: expected a non-empty string, "
-                              f"got {name!r}")
+            got = "nothing (the key is missing)" if name is None else repr(name)
+            raise ConfigError(f"{source}: {key}.name: expected a non-empty string, got {got}")
+        if name in out:
+            raise ConfigError(f"{source}: {key}.name: expected a name not used by an earlier "
+                              f"scenario of the file, got {name!r}")
         base = item.get("base", "")
         if base and base not in raw:
             raise ConfigError(f"{source}: {key}.base: expected the name of a scenario "
                               f"defined before it ({', '.join(raw)}), got {base!r}")
-        merged = dict(raw[base]) if base else {}
-        merged.pop("description", None)   # a description is not inherited
-        merged.update(item)
-        merged.pop("base", None)
+        merged = _merge(raw[base], item) if base else dict(item)
+        if "description" not in item:
+            merged.pop("description", None)   # a description is not inherited
         out[name] = build(Scenario, merged, key=key, source=source)
         raw[name] = merged
     return out, raw
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """``over`` on top of ``base``; tables (perturbation, pose_noise) merge key by key."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def _short(value) -> str:
@@ -157,7 +169,7 @@ def load_scenarios(path: str | Path) -> dict[str, Scenario]:
     try:
         text_ = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+        raise ConfigError(f"{path}: expected a readable file, got: {exc.strerror}") from None
     return _parse(text_, path.name, _builtin()[1])[0]
 
 
