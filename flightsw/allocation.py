@@ -21,7 +21,7 @@ Allocation (:class:`ThrusterAllocator`, the per-tick kernel):
    where the position loop expects, and the torque needs a small part of the
    capacity. The torque alone is allocated and, if it does not fit, scaled down;
    then the force is added with the largest factor ``beta`` in [0, 1] that keeps
-   every nozzle within its capacity. The direction of the force is kept; only its
+   every nozzle within its capacity after balancing. The direction of the force is kept; only its
    magnitude shrinks. Each scaling is counted.
 4. Opposed pairs are balanced once more (removing thrust that cancels), thrusts are
    clamped to [0, cap], and duties are ``100 f_i / max_thrust_i`` percent.
@@ -327,21 +327,43 @@ class ThrusterAllocator:
                 i += 1
             ach[6] = ach[6] + 1.0
 
-        # 2. Force alone, added with the largest beta in [0, 1] that fits.
+        # 2. Force alone, added with the largest beta in [0, 1] for which the final,
+        # balanced thrusts fit. Both parts are non-negative, so the sum needs no
+        # lift; a pair ends up firing only the side of its signed value
+        # s = (ft_i - ft_j) + beta (ff_i - ff_j), and an unpaired nozzle gives
+        # ft_u + beta ff_u. Every constraint is linear in beta.
         i = 0
         while i < n:
             ff[i] = p_fx[i] * fx + p_fy[i] * fy
             i += 1
         self._balance(ff)
         beta = 1.0
-        i = 0
-        while i < n:
+        pa, pb = self._pa, self._pb
+        k = 0
+        while k < self._npairs:
+            i = pa[k]
+            j = pb[k]
+            a = ft[i] - ft[j]
+            b = ff[i] - ff[j]
+            if b > 0.0:
+                room = cap[i] - a
+                if room < beta * b:
+                    beta = room / b if room > 0.0 else 0.0
+            elif b < 0.0:
+                room = cap[j] + a
+                if room < -beta * b:
+                    beta = room / -b if room > 0.0 else 0.0
+            k += 1
+        un = self._unpaired
+        k = 0
+        while k < self._nun:
+            i = un[k]
             fi = ff[i]
             if fi > 0.0:
                 room = cap[i] - ft[i]
                 if room < beta * fi:
                     beta = room / fi if room > 0.0 else 0.0
-            i += 1
+            k += 1
         if beta < 1.0:
             ach[5] = ach[5] + 1.0
 

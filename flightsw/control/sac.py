@@ -58,6 +58,9 @@ class SAC:
         if len(sac_out) != _N_OUT:
             raise ValueError(f"SAC: sac_out: expected {_N_OUT} values, "
                              f"got {len(sac_out)}")
+        for name, buf in (("est", est), ("des", des)):
+            if len(buf) != 6:
+                raise ValueError(f"SAC: {name}: expected 6 values, got {len(buf)}")
         if len(force_out) != 2:
             raise ValueError(f"SAC: force_out: expected 2 values, got {len(force_out)}")
         self._unit = gain_length_unit_m
@@ -154,7 +157,8 @@ class SAC:
         f1 = ey1 * q
         f2 = ey2 * q
 
-        # K_I r, telemetry of K = K_P + K_I, and the Euler step of K_I.
+        # K_I r, telemetry of K(t) = K_P + K_I, and the Euler step of K_I.
+        out[_KIE_TRACE] = ki[0] + ki[9]     # trace of K_Ie(t), before the step
         sig = self._sig
         j = 0
         while j < 8:
@@ -195,4 +199,3 @@ class SAC:
         out[5] = (am * x2 + x4) * unit
         out[6] = ey1 * unit
         out[7] = ey2 * unit
-        out[_KIE_TRACE] = ki[0] + ki[9]
