@@ -96,7 +96,6 @@ def run_bench(cfg: FlightConfig, controller: str | None = None, ticks: int = 50_
         for k in range(warmup, warmup + ticks):
             put(k + 1, ts[k], xs[k], ys[k], ths[k])
             t = ts[k]
-            pipe._mv[0] = t
             i = 0
             a = clock()
             while i < n_st:

@@ -2,6 +2,7 @@
 
 One tick, at tick time ``t`` (s since the run started):
 
+    clock     the tick time into the record
     pose      newest pose from the PoseSource into the record
     estimate  velocity and rate from successive poses (flightsw.estimator)
     guidance  desired pose and rate on the circle (flightsw.guidance)
@@ -12,7 +13,7 @@ One tick, at tick time ``t`` (s since the run started):
     actuate   duty cycles to the Actuator
     telemetry the record to the TelemetrySink
 
-Until the first valid pose of a run, only pose, estimate, actuate and telemetry run,
+Until the first valid pose of a run, only clock, pose, estimate, actuate and telemetry run,
 and the duties stay zero. The first valid pose starts the run: the guidance takes
 its bearing, SAC starts its ideal model there.
 
@@ -131,6 +132,7 @@ class Pipeline:
         self._write_duties = self._actuator.write
         self._write_telemetry = self._telemetry.write
         self.stages = (
+            ("clock", self._s_clock),
             ("pose", self._s_pose),
             ("estimate", self._s_estimate),
             ("guidance", self._s_guidance),
@@ -167,7 +169,10 @@ class Pipeline:
         self.position.start(t, x0, y0)
         self.started = True
 
-    # Stages that talk to ports.
+    # Stages of the pipeline itself, and those that talk to ports.
+    def _s_clock(self, t: float) -> None:
+        self._mv[0] = t
+
     def _s_pose(self, t: float) -> None:
         self._poll(self._pose)
 
@@ -179,7 +184,7 @@ class Pipeline:
 
     def tick(self, t: float) -> None:
         """Run one tick at tick time ``t`` (s since the run started)."""
-        self._mv[0] = t
+        self._s_clock(t)
         self._s_pose(t)
         self._s_estimate(t)
         if not self.started:

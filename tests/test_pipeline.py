@@ -56,12 +56,11 @@ def test_stages_in_order_are_the_tick(cfg, controller):
         if not b.started:
             b.tick(t)
             continue
-        b._mv[0] = t
         for _, fn in b.stages:
             fn(t)
         assert np.array_equal(a.values, b.values), k
-    assert [n for n, _ in a.stages] == ["pose", "estimate", "guidance", "position", "attitude",
-                                        "frame", "allocate", "actuate", "telemetry"]
+    assert [n for n, _ in a.stages] == ["clock", "pose", "estimate", "guidance", "position",
+                                        "attitude", "frame", "allocate", "actuate", "telemetry"]
 
 
 def test_controller_choice_and_record_of_sac(cfg):
