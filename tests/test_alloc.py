@@ -5,6 +5,7 @@ Allocation is deterministic, so it is asserted; time is not.
 
 from __future__ import annotations
 
+import array
 import gc
 import math
 import tracemalloc
@@ -32,18 +33,43 @@ def _poses(n):
     return ts, xs, ys, ths
 
 
-def _peak_over(fn, put, ts, xs, ys, ths, start):
-    """tracemalloc peak above the start, over N calls of ``fn`` with a pose put first."""
+class ReplayPoses:
+    """A pose source that replays prepared poses, one per poll, allocating nothing:
+    rows are ``array('d')`` made beforehand and walked with one iterator."""
+
+    def __init__(self, rows):
+        self._rows = rows
+        self._it = iter(rows)
+
+    def rewind(self, start: int) -> None:
+        self._it = iter(self._rows[start:])
+
+    def poll(self, out) -> None:
+        row = next(self._it)
+        out[0] = 1.0
+        out[1] = row[0]
+        out[2] = row[1]
+        out[3] = row[2]
+        out[4] = row[3]
+        out[5] = row[4]
+        out[6] = 1.0
+
+
+def _peak(fn, times, settle) -> int:
+    """tracemalloc's peak above the start while ``fn(t)`` runs for every t in
+    ``times``, after ``fn`` has run for every t in ``settle`` under tracing.
+
+    The harness allocates nothing per call (one list iterator for the whole loop), so
+    a single transient object inside ``fn`` raises the peak.
+    """
     tracemalloc.start()
     try:
-        for k in range(start - 200, start):           # settle under tracing
-            put(k + 1, ts[k], xs[k], ys[k], ths[k])
-            fn(ts[k])
+        for t in settle:
+            fn(t)
         tracemalloc.reset_peak()
         before = tracemalloc.get_traced_memory()[0]
-        for k in range(start, start + N):
-            put(k + 1, ts[k], xs[k], ys[k], ths[k])
-            fn(ts[k])
+        for t in times:
+            fn(t)
         return tracemalloc.get_traced_memory()[1] - before
     finally:
         tracemalloc.stop()
@@ -51,22 +77,50 @@ def _peak_over(fn, put, ts, xs, ys, ths, start):
 
 @pytest.mark.parametrize("controller", ["pd", "sac"])
 def test_tick_peak_is_no_higher_than_an_empty_function(cfg, controller):
-    ts, xs, ys, ths = _poses(2000 + N + 400)
-    poses = LockstepPoses()
+    ts, xs, ys, ths = _poses(2000 + N)
+    rows = [array.array("d", (k + 1, ts[k], xs[k], ys[k], ths[k])) for k in range(len(ts))]
+    poses = ReplayPoses(rows)
     p = Pipeline(cfg, poses, controller=controller)
-    for k in range(1500):   # warm-up: the run starts, SAC adapts, caches fill
-        poses.put(k + 1, ts[k], xs[k], ys[k], ths[k])
-        p.tick(ts[k])
+    for t in ts[:1500]:   # warm-up: the run starts, SAC adapts, caches fill
+        p.tick(t)
+    settle, timed = ts[1500:1800], ts[1800:1800 + N]
 
     def empty(t):
         pass
 
     with gc_paused():
-        base = _peak_over(empty, poses.put, ts, xs, ys, ths, 1700)
-        peak = _peak_over(p.tick, poses.put, ts, xs, ys, ths, 1700 + 200)
+        base = _peak(empty, timed, settle)
+        poses.rewind(1500)
+        peak = _peak(p.tick, timed, settle)
     assert peak <= base, (peak, base)
     # and the tick did real work in that time
-    assert p.values[p.layout.index["pose_accepted"]] >= N
+    assert p.values[p.layout.index["pose_accepted"]] == 1800 + N
+
+
+def test_the_harness_sees_one_transient_object(cfg):
+    """The measurement is sensitive: a tick that makes one int > 256 is caught."""
+    ts, xs, ys, ths = _poses(600)
+    rows = [array.array("d", (k + 1, ts[k], xs[k], ys[k], ths[k])) for k in range(len(ts))]
+    poses = ReplayPoses(rows)
+    p = Pipeline(cfg, poses)
+    for t in ts[:300]:
+        p.tick(t)
+    real = p._s_guidance
+
+    def leaky(t):
+        real(t)
+        return 1000 + int(t)       # one transient int object
+
+    p._s_guidance = leaky
+
+    def empty(t):
+        pass
+
+    with gc_paused():
+        base = _peak(empty, ts[400:600], ts[300:400])
+        poses.rewind(300)
+        peak = _peak(p.tick, ts[400:600], ts[300:400])
+    assert peak > base
 
 
 def test_tick_with_saturation_and_bad_poses_allocates_nothing(cfg):
@@ -96,13 +150,14 @@ def test_tick_with_saturation_and_bad_poses_allocates_nothing(cfg):
         pass
 
     def loop(fn, start):
+        ks = list(range(start - 200, start + N))   # made before tracing starts
         tracemalloc.start()
         try:
-            for k in range(start - 200, start):
+            for k in ks[:200]:
                 fn(feed(k))
             tracemalloc.reset_peak()
             before = tracemalloc.get_traced_memory()[0]
-            for k in range(start, start + N):
+            for k in ks[200:]:
                 fn(feed(k))
             return tracemalloc.get_traced_memory()[1] - before
         finally:
