@@ -48,6 +48,13 @@ __all__ = [
     "SACConfig",
     "ControlConfig",
     "RunConfig",
+    "PoseConfig",
+    "GpioConfig",
+    "SerialConfig",
+    "UdpActuatorConfig",
+    "ActuatorConfig",
+    "TelemetryConfig",
+    "SafetyConfig",
     "load_config",
     "load_config_text",
     "default_config",
@@ -98,6 +105,20 @@ def text(**kw):
     return _spec("text", **kw)
 
 
+def texts(**kw):
+    """A list of strings, stored as a tuple."""
+    return _spec("texts", **kw)
+
+
+def integers(length: int | None = None, unit: str = "", **kw):
+    """A list of integers (of ``length`` if given), stored as a tuple."""
+    return _spec("integers", unit=unit, length=length, **kw)
+
+
+def flag(**kw):
+    return _spec("flag", **kw)
+
+
 def section(**kw):
     return _spec("table", **kw)
 
@@ -142,6 +163,14 @@ def _expected(m: dict) -> str:
         return "one of " + ", ".join(repr(c) for c in m["choices"])
     if kind == "text":
         return "a string"
+    if kind == "texts":
+        return "a list of strings"
+    if kind == "integers":
+        count = f"{m['length']} " if m["length"] is not None else ""
+        each = f", each {bounds}" if bounds else ""
+        return f"a list of {count}integers{each}{unit}"
+    if kind == "flag":
+        return "true or false"
     if kind == "table":
         return "a table"
     if kind == "tables":
@@ -202,6 +231,13 @@ class ThrustersConfig:
 @dataclass(frozen=True)
 class LoopConfig:
     rate_hz: float = number("Hz", gt=0, le=10000)
+    # Spin for the last part of each wait instead of sleeping (0: never; a Pi has few
+    # cores, so spinning is off by default).
+    busy_wait_us: float = number("us", ge=0, le=1000)
+    # Real-time set-up, each step skipped with a warning where not permitted:
+    priority: int = integer(ge=0, le=99, doc="SCHED_FIFO priority, 0: do not ask")
+    cpu: int = integer(ge=-1, le=1023, doc="CPU to pin the loop to, -1: any")
+    lock_memory: bool = flag()
 
 
 @dataclass(frozen=True)
@@ -273,6 +309,82 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class PoseConfig:
+    """Pose input over UDP (the ground relay's pose packets, flightsw.wire)."""
+
+    bind: str = text()
+    port: int = integer(ge=1, le=65535)
+    body_id: int = integer(ge=0, le=65535)
+    # Senders allowed to send poses: "a.b.c.d" or "a.b.c.d:port"; empty: anyone.
+    allow: tuple[str, ...] = texts()
+    # A pose captured longer ago than this (capture time against this host's clock in
+    # the same time base) is stale and rejected; 0: no age check (clocks not synced).
+    max_age_s: float = number("s", ge=0)
+    min_quality: float = number("", ge=0, le=1)
+    # No accepted pose for this long while running: SAFE.
+    timeout_s: float = number("s", gt=0)
+    # No accepted pose for this long after arming: SAFE.
+    start_timeout_s: float = number("s", gt=0)
+
+
+@dataclass(frozen=True)
+class GpioConfig:
+    """rpi-lgpio (the RPi.GPIO API): one output per valve, board pin numbers."""
+
+    pins: tuple[int, ...] = integers(ge=1, le=40)
+    air_bearing_pin: int = integer(ge=0, le=40, doc="0: no air-bearing valve on the GPIO")
+
+
+@dataclass(frozen=True)
+class SerialConfig:
+    """A PWM board on a serial port (pyserial)."""
+
+    device: str = text()
+    baud: int = integer(gt=0)
+    framing: str = choice("spot", "checked")
+    rate_hz: float = number("Hz, frames per second", gt=0)
+
+
+@dataclass(frozen=True)
+class UdpActuatorConfig:
+    """Checked valve frames over UDP (the HIL shim)."""
+
+    host: str = text()
+    port: int = integer(ge=1, le=65535)
+    rate_hz: float = number("Hz, frames per second", gt=0)
+
+
+@dataclass(frozen=True)
+class ActuatorConfig:
+    kind: str = choice("gpio", "serial", "udp")
+    # Valve PWM period (GPIO PWM frequency; the board's period for serial and UDP):
+    # duties are held for a period, and an on-time shorter than min_on_time_s is not
+    # fired but carried into the next period.
+    pwm_hz: float = number("Hz", gt=0, le=1000)
+    min_on_time_s: float = number("s", ge=0)
+    gpio: GpioConfig = section()
+    serial: SerialConfig = section()
+    udp: UdpActuatorConfig = section()
+
+
+@dataclass(frozen=True)
+class TelemetryConfig:
+    host: str = text(doc="the ground station")
+    port: int = integer(ge=1, le=65535)
+    rate_hz: float = number("Hz", gt=0)
+    log_dir: str = text()
+    block_records: int = integer(ge=1, le=100000)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    # The estimated position must stay this far inside the table edges.
+    geofence_margin_m: float = number("m", ge=0)
+    max_consecutive_slips: int = integer(ge=1)
+    air_bearing_in_safe: bool = flag()
+
+
+@dataclass(frozen=True)
 class FlightConfig:
     schema: int = integer(ge=1, le=1)
     platform: PlatformConfig = section()
@@ -283,6 +395,10 @@ class FlightConfig:
     guidance: GuidanceConfig = section()
     control: ControlConfig = section()
     run: RunConfig = section()
+    pose: PoseConfig = section()
+    actuator: ActuatorConfig = section()
+    telemetry: TelemetryConfig = section()
+    safety: SafetyConfig = section()
 
     @property
     def period_s(self) -> float:
@@ -383,6 +499,21 @@ def _convert(hint: Any, meta: dict, value: Any, key: str, source: str) -> Any:
         if not isinstance(value, str):
             raise _bad(source, key, meta, value)
         return value
+    if kind == "texts":
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise _bad(source, key, meta, value)
+        return tuple(value)
+    if kind == "integers":
+        if (not isinstance(value, list)
+                or (meta["length"] is not None and len(value) != meta["length"])
+                or not all(isinstance(v, int) and not isinstance(v, bool) and _in_bounds(v, meta)
+                           for v in value)):
+            raise _bad(source, key, meta, value)
+        return tuple(value)
+    if kind == "flag":
+        if not isinstance(value, bool):
+            raise _bad(source, key, meta, value)
+        return value
     if kind == "table":
         if not isinstance(value, dict):
             raise _bad(source, key, meta, value)
@@ -424,6 +555,92 @@ def _check(cfg: FlightConfig, source: str) -> None:
         ThrusterLayout.from_config(cfg.thrusters)
     except LayoutError as exc:
         raise ConfigError(f"{source}: thrusters.nozzle: {exc}") from None
+    _check_io(cfg, source)
+
+
+# Raspberry Pi header pins that are GPIOs (board numbering, 40-pin header).
+GPIO_BOARD_PINS = (3, 5, 7, 8, 10, 11, 12, 13, 15, 16, 18, 19, 21, 22, 23, 24, 26, 29, 31,
+                   32, 33, 35, 36, 37, 38, 40)
+
+
+def parse_allow(entry: str) -> tuple[bytes, int | None]:
+    """``"a.b.c.d"`` or ``"a.b.c.d:port"`` -> (4 address bytes, port or None).
+    Raises ValueError."""
+    host, _, port = entry.partition(":")
+    parts = host.split(".")
+    if len(parts) != 4 or not all(p.isdigit() and int(p) <= 255 for p in parts):
+        raise ValueError(entry)
+    if port and not (port.isdigit() and 1 <= int(port) <= 65535):
+        raise ValueError(entry)
+    return bytes(int(p) for p in parts), (int(port) if port else None)
+
+
+def _check_gpio(g, n: int, source: str) -> None:
+    if len(g.pins) != n:
+        raise ConfigError(f"{source}: actuator.gpio.pins: expected {n} pins (one per nozzle), "
+                          f"got {len(g.pins)}")
+    for i, pin in enumerate(g.pins):
+        if pin not in GPIO_BOARD_PINS:
+            raise ConfigError(f"{source}: actuator.gpio.pins[{i}]: expected a GPIO pin of the "
+                              f"40-pin header (board numbering), got {pin}")
+        if pin in g.pins[:i]:
+            raise ConfigError(f"{source}: actuator.gpio.pins[{i}]: expected a pin not used "
+                              f"by another valve, got {pin}")
+    if g.air_bearing_pin and (g.air_bearing_pin not in GPIO_BOARD_PINS
+                              or g.air_bearing_pin in g.pins):
+        raise ConfigError(f"{source}: actuator.gpio.air_bearing_pin: expected 0 or a GPIO pin "
+                          f"not used by a valve, got {g.air_bearing_pin}")
+
+
+def _check_io(cfg: FlightConfig, source: str) -> None:
+    n = len(cfg.thrusters.nozzle)
+    rate = cfg.loop.rate_hz
+    act = cfg.actuator
+    period = 1.0 / act.pwm_hz
+    if act.min_on_time_s >= period:
+        raise ConfigError(f"{source}: actuator.min_on_time_s: expected less than the PWM "
+                          f"period ({period:g} s), got {act.min_on_time_s:g}")
+    ser = act.serial
+    if act.kind == "gpio":       # only the back-end in use is held to its hardware
+        _check_gpio(act.gpio, n, source)
+    if act.kind == "serial":
+        if ser.framing == "spot" and n != 8:
+            raise ConfigError(f"{source}: actuator.serial.framing: expected 'checked' for "
+                              f"{n} nozzles (the spot framing carries 8), got 'spot'")
+        from .wire import SPOT_FRAME_SIZE, checked_frame_size
+
+        size = SPOT_FRAME_SIZE if ser.framing == "spot" else checked_frame_size(n)
+        line_max = ser.baud / (10.0 * size)      # 8N1: 10 bits per byte
+        if ser.rate_hz > line_max:
+            raise ConfigError(f"{source}: actuator.serial.rate_hz: expected at most "
+                              f"{line_max:.0f} (what {ser.baud} baud carries in {size}-byte "
+                              f"frames), got {ser.rate_hz:g}")
+    for key, value in (("actuator.serial.rate_hz", ser.rate_hz),
+                       ("actuator.udp.rate_hz", act.udp.rate_hz),
+                       ("telemetry.rate_hz", cfg.telemetry.rate_hz)):
+        if value > rate:
+            raise ConfigError(f"{source}: {key}: expected at most the loop rate "
+                              f"({rate:g} Hz), got {value:g}")
+    for i, entry in enumerate(cfg.pose.allow):
+        try:
+            parse_allow(entry)
+        except ValueError:
+            raise ConfigError(f"{source}: pose.allow[{i}]: expected an IPv4 address, "
+                              f"optionally with :port, got {entry!r}") from None
+    if cfg.pose.timeout_s < 1.0 / rate:
+        raise ConfigError(f"{source}: pose.timeout_s: expected at least one tick "
+                          f"({1.0 / rate:g} s), got {cfg.pose.timeout_s:g}")
+    # The circle must fit inside the geofence, or every run would end in SAFE.
+    m = cfg.safety.geofence_margin_m
+    (cx, cy), r = cfg.guidance.center_m, cfg.guidance.radius_m
+    sx, sy = cfg.table.size_m
+    if 2 * m >= min(sx, sy):
+        raise ConfigError(f"{source}: safety.geofence_margin_m: expected less than half the "
+                          f"table ({min(sx, sy) / 2:g} m), got {m:g}")
+    if cx - r < m or cy - r < m or cx + r > sx - m or cy + r > sy - m:
+        raise ConfigError(
+            f"{source}: guidance.radius_m: expected a circle inside the geofence (table "
+            f"{sx:g} x {sy:g} m less {m:g} m), got radius {r:g} m about ({cx:g}, {cy:g})")
 
 
 def _from_data(data: dict, source: str) -> FlightConfig:

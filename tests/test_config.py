@@ -93,8 +93,13 @@ def default_data() -> dict:
 
 
 def with_nozzles(nozzles: list[dict]) -> str:
+    """The default configuration with other nozzles (and a GPIO pin for each)."""
+    from flightsw.config import GPIO_BOARD_PINS
+
     data = default_data()
     data["thrusters"]["nozzle"] = nozzles
+    data["actuator"]["gpio"]["pins"] = list(GPIO_BOARD_PINS[:len(nozzles)])
+    data["actuator"]["gpio"]["air_bearing_pin"] = 0
     return toml_dumps(data)
 
 
@@ -221,7 +226,8 @@ def test_cfg3_default_config_is_the_shipped_text_and_cached():
 # ----------------------------------------------------------------------------------
 # CFG-1: unknown keys, wrong types, missing and non-physical values.
 
-TOP_KEYS = "schema, platform, table, thrusters, loop, estimator, guidance, control, run"
+TOP_KEYS = ("schema, platform, table, thrusters, loop, estimator, guidance, control, run, "
+            "pose, actuator, telemetry, safety")
 
 CFG1_CASES = [
     pytest.param(
@@ -321,7 +327,7 @@ CFG1_CASES = [
         "platform.toml: control.sac.gamma_p_e: expected a number >= 0, got -1e-05",
         id="negative-sac-gain"),
     pytest.param(
-        "rate_hz = 500.0", "rate_hz = 20000.0",
+        "rate_hz = 500.0              # timestep", "rate_hz = 20000.0 # timestep",
         "platform.toml: loop.rate_hz: expected a number in (0, 10000] (Hz), got 20000.0",
         id="rate-too-high"),
     pytest.param(
@@ -423,8 +429,8 @@ def test_cfg1_missing_nozzle_list():
 def test_cfg1_integers_are_accepted_as_numbers_and_stored_as_floats():
     cfg = load_config_text(edit("mass_kg = 17.24", "mass_kg = 17"), source=SOURCE)
     assert cfg.platform.mass_kg == 17.0 and type(cfg.platform.mass_kg) is float
-    cfg = load_config_text(edit("size_m = [3.7, 2.4]", "size_m = [4, 2]"), source=SOURCE)
-    assert cfg.table.size_m == (4.0, 2.0)
+    cfg = load_config_text(edit("size_m = [3.7, 2.4]", "size_m = [4, 3]"), source=SOURCE)
+    assert cfg.table.size_m == (4.0, 3.0)
     assert all(type(v) is float for v in cfg.table.size_m)
 
 
@@ -675,10 +681,10 @@ def test_invalid_toml(tmp_path, bad):
 def test_with_overrides_returns_a_changed_copy():
     cfg = default_config()
     new = with_overrides(cfg, **{"control.position": "pd", "run.duration_s": 20.0,
-                                 "guidance.center_m": [1.0, 1.5]})
+                                 "guidance.center_m": [1.9, 1.1]})
     assert new.control.position == "pd"
     assert new.run.duration_s == 20.0
-    assert new.guidance.center_m == (1.0, 1.5)
+    assert new.guidance.center_m == (1.9, 1.1)
     assert new != cfg
     # Everything else is unchanged, and the original too.
     assert new.control.sac == cfg.control.sac
@@ -718,7 +724,7 @@ def test_configuration_is_frozen():
     ({"zzz": 1}, f"override: zzz: unknown key (expected one of: {TOP_KEYS}), got 'zzz'"),
     ({"nope.x": 1}, "override: nope.x: unknown key (expected one of the tables of the top "
                     "level: platform, table, thrusters, loop, estimator, guidance, control, "
-                    "run), got 'nope'"),
+                    "run, pose, actuator, telemetry, safety), got 'nope'"),
     ({"control.pd.kp.x": 1},
      "override: control.pd.kp.x: unknown key (expected a table, but control.pd holds "
      "none), got 'kp'"),
@@ -745,8 +751,8 @@ def test_with_overrides_accepts_the_configs_own_vector_values():
     cfg = default_config()
     new = with_overrides(cfg, **{"guidance.center_m": cfg.guidance.center_m})
     assert new == cfg
-    moved = with_overrides(cfg, **{"guidance.center_m": (1.0, 2.0)})
-    assert moved.guidance.center_m == (1.0, 2.0)
+    moved = with_overrides(cfg, **{"guidance.center_m": (1.8, 1.3)})
+    assert moved.guidance.center_m == (1.8, 1.3)
 
 
 # ----------------------------------------------------------------------------------
