@@ -28,13 +28,16 @@ __all__ = ["CircleGuidance"]
 
 
 class CircleGuidance:
-    """``des_out``: the record's "des" group, 6 values (x m, y m, theta rad, vx m/s,
-    vy m/s, omega rad/s)."""
+    """``des_out``: the record's "des" group, 7 values (x m, y m, theta rad, vx m/s,
+    vy m/s, omega rad/s, then the tracking error of ``est``, m). ``est``: the estimate
+    (6 values, x and y first), or None (the tracking error stays 0)."""
 
-    def __init__(self, cfg, des_out):
-        if len(des_out) != 6:
-            raise ValueError(f"CircleGuidance: des_out: expected 6 values, got {len(des_out)}")
+    def __init__(self, cfg, des_out, est=None):
+        if len(des_out) != 7:
+            raise ValueError(f"CircleGuidance: des_out: expected 7 values, got {len(des_out)}")
         self._out = des_out
+        self._est = est
+        self._hypot = math.hypot
         self._cx, self._cy = cfg.center_m
         self._r = cfg.radius_m
         sign = 1.0 if cfg.direction == "ccw" else -1.0
@@ -67,10 +70,13 @@ class CircleGuidance:
         o[3] = -r * w * s
         o[4] = r * w * c
         o[5] = w
+        e = self._est
+        if e is not None:
+            o[6] = abs(r - self._hypot(e[0] - self._cx, e[1] - self._cy))
 
     def reset(self) -> None:
         o = self._out
         i = 0
-        while i < 6:
+        while i < 7:
             o[i] = 0.0
             i += 1

@@ -10,11 +10,14 @@ One tick, at tick time ``t`` (s since the run started):
     attitude  attitude PD torque (flightsw.control.attitude)
     frame     table-frame force into the body frame, with the estimated attitude
     allocate  body force and torque to thrusts and duty cycles (flightsw.allocation)
-    actuate   duty cycles to the Actuator
+    valves    duty cycles held per PWM period, minimum on-time (flightsw.valves)
+    actuate   valve commands and the air bearing to the Actuator
     telemetry the record to the TelemetrySink
 
-Until the first valid pose of a run, only clock, pose, estimate, actuate and telemetry run,
-and the duties stay zero. The first valid pose starts the run: the guidance takes
+Until the first valid pose of a run, only clock, pose, estimate, valves, actuate and
+telemetry run, and the duties stay zero. Whoever owns the run (the real-time loop's
+safety monitor) opens and closes the valves with :attr:`Pipeline.valve_command`
+``.enabled``; in-process simulation leaves them open. The first valid pose starts the run: the guidance takes
 its bearing, SAC starts its ideal model there.
 
 Every stage reads and writes memoryview slices of one tick record
@@ -39,6 +42,7 @@ from .estimator import Estimator
 from .guidance import CircleGuidance
 from .ports import NullActuator, NullTelemetry
 from .record import RecordLayout
+from .valves import ValveCommand
 
 __all__ = ["Pipeline", "TableToBody"]
 
@@ -97,10 +101,14 @@ class Pipeline:
         self._pose = g(mv, "pose")
         est_group = g(mv, "est")
         est = est_group[1:7]   # x, y, theta, vx, vy, omega
-        des = g(mv, "des")
+        des_group = g(mv, "des")
+        des = des_group[0:6]   # x, y, theta, vx, vy, omega (then the tracking error)
         cmd = g(mv, "cmd")
         self.duties = g(mv, "duty")
         self.thrusts = g(mv, "thrust")
+        n = self.thruster_layout.n
+        first_valve = self.layout.index["valve_0"]
+        self.valves = mv[first_valve:first_valve + n + 1]   # n valves, then the air bearing
 
         self._poses = poses
         self._actuator = actuator if actuator is not None else NullActuator()
@@ -109,7 +117,7 @@ class Pipeline:
         unit = cfg.control.gain_length_unit_m
         which = controller or cfg.control.position
         self.estimator = Estimator(cfg.estimator, self._pose, est_group)
-        self.guidance = CircleGuidance(cfg.guidance, des)
+        self.guidance = CircleGuidance(cfg.guidance, des_group, est)
         if which == "pd":
             self.position = PositionPD(cfg.control.pd, unit, est, des, cmd[0:2])
         elif which == "sac":
@@ -120,6 +128,11 @@ class Pipeline:
         self.frame = TableToBody(est, cmd, g(mv, "body"))
         self.allocator = ThrusterAllocator(self.thruster_layout, g(mv, "body"),
                                            g(mv, "alloc"), self.thrusts, self.duties)
+        act = cfg.actuator
+        self.valve_command = ValveCommand(n, act.pwm_hz, act.min_on_time_s,
+                                          cfg.thrusters.duty_max_percent, self.duties,
+                                          self.valves)
+        self.valve_command.air_bearing_disabled = cfg.safety.air_bearing_in_safe
 
         # Bound methods, looked up once.
         self._s_estimate = self.estimator.update
@@ -128,8 +141,9 @@ class Pipeline:
         self._s_attitude = self.attitude.update
         self._s_frame = self.frame.update
         self._s_allocate = self.allocator.update
+        self._s_valves = self.valve_command.update
         self._poll = self._poses.poll
-        self._write_duties = self._actuator.write
+        self._write_valves = self._actuator.write
         self._write_telemetry = self._telemetry.write
         self.stages = (
             ("clock", self._s_clock),
@@ -140,6 +154,7 @@ class Pipeline:
             ("attitude", self._s_attitude),
             ("frame", self._s_frame),
             ("allocate", self._s_allocate),
+            ("valves", self._s_valves),
             ("actuate", self._s_actuate),
             ("telemetry", self._s_telemetry),
         )
@@ -158,6 +173,7 @@ class Pipeline:
         self.position.reset()
         self.attitude.reset()
         self.allocator.reset()
+        self.valve_command.reset()
         self.started = False
 
     def _start(self, t: float) -> None:
@@ -177,7 +193,7 @@ class Pipeline:
         self._poll(self._pose)
 
     def _s_actuate(self, t: float) -> None:
-        self._write_duties(self.duties)
+        self._write_valves(self.valves)
 
     def _s_telemetry(self, t: float) -> None:
         self._write_telemetry(self.record)
@@ -189,6 +205,7 @@ class Pipeline:
         self._s_estimate(t)
         if not self.started:
             if not self.estimator.ready:
+                self._s_valves(t)
                 self._s_actuate(t)
                 self._s_telemetry(t)
                 return
@@ -198,5 +215,6 @@ class Pipeline:
         self._s_attitude(t)
         self._s_frame(t)
         self._s_allocate(t)
+        self._s_valves(t)
         self._s_actuate(t)
         self._s_telemetry(t)

@@ -7,8 +7,9 @@ and on the platform differ only in the objects plugged in here:
   group: fresh flag, sequence, capture time s, x m, y m, theta rad, quality) and set
   ``out[0]`` to 1.0, or set ``out[0]`` to 0.0 when nothing new arrived. Never raises:
   a source rejects and counts bad input itself.
-- Actuator.write(duties): command the valves, ``duties`` one float per nozzle in
-  percent. Never blocks. ``close()`` drives every valve shut.
+- Actuator.write(command): command the valves: ``command`` holds one duty cycle per
+  valve in percent, then the air bearing (>= 0.5: on). Never blocks, never raises.
+  ``close()`` drives every valve shut (and the air bearing off).
 - TelemetrySink.write(record): take the tick record (an ``array('d')``); must not
   block or allocate.
 
@@ -29,7 +30,7 @@ class PoseSource(Protocol):
 
 
 class Actuator(Protocol):
-    def write(self, duties) -> None: ...
+    def write(self, command) -> None: ...
 
     def close(self) -> None: ...
 
@@ -79,7 +80,7 @@ class NullActuator:
     """Valves that are read by someone else (the in-process simulator reads the duties
     from the tick record)."""
 
-    def write(self, duties) -> None:
+    def write(self, command) -> None:
         pass
 
     def close(self) -> None:

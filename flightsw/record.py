@@ -10,8 +10,10 @@ Fields are SI (m, rad, s, N, N m, %) except where the unit column says otherwise
 Counters are cumulative since the run started and are stored as floats (exact to
 2**53) so that incrementing them allocates nothing.
 
-The layout depends on the number of nozzles: ``thrust_<i>`` and ``duty_<i>`` come
-last, one per nozzle, in the order of the configuration.
+The layout depends on the number of nozzles: ``thrust_<i>``, ``duty_<i>`` (what
+allocation asked for) and ``valve_<i>`` (what the valves were commanded, after the
+minimum on-time and the PWM period) come last, one per nozzle, in the order of the
+configuration, then ``air_bearing``.
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ GROUPS: dict[str, tuple[Field, ...]] = {
         _f("des_vx", "m/s", "desired velocity"),
         _f("des_vy", "m/s", "desired velocity"),
         _f("des_omega", "rad/s", "desired angular rate"),
+        _f("track_err", "m", "distance of the estimate from the circle, eq. (4.4)"),
     ),
     "cmd": (  # controller outputs
         _f("cmd_fx", "N", "commanded force, table frame"),
@@ -119,6 +122,29 @@ GROUPS: dict[str, tuple[Field, ...]] = {
         _f("sat_force", "count", "ticks whose force was scaled down"),
         _f("sat_torque", "count", "ticks whose torque was scaled down"),
     ),
+    "rx": (  # the pose source's datagram counts (zero when poses arrive in-process)
+        _f("rx_datagrams", "count", "datagrams read from the pose socket"),
+        _f("rx_accepted", "count", "pose packets passed on to the estimator"),
+        _f("rx_superseded", "count", "valid packets replaced by a newer one in the same tick"),
+        _f("rx_bad_size", "count", "rejected: not the pose packet's size"),
+        _f("rx_bad_magic", "count", "rejected: wrong magic"),
+        _f("rx_bad_version", "count", "rejected: unknown version"),
+        _f("rx_other_body", "count", "rejected: another body id"),
+        _f("rx_untracked", "count", "rejected: the motion capture lost the body"),
+        _f("rx_non_finite", "count", "rejected: NaN or infinite value"),
+        _f("rx_old_sequence", "count", "rejected: duplicate or out-of-order sequence"),
+        _f("rx_stale", "count", "rejected: capture time older (or newer) than pose.max_age_s"),
+        _f("rx_low_quality", "count", "rejected: quality below pose.min_quality"),
+        _f("rx_not_allowed", "count", "rejected: sender not in pose.allow"),
+    ),
+    "loop": (  # the real-time loop and the safety monitor
+        _f("state", "1", "0 idle, 1 armed, 2 running, 3 safe"),
+        _f("faults", "1", "fault bits (flightsw.safety.Fault), latched for the run"),
+        _f("slips", "count", "deadlines missed (ticks skipped)"),
+        _f("late", "s", "wake-up lateness of this tick"),
+        _f("compute_prev", "s", "compute time of the previous tick"),
+        _f("compute_max", "s", "longest tick so far"),
+    ),
 }
 
 FIELDS: tuple[Field, ...] = tuple(f for group in GROUPS.values() for f in group)
@@ -134,7 +160,11 @@ class RecordLayout:
     def __init__(self, n_nozzles: int):
         fields = list(FIELDS)
         fields += [_f(f"thrust_{i}", "N", f"thrust of nozzle {i}") for i in range(n_nozzles)]
-        fields += [_f(f"duty_{i}", "%", f"duty cycle of nozzle {i}") for i in range(n_nozzles)]
+        fields += [_f(f"duty_{i}", "%", f"duty cycle allocation asked of nozzle {i}")
+                   for i in range(n_nozzles)]
+        fields += [_f(f"valve_{i}", "%", f"duty cycle commanded to valve {i}")
+                   for i in range(n_nozzles)]
+        fields.append(_f("air_bearing", "1", "1 when the air bearing is commanded on"))
         self.fields: tuple[Field, ...] = tuple(fields)
         self.names: tuple[str, ...] = tuple(f.name for f in fields)
         self.index: dict[str, int] = {n: i for i, n in enumerate(self.names)}
@@ -146,8 +176,9 @@ class RecordLayout:
         return array.array("d", bytes(8 * self.size))
 
     def group(self, mv: memoryview, name: str) -> memoryview:
-        """The memoryview of group ``name`` (see :data:`GROUPS`; also "thrust", "duty")."""
-        if name in ("thrust", "duty"):
+        """The memoryview of group ``name`` (see :data:`GROUPS`; also "thrust", "duty",
+        "valve")."""
+        if name in ("thrust", "duty", "valve"):
             return self.slice(mv, f"{name}_0", self.n_nozzles)
         fields = GROUPS[name]
         return self.slice(mv, fields[0].name, len(fields))

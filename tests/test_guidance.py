@@ -23,7 +23,7 @@ def sample(g, out, times):
 
 
 def test_set_point_stays_on_the_circle_at_the_right_speed(cfg):
-    out = buf(6)
+    out = buf(7)
     g = CircleGuidance(cfg.guidance, out)
     g.start(0.0, 1.752, 0.756)   # Table 4.1 initial position
     d = sample(g, out, np.linspace(0, 180, 1801))
@@ -37,7 +37,7 @@ def test_set_point_stays_on_the_circle_at_the_right_speed(cfg):
 
 
 def test_starts_at_the_initial_bearing_and_turns_counter_clockwise(cfg):
-    out = buf(6)
+    out = buf(7)
     g = CircleGuidance(cfg.guidance, out)
     g.start(10.0, 1.752, 0.756)     # chaser at -y of the target (0.45 m away)
     g.update(10.0)
@@ -51,7 +51,7 @@ def test_starts_at_the_initial_bearing_and_turns_counter_clockwise(cfg):
 def test_clockwise_and_fixed_start(cfg):
     gcfg = with_overrides(cfg, **{"guidance.direction": "cw", "guidance.start": "fixed",
                                   "guidance.start_phase_deg": 90.0}).guidance
-    out = buf(6)
+    out = buf(7)
     g = CircleGuidance(gcfg, out)
     g.start(0.0, 0.0, 0.0)           # position ignored with a fixed start
     g.update(0.0)
@@ -62,7 +62,7 @@ def test_clockwise_and_fixed_start(cfg):
 
 
 def test_desired_attitude_points_the_camera_at_the_target(cfg):
-    out = buf(6)
+    out = buf(7)
     g = CircleGuidance(cfg.guidance, out)
     g.start(0.0, 1.752, 0.756)
     g.update(0.0)

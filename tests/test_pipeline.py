@@ -31,7 +31,8 @@ def test_duties_stay_zero_until_the_first_valid_pose(cfg):
     poses.put(1, 0.0, float("nan"), 0.0, 0.0)   # garbage arrives
     p.tick(0.010)
     assert not p.started
-    assert np.all(p.values[p.layout.index["duty_0"]:] == 0.0)
+    first, last = p.layout.index["duty_0"], p.layout.index["valve_7"]
+    assert np.all(p.values[first:last + 1] == 0.0)
     i = p.layout.index
     assert p.values[i["pose_missing"]] == 5 and p.values[i["pose_invalid"]] == 1
     poses.put(2, 0.012, 1.752, 0.756, math.pi / 2)
@@ -60,7 +61,8 @@ def test_stages_in_order_are_the_tick(cfg, controller):
             fn(t)
         assert np.array_equal(a.values, b.values), k
     assert [n for n, _ in a.stages] == ["clock", "pose", "estimate", "guidance", "position",
-                                        "attitude", "frame", "allocate", "actuate", "telemetry"]
+                                        "attitude", "frame", "allocate", "valves", "actuate",
+                                 "telemetry"]
 
 
 def test_controller_choice_and_record_of_sac(cfg):
@@ -112,8 +114,8 @@ def test_body_frame_rotation(cfg):
 
 def test_record_layout_is_documented_and_contiguous():
     lay = RecordLayout(8)
-    assert lay.size == len(FIELDS) + 16
-    assert lay.names[0] == "t" and lay.names[-1] == "duty_7"
+    assert lay.size == len(FIELDS) + 3 * 8 + 1
+    assert lay.names[0] == "t" and lay.names[-1] == "air_bearing"
     assert len(set(lay.names)) == lay.size
     for f in lay.fields:
         assert f.unit and f.doc, f.name

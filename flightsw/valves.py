@@ -1,0 +1,101 @@
+"""Valve commands: from the duty cycles allocation asks for to what each valve is told.
+
+A solenoid valve driven by PWM at ``pwm_hz`` opens once per period ``T = 1 / pwm_hz``
+for ``duty x T``. Two things happen between allocation and the valve:
+
+- the duty is taken at the start of each PWM period and held for the period (a PWM
+  output cannot do better; at 5 Hz that is 200 ms);
+- a valve does not open for pulses shorter than its minimum on-time. An on-time below
+  ``min_on_time_s`` is not fired; it is carried into the next period and added to
+  what that period asks, so the impulse over time is kept (the carry never exceeds
+  the minimum on-time, so it cannot build up).
+
+Outputs are clamped to [0, duty_max] percent. When outputs are disabled (any state
+but RUNNING), every valve is commanded to 0 and the carry is dropped.
+
+Requirements (tests/test_valves.py): VALVE-1 duties are held for whole PWM periods;
+VALVE-2 sub-minimum pulses are carried and the total on-time is kept; VALVE-3
+disabled outputs are zero.
+"""
+
+from __future__ import annotations
+
+__all__ = ["ValveCommand"]
+
+
+class ValveCommand:
+    """Reads ``duties_in`` (n, %), writes ``valves_out`` (n valve duties in %, then the
+    air bearing, 0 or 1: n + 1 values)."""
+
+    def __init__(self, n: int, pwm_hz: float, min_on_time_s: float, duty_max_percent: float,
+                 duties_in, valves_out):
+        if len(duties_in) != n:
+            raise ValueError(f"ValveCommand: duties_in: expected {n} values, got {len(duties_in)}")
+        if len(valves_out) != n + 1:
+            raise ValueError(f"ValveCommand: valves_out: expected {n + 1} values, "
+                             f"got {len(valves_out)}")
+        self._n = n
+        self._period = 1.0 / pwm_hz
+        self._min_on = min_on_time_s
+        self._max_on = self._period * duty_max_percent / 100.0
+        self._in = duties_in
+        self._out = valves_out
+        self._carry = [0.0] * n       # s of on-time owed
+        self._next = 0.0              # start of the next PWM period, tick time
+        self.enabled = True
+        self.air_bearing = True       # air bearing while enabled
+        self.air_bearing_disabled = False
+        self._fresh = True
+
+    def reset(self) -> None:
+        i = 0
+        while i <= self._n:
+            self._out[i] = 0.0
+            i += 1
+        i = 0
+        while i < self._n:
+            self._carry[i] = 0.0
+            i += 1
+        self._fresh = True
+
+    def update(self, t: float) -> None:
+        out = self._out
+        n = self._n
+        if not self.enabled:
+            i = 0
+            while i < n:
+                out[i] = 0.0
+                self._carry[i] = 0.0
+                i += 1
+            out[n] = 1.0 if self.air_bearing_disabled else 0.0
+            self._fresh = True
+            return
+        out[n] = 1.0 if self.air_bearing else 0.0
+        period = self._period
+        if self._fresh:
+            self._next = t
+            self._fresh = False
+        if t < self._next - 1e-9:
+            return                      # inside a period: hold
+        while self._next <= t + 1e-9:   # the period(s) that started by now
+            self._next = self._next + period
+        d_in = self._in
+        carry = self._carry
+        min_on = self._min_on
+        max_on = self._max_on
+        scale = period / 100.0
+        i = 0
+        while i < n:
+            d = d_in[i]
+            if d < 0.0:
+                d = 0.0
+            on = d * scale + carry[i]
+            if on < min_on:
+                carry[i] = on
+                out[i] = 0.0
+            else:
+                carry[i] = 0.0
+                if on > max_on:
+                    on = max_on
+                out[i] = on / scale
+            i += 1
