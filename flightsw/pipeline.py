@@ -111,6 +111,9 @@ class Pipeline:
         self.valves = mv[first_valve:first_valve + n + 1]   # n valves, then the air bearing
 
         self._poses = poses
+        attach = getattr(poses, "attach", None)
+        if attach is not None:          # a source that counts its rejections
+            attach(g(mv, "rx"))
         self._actuator = actuator if actuator is not None else NullActuator()
         self._telemetry = telemetry if telemetry is not None else NullTelemetry()
 
@@ -168,6 +171,9 @@ class Pipeline:
         """Prepare a new run: zero the record, forget the last pose."""
         v = self.values
         v[:] = 0.0
+        reset = getattr(self._poses, "reset", None)
+        if reset is not None:
+            reset()
         self.estimator.reset()
         self.guidance.reset()
         self.position.reset()
