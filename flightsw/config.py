@@ -373,7 +373,9 @@ class TelemetryConfig:
     port: int = integer(ge=1, le=65535)
     rate_hz: float = number("Hz", gt=0)
     log_dir: str = text()
-    block_records: int = integer(ge=1, le=100000)
+    # Records per log block; at most 256, so that the loop's bookkeeping of a block
+    # stays within CPython's cached small integers (no allocation per tick).
+    block_records: int = integer(ge=1, le=256)
 
 
 @dataclass(frozen=True)

@@ -10,14 +10,16 @@ One tick, at tick time ``t`` (s since the run started):
     attitude  attitude PD torque (flightsw.control.attitude)
     frame     table-frame force into the body frame, with the estimated attitude
     allocate  body force and torque to thrusts and duty cycles (flightsw.allocation)
+    monitor   the safety monitor, if one is set (flightsw.safety): opens or closes
+              the valves for this very tick
     valves    duty cycles held per PWM period, minimum on-time (flightsw.valves)
     actuate   valve commands and the air bearing to the Actuator
     telemetry the record to the TelemetrySink
 
-Until the first valid pose of a run, only clock, pose, estimate, valves, actuate and
-telemetry run, and the duties stay zero. Whoever owns the run (the real-time loop's
-safety monitor) opens and closes the valves with :attr:`Pipeline.valve_command`
-``.enabled``; in-process simulation leaves them open. The first valid pose starts the run: the guidance takes
+Until the first valid pose of a run, only clock, pose, estimate, monitor, valves,
+actuate and telemetry run, and the duties stay zero. The safety monitor opens and
+closes the valves (:attr:`Pipeline.valve_command` ``.enabled``); without one
+(in-process simulation) they stay open. The first valid pose starts the run: the guidance takes
 its bearing, SAC starts its ideal model there.
 
 Every stage reads and writes memoryview slices of one tick record
@@ -145,6 +147,8 @@ class Pipeline:
         self._s_frame = self.frame.update
         self._s_allocate = self.allocator.update
         self._s_valves = self.valve_command.update
+        self.monitor = None
+        self._s_monitor = self._no_monitor
         self._poll = self._poses.poll
         self._write_valves = self._actuator.write
         self._write_telemetry = self._telemetry.write
@@ -157,6 +161,7 @@ class Pipeline:
             ("attitude", self._s_attitude),
             ("frame", self._s_frame),
             ("allocate", self._s_allocate),
+            ("monitor", self._call_monitor),
             ("valves", self._s_valves),
             ("actuate", self._s_actuate),
             ("telemetry", self._s_telemetry),
@@ -191,6 +196,17 @@ class Pipeline:
         self.position.start(t, x0, y0)
         self.started = True
 
+    def set_monitor(self, monitor) -> None:
+        """Watch the run with ``monitor`` (``update(t)`` every tick, before valves)."""
+        self.monitor = monitor
+        self._s_monitor = monitor.update if monitor is not None else self._no_monitor
+
+    def _no_monitor(self, t: float) -> None:
+        pass
+
+    def _call_monitor(self, t: float) -> None:
+        self._s_monitor(t)
+
     # Stages of the pipeline itself, and those that talk to ports.
     def _s_clock(self, t: float) -> None:
         self._mv[0] = t
@@ -211,6 +227,7 @@ class Pipeline:
         self._s_estimate(t)
         if not self.started:
             if not self.estimator.ready:
+                self._s_monitor(t)
                 self._s_valves(t)
                 self._s_actuate(t)
                 self._s_telemetry(t)
@@ -221,6 +238,7 @@ class Pipeline:
         self._s_attitude(t)
         self._s_frame(t)
         self._s_allocate(t)
+        self._s_monitor(t)
         self._s_valves(t)
         self._s_actuate(t)
         self._s_telemetry(t)

@@ -64,8 +64,8 @@ def test_flightsw_bench_json():
     r = json.loads(p.stdout)
     assert {"tick_median_us", "tick_p99_us", "alloc_bytes_per_tick", "stages"} <= set(r)
     assert list(r["stages"]) == ["clock", "pose", "estimate", "guidance", "position",
-                                 "attitude", "frame", "allocate", "valves", "actuate",
-                                 "telemetry"]
+                                 "attitude", "frame", "allocate", "monitor", "valves",
+                                 "actuate", "telemetry"]
     assert r["ticks"] == 20000
     assert r["alloc_bytes_per_tick"] == 0          # deterministic, unlike time
     assert 0 < r["tick_median_us"] <= r["tick_p99_us"]

@@ -61,8 +61,8 @@ def test_stages_in_order_are_the_tick(cfg, controller):
             fn(t)
         assert np.array_equal(a.values, b.values), k
     assert [n for n, _ in a.stages] == ["clock", "pose", "estimate", "guidance", "position",
-                                        "attitude", "frame", "allocate", "valves", "actuate",
-                                 "telemetry"]
+                                        "attitude", "frame", "allocate", "monitor", "valves",
+                                 "actuate", "telemetry"]
 
 
 def test_controller_choice_and_record_of_sac(cfg):

@@ -1,0 +1,97 @@
+"""Valves on the Raspberry Pi's GPIO through rpi-lgpio (the RPi.GPIO API on lgpio,
+which works on every Pi including the 5).
+
+One output per valve (board pin numbers, SPOT's wiring by default: 7, 12, 13, 15, 16,
+18, 22, 23) with ``GPIO.PWM`` at ``actuator.pwm_hz``, and the air-bearing valve as a
+plain output. The pins are claimed as outputs driven low before anything else.
+
+Frequency trade-off: lgpio's PWM is timed in software by its own thread. At 5 Hz
+(SPOT's default) a valve opens at most five times a second, which spares the
+solenoids and suits their 2-5 ms opening time, but the command is held for 200 ms;
+at 50 Hz the command is finer in time, but a 5 ms minimum on-time is a quarter of
+the period, so small duties are coarser. ``flightsw run`` and ``hil bench-run``
+report what each costs in tracking error.
+
+A duty is sent to lgpio only when it changes (at most once per PWM period, since the
+valves stage holds it for a period): ``ChangeDutyCycle`` -> ``lgpio.tx_pwm``.
+On close: every PWM stopped (``tx_pwm(.., 0, 0)``), every valve and the air bearing
+written low (``gpio_write(.., 0)``). The pins stay outputs: ``GPIO.cleanup`` would
+make them floating inputs.
+"""
+
+from __future__ import annotations
+
+import array
+
+__all__ = ["GpioValves"]
+
+
+class GpioValves:
+    def __init__(self, cfg, n: int):
+        import RPi.GPIO as GPIO   # rpi-lgpio: only on a Pi (or with a stand-in lgpio)
+
+        g = cfg.gpio
+        if len(g.pins) != n:
+            raise ValueError(f"GpioValves: pins: expected {n}, got {len(g.pins)}")
+        self.GPIO = GPIO
+        self.n = n
+        self.pins = tuple(g.pins)
+        self.air_pin = g.air_bearing_pin
+        GPIO.setwarnings(False)
+        GPIO.setmode(GPIO.BOARD)
+        # Closed before anything else: claimed as outputs, driven low.
+        GPIO.setup(list(self.pins), GPIO.OUT, initial=GPIO.LOW)
+        if self.air_pin:
+            GPIO.setup(self.air_pin, GPIO.OUT, initial=GPIO.LOW)
+        self._pwm = [GPIO.PWM(pin, cfg.pwm_hz) for pin in self.pins]
+        for p in self._pwm:
+            p.start(0.0)
+        self._change = [p.ChangeDutyCycle for p in self._pwm]
+        self._last = [0.0] * n
+        self._air = False
+        self._output = GPIO.output
+        self._closed = False
+        # sent (duty changes), dropped (none: lgpio does not refuse), errors
+        self.counters = array.array("d", bytes(24))
+
+    def write(self, command) -> None:
+        if self._closed:
+            return
+        last = self._last
+        change = self._change
+        i = 0
+        n = self.n
+        while i < n:
+            d = command[i]
+            if d != last[i]:
+                try:
+                    change[i](d)
+                    last[i] = d
+                    self.counters[0] = self.counters[0] + 1.0
+                except (RuntimeError, ValueError):
+                    self.counters[2] = self.counters[2] + 1.0
+            i += 1
+        air = command[n] >= 0.5
+        if air != self._air and self.air_pin:
+            try:
+                self._output(self.air_pin, self.GPIO.HIGH if air else self.GPIO.LOW)
+                self._air = air
+            except RuntimeError:
+                self.counters[2] = self.counters[2] + 1.0
+
+    def close(self) -> None:
+        """Every valve and the air bearing low. Safe to call more than once."""
+        GPIO = self.GPIO
+        for p in self._pwm:
+            try:
+                p.stop()              # tx_pwm(.., 0, 0), then gpio_write(.., 0)
+            except Exception:
+                pass
+        for pin in self.pins + ((self.air_pin,) if self.air_pin else ()):
+            try:
+                GPIO.output(pin, GPIO.LOW)
+            except Exception:
+                pass
+        self._last = [0.0] * self.n
+        self._air = False
+        self._closed = True
