@@ -182,3 +182,48 @@ def format_bench(r: dict) -> str:
     ]
     return "\n".join(lines)
 
+
+
+def run_loop_bench(cfg: FlightConfig, seconds: float, realtime: bool = True) -> dict:
+    """The scheduler alone at ``loop.rate_hz`` for ``seconds``: an empty tick, so what
+    is measured is the wake-up lateness the platform gives the loop."""
+    from .clock import MonotonicClock
+    from .rtsetup import restore, setup_realtime, summary
+    from .scheduler import RateLoop
+
+    rate = cfg.loop.rate_hz
+    n = int(seconds * rate)
+    loop = RateLoop(MonotonicClock(), rate, cfg.loop.busy_wait_us * 1e-6, capacity=n + 10)
+    left = [n]
+
+    def tick(t, late):
+        left[0] -= 1
+        return left[0] > 0
+
+    steps = setup_realtime(cfg.loop) if realtime else []
+    try:
+        with gc_paused():
+            loop.run(tick)
+    finally:
+        if realtime:
+            restore()
+    s = loop.stats()
+    return {"rate_hz": rate, "seconds": seconds, "ticks": s["ticks"], "slips": s["slips"],
+            "lateness_p50_us": s["lateness_p50_us"], "lateness_p99_us": s["lateness_p99_us"],
+            "lateness_p999_us": s["lateness_p999_us"], "lateness_max_us": s["lateness_max_us"],
+            "busy_wait_us": cfg.loop.busy_wait_us, "realtime": summary(steps),
+            "python": platform.python_version(), "machine": platform.machine()}
+
+
+def format_loop_bench(r: dict) -> str:
+    on = [k for k, v in r["realtime"].items() if v["ok"]]
+    off = [k for k, v in r["realtime"].items() if not v["ok"]]
+    return "\n".join([
+        f"flightsw bench --loop: {r['ticks']} ticks at {r['rate_hz']:g} Hz "
+        f"({r['seconds']:g} s, busy-wait {r['busy_wait_us']:g} us)",
+        f"lateness p50 {r['lateness_p50_us']:.1f} us, p99 {r['lateness_p99_us']:.1f} us, "
+        f"p99.9 {r['lateness_p999_us']:.1f} us, max {r['lateness_max_us']:.1f} us; "
+        f"{r['slips']} slips",
+        f"real-time set-up in effect: {', '.join(on) or 'none'}; "
+        f"not: {', '.join(off) or 'none'}",
+    ])

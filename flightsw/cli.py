@@ -1,10 +1,15 @@
 """``flightsw``: the flight software's command line.
 
+    flightsw run --config FILE [--controller pd|sac] [--duration S] [--json] [...]
     flightsw bench [--controller pd|sac] [--config FILE] [--ticks N] [--json]
+    flightsw bench --loop [--seconds S] [--config FILE] [--json]
+    flightsw valves-off [--config FILE]
+    flightsw log show FILE | flightsw log csv FILE [--out CSV]
     flightsw config show            print the shipped configuration (Table 4.1)
     flightsw config check FILE      validate a configuration file
 
-Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr).
+Exit status: 0 on success; 1 when a run ended in SAFE by a fault; 2 on a usage or
+configuration error (one line on stderr).
 """
 
 from __future__ import annotations
@@ -26,11 +31,41 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"flightsw {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    b = sub.add_parser("bench", help="time the tick stage by stage and count its allocations")
+    r = sub.add_parser("run", help="fly: the 500 Hz loop with real poses and valves")
+    r.add_argument("--config", type=Path, required=True, help="platform configuration")
+    r.add_argument("--controller", choices=("pd", "sac"), help="default: control.position")
+    r.add_argument("--duration", type=float, metavar="S",
+                   help="seconds of RUNNING (default: run.duration_s)")
+    r.add_argument("--actuator", choices=("gpio", "serial", "udp"),
+                   help="valve back-end (default: actuator.kind)")
+    r.add_argument("--log-dir", type=Path, help="onboard log folder (default: telemetry.log_dir)")
+    r.add_argument("--no-log", action="store_true", help="do not write the onboard log")
+    r.add_argument("--run-id", help="name of the run (default: UTC time and controller)")
+    r.add_argument("--no-realtime", action="store_true",
+                   help="skip the real-time set-up (SCHED_FIFO, mlockall, affinity)")
+    r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+
+    b = sub.add_parser("bench", help="time the tick stage by stage, or the loop's lateness")
     b.add_argument("--controller", choices=("pd", "sac"), help="default: control.position")
     b.add_argument("--config", type=Path, help="configuration (default: shipped Table 4.1)")
     b.add_argument("--ticks", type=int, default=50_000, help="timed ticks (default 50000)")
+    b.add_argument("--loop", action="store_true",
+                   help="measure the scheduler alone at loop.rate_hz: wake-up lateness")
+    b.add_argument("--seconds", type=float, default=10.0, help="with --loop: how long (default 10)")
+    b.add_argument("--no-realtime", action="store_true", help="with --loop: skip the real-time set-up")
     b.add_argument("--json", action="store_true", help="print one JSON object")
+
+    v = sub.add_parser("valves-off", help="drive every valve and the air bearing closed")
+    v.add_argument("--config", type=Path, help="configuration (default: shipped)")
+    v.add_argument("--actuator", choices=("gpio", "serial", "udp"))
+
+    lg = sub.add_parser("log", help="read an onboard log")
+    lsub = lg.add_subparsers(dest="action", required=True, metavar="ACTION")
+    ls = lsub.add_parser("show", help="header and size of a log")
+    ls.add_argument("file", type=Path)
+    lc = lsub.add_parser("csv", help="a log as CSV")
+    lc.add_argument("file", type=Path)
+    lc.add_argument("--out", type=Path, help="CSV file (default: standard output)")
 
     c = sub.add_parser("config", help="show or check a configuration")
     csub = c.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -40,14 +75,78 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def cmd_run(args) -> int:
+    from .config import with_overrides
+    from .flight import Flight, format_summary
+
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError(f"--duration: expected a number > 0, got {args.duration!r}")
+    cfg = load_config(args.config)
+    if args.actuator:
+        cfg = with_overrides(cfg, **{"actuator.kind": args.actuator})
+    text = args.config.read_text(encoding="utf-8")
+    flight = Flight(cfg, controller=args.controller, duration_s=args.duration,
+                    log_dir=False if args.no_log else args.log_dir, run_id=args.run_id,
+                    realtime=not args.no_realtime, config_text=text)
+    summary = flight.run()
+    print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
+    if flight.error is not None:
+        raise flight.error
+    return 0 if summary["ended"] else 1
+
+
 def cmd_bench(args) -> int:
     from .bench import format_bench, run_bench
 
+    if args.loop:
+        from .bench import format_loop_bench, run_loop_bench
+
+        if not args.seconds > 0:
+            raise ConfigError(f"--seconds: expected a number > 0, got {args.seconds!r}")
+        result = run_loop_bench(load_config(args.config), args.seconds,
+                                realtime=not args.no_realtime)
+        print(json.dumps(result, indent=2) if args.json else format_loop_bench(result))
+        return 0
     if args.ticks < 20_000:
         raise ConfigError(f"--ticks: expected an integer >= 20000, got {args.ticks}")
     cfg = load_config(args.config)
     result = run_bench(cfg, args.controller, ticks=args.ticks)
     print(json.dumps(result, indent=2) if args.json else format_bench(result))
+    return 0
+
+
+def cmd_valves_off(args) -> int:
+    from .actuators import make_actuator
+
+    cfg = load_config(args.config)
+    act = make_actuator(cfg, args.actuator)   # made with every output closed
+    act.close()
+    print(f"valves closed ({args.actuator or cfg.actuator.kind})")
+    return 0
+
+
+def cmd_log(args) -> int:
+    from .telemetry import LogFormatError, read_log
+
+    try:
+        log = read_log(args.file)
+    except (OSError, LogFormatError) as exc:
+        raise ConfigError(f"{args.file}: expected an onboard log, got: {exc}") from None
+    if args.action == "show":
+        h = {k: v for k, v in log.header.items() if k not in ("fields", "units", "config")}
+        print(json.dumps({**h, "records": int(log.records.shape[0]), "blocks": log.blocks,
+                          "complete": log.complete, "trailing_bytes": log.trailing_bytes},
+                         indent=2))
+        return 0
+    import numpy as np
+
+    out = open(args.out, "w", encoding="utf-8") if args.out else sys.stdout
+    try:
+        np.savetxt(out, log.records, delimiter=",", fmt="%.10g", header=",".join(log.fields),
+                   comments="")
+    finally:
+        if args.out:
+            out.close()
     return 0
 
 
@@ -64,7 +163,8 @@ def cmd_config(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return {"bench": cmd_bench, "config": cmd_config}[args.command](args)
+        return {"run": cmd_run, "bench": cmd_bench, "valves-off": cmd_valves_off,
+                "log": cmd_log, "config": cmd_config}[args.command](args)
     except ConfigError as exc:
         print(f"flightsw: {exc}", file=sys.stderr)
         return 2

@@ -137,7 +137,6 @@ class Pipeline:
         self.valve_command = ValveCommand(n, act.pwm_hz, act.min_on_time_s,
                                           cfg.thrusters.duty_max_percent, self.duties,
                                           self.valves)
-        self.valve_command.air_bearing_disabled = cfg.safety.air_bearing_in_safe
 
         # Bound methods, looked up once.
         self._s_estimate = self.estimator.update

@@ -7,6 +7,8 @@ Steps (``loop`` section of the configuration):
 - ``SCHED_FIFO`` at ``priority``: the loop preempts ordinary processes. Needs root or
   CAP_SYS_NICE (``LimitRTPRIO``);
 - CPU affinity to ``cpu``;
+- timer slack of 1 ns (``prctl(PR_SET_TIMERSLACK)``): ordinary threads wake up to
+  50 us late by default;
 - a short GIL switch interval (0.5 ms), so a background thread (the log writer) can
   never hold the interpreter for the default 5 ms;
 - the cyclic GC frozen and disabled for the run (flightsw.rt.gc_paused, done by the
@@ -27,6 +29,7 @@ from dataclasses import asdict, dataclass
 __all__ = ["RtStep", "setup_realtime", "restore", "summary"]
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+_PR_SET_TIMERSLACK = 29
 
 
 @dataclass
@@ -98,6 +101,11 @@ def setup_realtime(loop_cfg, warn=None) -> list[RtStep]:
     else:
         add("affinity", False, "not asked (loop.cpu = -1)")
 
+    if sys.platform.startswith("linux"):
+        # Timer slack (50 us by default for ordinary threads) delays every wake-up.
+        libc = ctypes.CDLL(None, use_errno=True)
+        rc = libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
+        add("timer_slack", rc == 0, "1 ns" if rc == 0 else os.strerror(ctypes.get_errno()))
     _saved.switch = sys.getswitchinterval()
     sys.setswitchinterval(0.0005)
     add("switch_interval", True, "0.5 ms")

@@ -77,6 +77,7 @@ class SafetyMonitor:
         self._i_faults = idx["faults"]
         self._i_err = idx["track_err"]
         self._valves = pipeline.valve_command
+        self._air_in_safe = cfg.safety.air_bearing_in_safe
         sx, sy = cfg.table.size_m
         m = cfg.safety.geofence_margin_m
         self._xmin, self._xmax, self._ymin, self._ymax = m, sx - m, m, sy - m
@@ -103,6 +104,7 @@ class SafetyMonitor:
         self.err_steady_sq = 0.0
         self.err_steady_n = 0.0
         self._valves.enabled = False
+        self._valves.air_bearing = True
         self._rec[self._i_state] = float(State.ARMED)
         self._rec[self._i_faults] = 0.0
 
@@ -121,6 +123,7 @@ class SafetyMonitor:
 
     def _safe(self, t: float, fault: int) -> None:
         self._valves.enabled = False
+        self._valves.air_bearing = self._air_in_safe
         self.state = State.SAFE
         self.faults |= fault
         self.t_safe = t

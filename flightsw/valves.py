@@ -10,8 +10,10 @@ for ``duty x T``. Two things happen between allocation and the valve:
   what that period asks, so the impulse over time is kept (the carry never exceeds
   the minimum on-time, so it cannot build up).
 
-Outputs are clamped to [0, duty_max] percent. When outputs are disabled (any state
-but RUNNING), every valve is commanded to 0 and the carry is dropped.
+Outputs are clamped to [0, duty_max] percent. When the valves are disabled (any state
+but RUNNING), every valve is commanded to 0 and the carry is dropped. The air bearing
+is commanded separately (:attr:`ValveCommand.air_bearing`: on while armed and
+running; in SAFE as ``safety.air_bearing_in_safe``).
 
 Requirements (tests/test_valves.py): VALVE-1 duties are held for whole PWM periods;
 VALVE-2 sub-minimum pulses are carried and the total on-time is kept; VALVE-3
@@ -42,9 +44,8 @@ class ValveCommand:
         self._out = valves_out
         self._carry = [0.0] * n       # s of on-time owed
         self._next = 0.0              # start of the next PWM period, tick time
-        self.enabled = True
-        self.air_bearing = True       # air bearing while enabled
-        self.air_bearing_disabled = False
+        self.enabled = True           # valves follow the duties
+        self.air_bearing = True
         self._fresh = True
 
     def reset(self) -> None:
@@ -61,16 +62,15 @@ class ValveCommand:
     def update(self, t: float) -> None:
         out = self._out
         n = self._n
+        out[n] = 1.0 if self.air_bearing else 0.0
         if not self.enabled:
             i = 0
             while i < n:
                 out[i] = 0.0
                 self._carry[i] = 0.0
                 i += 1
-            out[n] = 1.0 if self.air_bearing_disabled else 0.0
             self._fresh = True
             return
-        out[n] = 1.0 if self.air_bearing else 0.0
         period = self._period
         if self._fresh:
             self._next = t

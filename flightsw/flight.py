@@ -1,0 +1,231 @@
+"""``flightsw run``: the platform's real-time host, and the one place its real ports are
+wired: the clock, the UDP pose source, the valves, the telemetry (live stream and
+onboard log), the pipeline, its safety monitor and the fixed-rate loop.
+
+Order matters and is fixed here:
+
+1. the actuator is made first: every valve driven closed before anything else;
+2. the pose socket, the telemetry, the pipeline and its monitor;
+3. signal handlers (SIGTERM, SIGINT: a SAFE request acted on at the next tick), the
+   real-time set-up, the GC paused;
+4. the loop runs ARMED -> RUNNING -> SAFE (flightsw.safety);
+5. whatever ended it (normal end, a fault, a signal, an exception in the tick), the
+   valves are closed, the log is flushed and fsynced, and a summary is returned.
+
+Past a SIGKILL, systemd's ExecStopPost (``flightsw valves-off``) and the PWM board's
+own 2 s watchdog close the valves.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+from . import __version__
+from .actuators import make_actuator
+from .clock import MonotonicClock
+from .config import FlightConfig
+from .pipeline import Pipeline
+from .posein import RX_FIELDS, UdpPoseSource
+from .record import RecordLayout
+from .rt import gc_paused
+from .rtsetup import restore, setup_realtime, summary as rt_summary
+from .safety import Fault, SafetyMonitor, State
+from .scheduler import RateLoop
+from .telemetry import LiveStream, LogWriter, Telemetry
+
+__all__ = ["Flight", "new_run_id"]
+
+
+def new_run_id(controller: str) -> str:
+    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + f"-{controller}"
+
+
+class Flight:
+    """One run of the platform.
+
+    Args:
+        cfg: the validated configuration.
+        controller: "pd" or "sac" (default: ``control.position``).
+        duration_s: run length once RUNNING (default ``run.duration_s``); None with
+            ``until_stopped=True`` runs until a signal or a fault.
+        clock, actuator, poses: ports to use instead of the real ones (tests, HIL).
+        log_dir: where the onboard log goes (default ``telemetry.log_dir``); False: no log.
+        live: False: no live stream.
+        realtime: apply the real-time set-up (SCHED_FIFO, mlockall, affinity).
+        config_text: the configuration file's text, stored in the log header.
+    """
+
+    def __init__(self, cfg: FlightConfig, *, controller: str | None = None,
+                 duration_s: float | None = None, until_stopped: bool = False,
+                 clock=None, actuator=None, poses=None, log_dir=None, live: bool = True,
+                 realtime: bool = True, run_id: str | None = None,
+                 config_text: str | None = None):
+        self.cfg = cfg
+        # 1. Valves closed before anything else happens.
+        self.actuator = actuator if actuator is not None else make_actuator(cfg)
+        try:
+            self.controller = controller or cfg.control.position
+            self.run_id = run_id or new_run_id(self.controller)
+            self.clock = clock if clock is not None else MonotonicClock()
+            self.poses = poses if poses is not None else UdpPoseSource(
+                cfg.pose, self.clock.capture_time)
+            layout = RecordLayout(len(cfg.thrusters.nozzle))
+            live_stream = (LiveStream(layout, cfg.telemetry.host, cfg.telemetry.port,
+                                      cfg.telemetry.rate_hz, cfg.loop.rate_hz)
+                           if live else None)
+            self.log_path = None
+            log = None
+            if log_dir is not False:
+                folder = Path(log_dir if log_dir is not None else cfg.telemetry.log_dir)
+                self.log_path = folder / f"{self.run_id}.fswlog"
+                log = LogWriter(self.log_path, layout, {
+                    "run": self.run_id, "release": __version__, "controller": self.controller,
+                    "rate_hz": cfg.loop.rate_hz, "config": config_text or ""},
+                    block_records=cfg.telemetry.block_records)
+            self.telemetry = Telemetry(live_stream, log)
+            self.pipeline = Pipeline(cfg, self.poses, self.actuator, self.telemetry,
+                                     controller=self.controller)
+            if duration_s is None and not until_stopped:
+                duration_s = cfg.run.duration_s
+            self.duration = duration_s
+            self.monitor = SafetyMonitor(cfg, self.pipeline, duration_s)
+            self.pipeline.set_monitor(self.monitor)
+            capacity = (int(duration_s * cfg.loop.rate_hz + cfg.pose.start_timeout_s
+                            * cfg.loop.rate_hz) + 1000 if duration_s is not None else 1 << 18)
+            self.loop = RateLoop(self.clock, cfg.loop.rate_hz,
+                                 cfg.loop.busy_wait_us * 1e-6, min(capacity, 1 << 22))
+        except BaseException:
+            self.actuator.close()
+            raise
+        self.realtime = realtime
+        idx = self.pipeline.layout.index
+        self._mv = self.pipeline._mv
+        self._i_late = idx["late"]
+        self._i_cprev = idx["compute_prev"]
+        self._i_cmax = idx["compute_max"]
+        self._i_slips = idx["slips"]
+        self._tick_pipeline = self.pipeline.tick
+        self.rt_steps = []
+        self.error: BaseException | None = None
+
+    def abort(self) -> None:
+        """Ask for SAFE (an abort command); acted on at the next tick."""
+        self.monitor.request(Fault.ABORT)
+
+    def _tick(self, t: float, late: float) -> bool:
+        mv = self._mv
+        loop = self.loop
+        mv[self._i_late] = late
+        mv[self._i_cprev] = loop.last_compute
+        mv[self._i_cmax] = loop.longest
+        mv[self._i_slips] = loop.slips
+        self.monitor.consecutive_slips = loop.consecutive_slips
+        self._tick_pipeline(t)
+        return self.monitor.state != State.SAFE
+
+    def run(self) -> dict:
+        """Fly; returns the summary (also when the run ends in SAFE by a fault)."""
+        old = {}
+
+        def on_signal(signum, frame):
+            self.monitor.request(Fault.SIGNAL)
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                old[sig] = signal.signal(sig, on_signal)
+            except ValueError:      # not the main thread: the owner handles signals
+                pass
+        try:
+            if self.realtime:
+                self.rt_steps = setup_realtime(self.cfg.loop)
+            with gc_paused():
+                self.loop.run(self._tick)
+        except BaseException as exc:        # an exception in the tick
+            self.error = exc
+            self.monitor.request(Fault.EXCEPTION)
+            self.monitor.update(float(self.pipeline.values[0]))
+        finally:
+            self.actuator.close()           # every way out: valves closed
+            try:
+                self.telemetry.close()
+            finally:
+                close = getattr(self.poses, "close", None)
+                if close is not None:
+                    close()
+                if self.realtime:
+                    restore()
+                for sig, handler in old.items():
+                    signal.signal(sig, handler)
+        return self.summary()
+
+    def summary(self) -> dict:
+        m = self.monitor
+        v = self.pipeline.values
+        idx = self.pipeline.layout.index
+        stats = self.loop.stats()
+        out = {
+            "run": self.run_id,
+            "controller": self.controller,
+            "state": State(m.state).name.lower(),
+            "ended": m.ended,
+            "faults": Fault.names(m.faults),
+            "error": repr(self.error) if self.error is not None else None,
+            "running_s": (round(m.t_safe - m.t_running, 3)
+                          if m.t_running is not None and m.t_safe is not None else 0.0),
+            **stats,
+            "pose": {name[3:]: int(v[idx[name]]) for name in RX_FIELDS},
+            "pose_missing_ticks": int(v[idx["pose_missing"]]),
+            "force_saturated_ticks": int(v[idx["sat_force"]]),
+            "tracking_error_max_mm": round(m.err_max * 1000.0, 3),
+            "steady_max_mm": round(m.err_steady_max * 1000.0, 3) if m.err_steady_n else None,
+            "steady_rms_mm": (round((m.err_steady_sq / m.err_steady_n) ** 0.5 * 1000.0, 3)
+                              if m.err_steady_n else None),
+            "log": str(self.log_path) if self.log_path else None,
+            "log_dropped_records": (int(self.telemetry.log.dropped_records)
+                                    if self.telemetry.log else 0),
+            "live_frames": int(self.telemetry.live.sent) if self.telemetry.live else 0,
+            "actuator": {"sent": int(self.actuator.counters[0]),
+                         "dropped": int(self.actuator.counters[1]),
+                         "errors": int(self.actuator.counters[2])}
+            if hasattr(self.actuator, "counters") else None,
+            "realtime": rt_summary(self.rt_steps),
+            "pose_filtering": getattr(self.poses, "filtering", None),
+        }
+        return out
+
+
+def format_summary(s: dict) -> str:
+    faults = ", ".join(s["faults"]) or "none"
+    lines = [
+        f"run {s['run']} ({s['controller']}): {s['state']}"
+        + (" at the end of the run" if s["ended"] else "") + f", faults: {faults}",
+        f"  ran {s['running_s']:.1f} s, {s['ticks']} ticks, {s['slips']} slips, longest tick "
+        f"{s['longest_tick_us']:.0f} us",
+    ]
+    if "lateness_p50_us" in s:
+        lines.append(f"  lateness p50 {s['lateness_p50_us']:.1f} us, p99 {s['lateness_p99_us']:.1f}"
+                     f" us, p99.9 {s['lateness_p999_us']:.1f} us, max {s['lateness_max_us']:.1f} us")
+        lines.append(f"  compute  p50 {s['compute_p50_us']:.1f} us, p99 {s['compute_p99_us']:.1f}"
+                     f" us, max {s['compute_max_us']:.1f} us")
+    p = s["pose"]
+    rejected = sum(v for k, v in p.items() if k not in ("datagrams", "accepted", "superseded"))
+    lines.append(f"  poses: {p['accepted']} accepted of {p['datagrams']} datagrams, "
+                 f"{rejected} rejected, {s['pose_missing_ticks']} ticks without a new pose")
+    if s["steady_max_mm"] is not None:
+        lines.append(f"  tracking error (from 30 s): max {s['steady_max_mm']:.2f} mm, "
+                     f"RMS {s['steady_rms_mm']:.2f} mm")
+    elif s["running_s"]:
+        lines.append(f"  tracking error: max {s['tracking_error_max_mm']:.2f} mm "
+                     f"(the run was shorter than 30 s)")
+    if s["log"]:
+        lines.append(f"  log: {s['log']}" + (f" ({s['log_dropped_records']} records dropped)"
+                                             if s["log_dropped_records"] else ""))
+    rt = [f"{k} {'on' if v['ok'] else 'off'}" for k, v in s["realtime"].items()]
+    if rt:
+        lines.append("  real-time: " + ", ".join(rt))
+    if s["error"]:
+        lines.append(f"  error: {s['error']}")
+    return "\n".join(lines)
+
