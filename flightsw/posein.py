@@ -7,7 +7,7 @@ memoryview casts of it. A datagram is rejected and counted (the record's "rx" gr
 when:
 
 - its sender is not in ``pose.allow`` (address, and port if given);
-- its size is not the packet's (longer datagrams are measured, not truncated);
+- its size is not the packet's;
 - its magic or version is wrong; it is for another body; the body is not tracked;
 - a value is NaN or infinite; its quality is below ``pose.min_quality``;
 - its sequence number is not above the last one accepted (duplicate, out of order);
@@ -26,7 +26,11 @@ second, which is drained and counted. Where that cannot be attached, one socket 
 :attr:`UdpPoseSource.filtering` says which ("kernel", "python" or "none").
 
 A zero-length datagram reads as "nothing waiting" to FIONREAD and would sit in front
-of the queue; after five ticks without a datagram one guarded read flushes it.
+of the queue; after five ticks without any datagram, one guarded read of each socket
+flushes it (and judges whatever it reads like any other datagram). That read raises
+``BlockingIOError`` when the socket is really empty, so while no poses come (before
+the relay starts, in a dropout) one tick in five allocates an exception; while poses
+flow, nothing does.
 
 Requirements (tests/test_posein.py): POSE-1 each rejection reason is counted and none
 raises; POSE-2 arbitrary datagrams never raise and never pass an invalid pose
@@ -53,7 +57,9 @@ RX_FIELDS = tuple(f.name for f in GROUPS["rx"])
 (_DATAGRAMS, _ACCEPTED, _SUPERSEDED, _BAD_SIZE, _BAD_MAGIC, _BAD_VERSION, _OTHER_BODY,
  _UNTRACKED, _NON_FINITE, _OLD_SEQUENCE, _STALE, _LOW_QUALITY, _NOT_ALLOWED) = range(13)
 
-_BUF = 2048          # bytes read of a datagram; longer ones are measured (MSG_TRUNC)
+_BUF = 512           # the receive buffer
+_READ = 256          # bytes read of a datagram: a pose is 56, "256 or more" is enough
+                     # to reject one, and a count of at most 256 is never a new int
 _MAX_PER_TICK = 64   # datagrams drained per tick at most (the rest wait a tick)
 _FLUSH_AFTER = 5     # ticks without a datagram before one guarded read
 
@@ -120,10 +126,9 @@ class UdpPoseSource:
         mv = memoryview(self._raw)
         self._mv = mv
         self._f64 = mv[16:POSE_SIZE].cast("d")   # time, x, y, theta, quality
-        self._pending = array.array("i", [0])
+        self._pending = bytearray(4)         # FIONREAD's int, as bytes
         self._ioctl = fcntl.ioctl
         self._fionread = termios.FIONREAD
-        self._flags = socket.MSG_TRUNC
         self._quiet = 0
         self._magic = list(POSE_MAGIC)
         self._body_lo = cfg.body_id & 0xFF
@@ -205,20 +210,12 @@ class UdpPoseSource:
 
     # -- one datagram ------------------------------------------------------------
 
-    def _waiting(self, fd: int) -> int:
-        """Size of the next datagram on ``fd``, 0 if none (or if it is empty)."""
-        self._ioctl(fd, self._fionread, self._pending, True)
-        return self._pending[0]
-
-    def _flush_empty(self) -> None:
-        """A zero-length datagram looks like none to FIONREAD: read one, guarded."""
-        try:
-            self.sock.recv_into(self._mv, _BUF)
-        except (BlockingIOError, InterruptedError):
-            return
-        c = self.counters
-        c[_DATAGRAMS] = c[_DATAGRAMS] + 1.0
-        c[_BAD_SIZE] = c[_BAD_SIZE] + 1.0
+    def _waiting(self, fd: int) -> bool:
+        """Whether a datagram of one byte or more waits on ``fd``. FIONREAD's count is
+        looked at byte by byte: an int above 255 would be an allocation."""
+        p = self._pending
+        self._ioctl(fd, self._fionread, p, True)
+        return p[0] != 0 or p[1] != 0 or p[2] != 0 or p[3] != 0
 
     def _sender_allowed(self, addr) -> bool:
         host, port = addr
@@ -227,95 +224,125 @@ class UdpPoseSource:
                 return True
         return False
 
+    def _consider(self, n: int, have: bool) -> bool:
+        """Check the datagram of ``n`` bytes in the buffer (a sender already allowed);
+        make it the best of this tick if it is valid and newer. Returns ``have``."""
+        c = self.counters
+        b = self._mv
+        if n != POSE_SIZE:
+            c[_BAD_SIZE] = c[_BAD_SIZE] + 1.0
+            return have
+        m = self._magic
+        if b[0] != m[0] or b[1] != m[1] or b[2] != m[2] or b[3] != m[3]:
+            c[_BAD_MAGIC] = c[_BAD_MAGIC] + 1.0
+            return have
+        if b[4] != POSE_VERSION:
+            c[_BAD_VERSION] = c[_BAD_VERSION] + 1.0
+            return have
+        if b[6] != self._body_lo or b[7] != self._body_hi:
+            c[_OTHER_BODY] = c[_OTHER_BODY] + 1.0
+            return have
+        if not b[5] & POSE_FLAG_TRACKED:
+            c[_UNTRACKED] = c[_UNTRACKED] + 1.0
+            return have
+        f = self._f64
+        isfinite = self._isfinite
+        tc = f[0]
+        x = f[1]
+        y = f[2]
+        th = f[3]
+        q = f[4]
+        if not (isfinite(tc) and isfinite(x) and isfinite(y) and isfinite(th)
+                and isfinite(q)):
+            c[_NON_FINITE] = c[_NON_FINITE] + 1.0
+            return have
+        if q < self._min_quality:
+            c[_LOW_QUALITY] = c[_LOW_QUALITY] + 1.0
+            return have
+        # u32 little-endian, assembled in floats (exact below 2**53, no int made)
+        seq = b[8] + 256.0 * b[9] + 65536.0 * b[10] + 16777216.0 * b[11]
+        if seq <= self._last_seq:
+            c[_OLD_SEQUENCE] = c[_OLD_SEQUENCE] + 1.0
+            return have
+        if self._max_age > 0.0:
+            age = self._capture_time() - tc
+            if age > self._max_age or age < -self._max_age:
+                c[_STALE] = c[_STALE] + 1.0
+                return have
+        best = self._best
+        if have:
+            c[_SUPERSEDED] = c[_SUPERSEDED] + 1.0     # one of the two is superseded
+            if seq <= best[0]:
+                return True
+        best[0] = seq
+        best[1] = tc
+        best[2] = x
+        best[3] = y
+        best[4] = th
+        best[5] = q
+        return True
+
+    def _flush(self, have: bool) -> bool:
+        """After a quiet spell: one guarded read of each socket, for a zero-length
+        datagram that FIONREAD cannot see. The datagram read (of any size) is judged
+        like any other. This is the only path that can raise (and so allocate)."""
+        c = self.counters
+        if self._reject is not None:
+            try:
+                self._reject.recv_into(self._mv, _READ)
+                c[_DATAGRAMS] = c[_DATAGRAMS] + 1.0
+                c[_NOT_ALLOWED] = c[_NOT_ALLOWED] + 1.0
+            except (BlockingIOError, InterruptedError):
+                pass
+        try:
+            if self._check_sender:
+                n, addr = self.sock.recvfrom_into(self._mv, _READ)
+            else:
+                n = self.sock.recv_into(self._mv, _READ)
+        except (BlockingIOError, InterruptedError):
+            return have
+        c[_DATAGRAMS] = c[_DATAGRAMS] + 1.0
+        if self._check_sender and not self._sender_allowed(addr):
+            c[_NOT_ALLOWED] = c[_NOT_ALLOWED] + 1.0
+            return have
+        return self._consider(n, have)
+
     def poll(self, out) -> None:
         """Drain the socket; write the newest valid pose into ``out`` (the record's
         "pose" group) with ``out[0] = 1``, or set ``out[0] = 0``."""
         c = self.counters
         b = self._mv
-        f = self._f64
-        isfinite = self._isfinite
-        best = self._best
         have = False
+        k = 0
         if self._rfd >= 0:                       # the kernel's rejects: count them
-            k = 0
             while k < _MAX_PER_TICK and self._waiting(self._rfd):
-                self._reject.recv_into(b, _BUF, self._flags)
+                self._reject.recv_into(b, _READ)
                 c[_DATAGRAMS] = c[_DATAGRAMS] + 1.0
                 c[_NOT_ALLOWED] = c[_NOT_ALLOWED] + 1.0
                 k += 1
-        k = 0
-        while k < _MAX_PER_TICK:
-            if not self._waiting(self._fd):
-                break
+        j = 0
+        while j < _MAX_PER_TICK and self._waiting(self._fd):
             if self._check_sender:
-                n, addr = self.sock.recvfrom_into(b, _BUF, self._flags)
+                n, addr = self.sock.recvfrom_into(b, _READ)
             else:
-                n = self.sock.recv_into(b, _BUF, self._flags)
-            k += 1
+                n = self.sock.recv_into(b, _READ)
+            j += 1
             c[_DATAGRAMS] = c[_DATAGRAMS] + 1.0
             if self._check_sender and not self._sender_allowed(addr):
                 c[_NOT_ALLOWED] = c[_NOT_ALLOWED] + 1.0
                 continue
-            if n != POSE_SIZE:
-                c[_BAD_SIZE] = c[_BAD_SIZE] + 1.0
-                continue
-            m = self._magic
-            if b[0] != m[0] or b[1] != m[1] or b[2] != m[2] or b[3] != m[3]:
-                c[_BAD_MAGIC] = c[_BAD_MAGIC] + 1.0
-                continue
-            if b[4] != POSE_VERSION:
-                c[_BAD_VERSION] = c[_BAD_VERSION] + 1.0
-                continue
-            if b[6] != self._body_lo or b[7] != self._body_hi:
-                c[_OTHER_BODY] = c[_OTHER_BODY] + 1.0
-                continue
-            if not b[5] & POSE_FLAG_TRACKED:
-                c[_UNTRACKED] = c[_UNTRACKED] + 1.0
-                continue
-            tc = f[0]
-            x = f[1]
-            y = f[2]
-            th = f[3]
-            q = f[4]
-            if not (isfinite(tc) and isfinite(x) and isfinite(y) and isfinite(th)
-                    and isfinite(q)):
-                c[_NON_FINITE] = c[_NON_FINITE] + 1.0
-                continue
-            if q < self._min_quality:
-                c[_LOW_QUALITY] = c[_LOW_QUALITY] + 1.0
-                continue
-            # u32 little-endian, assembled in floats (exact below 2**53, no int made)
-            seq = b[8] + 256.0 * b[9] + 65536.0 * b[10] + 16777216.0 * b[11]
-            if seq <= self._last_seq:
-                c[_OLD_SEQUENCE] = c[_OLD_SEQUENCE] + 1.0
-                continue
-            if self._max_age > 0.0:
-                age = self._capture_time() - tc
-                if age > self._max_age or age < -self._max_age:
-                    c[_STALE] = c[_STALE] + 1.0
-                    continue
-            if have:
-                if seq <= best[0]:
-                    c[_SUPERSEDED] = c[_SUPERSEDED] + 1.0
-                    continue
-                c[_SUPERSEDED] = c[_SUPERSEDED] + 1.0   # the previous best
-            have = True
-            best[0] = seq
-            best[1] = tc
-            best[2] = x
-            best[3] = y
-            best[4] = th
-            best[5] = q
-        if k == 0:
+            have = self._consider(n, have)
+        if k == 0 and j == 0:
             self._quiet += 1
             if self._quiet >= _FLUSH_AFTER:
                 self._quiet = 0
-                self._flush_empty()
+                have = self._flush(have)
         else:
             self._quiet = 0
         if not have:
             out[0] = 0.0
             return
+        best = self._best
         self._last_seq = best[0]
         c[_ACCEPTED] = c[_ACCEPTED] + 1.0
         out[0] = 1.0

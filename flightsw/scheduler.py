@@ -68,7 +68,8 @@ class RateLoop:
         busy = self.busy_wait
         lat = self.lateness
         comp = self.compute
-        ring = itertools.cycle(self._idx)
+        # The same list of prepared ints, again and again (cycle would copy it).
+        ring = itertools.chain.from_iterable(itertools.repeat(self._idx))
         start = now() + period
         k = 0.0
         deadline = start

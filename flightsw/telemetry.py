@@ -20,6 +20,7 @@ decode with msgpack to the record's values; TEL-4 no allocation per tick.
 from __future__ import annotations
 
 import binascii
+import math
 import datetime as _dt
 import os
 import socket
@@ -80,7 +81,7 @@ class LiveStream:
         self._rej = [layout.index[f] for f in _REJECT_FIELDS]
         self._nrej = len(self._rej)
         self._n = len(idx)
-        self._every = max(1, round(loop_rate_hz / rate_hz))
+        self._every = max(1, math.ceil(loop_rate_hz / rate_hz - 1e-9))
         self._count = self._every - 1
         self.sent = 0.0
         self.dropped = 0.0

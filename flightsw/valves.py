@@ -40,6 +40,7 @@ class ValveCommand:
         self._period = 1.0 / pwm_hz
         self._min_on = min_on_time_s
         self._max_on = self._period * duty_max_percent / 100.0
+        self._duty_max = duty_max_percent
         self._in = duties_in
         self._out = valves_out
         self._carry = [0.0] * n       # s of on-time owed
@@ -95,7 +96,7 @@ class ValveCommand:
                 out[i] = 0.0
             else:
                 carry[i] = 0.0
-                if on > max_on:
-                    on = max_on
-                out[i] = on / scale
+                # clamp the duty itself: on / scale may round to 100.00000000000001
+                d = on / scale if on < max_on else self._duty_max
+                out[i] = d if d < self._duty_max else self._duty_max
             i += 1

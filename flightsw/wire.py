@@ -449,10 +449,14 @@ def decode_live(data: bytes) -> dict | None:
         m = msgpack.unpackb(data, raw=False)
     except Exception:
         return None
-    if not isinstance(m, dict) or m.get("v") != LIVE_VERSION:
+    if not isinstance(m, dict):
         return None
-    n, q, d = m.get("n"), m.get("q"), m.get("d")
-    if not (isinstance(n, int) and isinstance(q, int) and isinstance(d, bytes)):
+    v, n, q, d = m.get("v"), m.get("n"), m.get("q"), m.get("d")
+    if not all(isinstance(x, int) and not isinstance(x, bool) for x in (v, n, q)):
+        return None
+    if v != LIVE_VERSION or not 0 <= n <= 255 or not 0 <= q <= 0xFFFFFFFF:
+        return None
+    if not isinstance(d, bytes):
         return None
     if len(d) != 4 * (len(LIVE_FIELDS) + n):
         return None

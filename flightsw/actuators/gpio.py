@@ -95,3 +95,5 @@ class GpioValves:
         self._last = [0.0] * self.n
         self._air = False
         self._closed = True
+        # The PWM objects are kept (their __del__ would stop them once more): rpi-lgpio
+        # allows one per pin per process, and a process drives one set of valves.

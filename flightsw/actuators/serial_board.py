@@ -3,8 +3,10 @@
 pyserial opens and configures the port (raw, 8N1, the configured baud); frames are
 then written straight to its non-blocking file descriptor with ``os.write``, so a
 write never waits and never allocates (pyserial's own ``write`` copies the data and
-makes a timeout object each call). A frame the driver cannot take whole is counted
-as dropped; the next one replaces it.
+makes a timeout object each call). Only whole frames go on the wire: when the
+driver takes part of a frame (its buffer is nearly full), the rest is sent first
+at the next write, before any new frame; while that rest cannot go, new frames are
+dropped and counted.
 
 Framings (flightsw.wire): ``spot`` (SPOT's Teensy: 0xAA and 9 float32, 37 bytes) or
 ``checked`` (sync, version, count, sequence, CRC-16: 44 bytes for 8 valves). Frames
@@ -12,14 +14,18 @@ go out at ``actuator.serial.rate_hz`` (every k-th tick), within what the baud ra
 carries (checked at start-up). The board's own watchdog turns every valve off when
 no frame arrives for 2 s.
 
-At start-up a closed frame goes out first; on close, closed frames are written and
-drained before the port closes.
+At start-up a closed frame goes out first. On close, whatever is still queued in the
+driver (stale commands) is discarded, three closed frames are written (waiting up to
+a second for room) and drained before the port closes.
 """
 
 from __future__ import annotations
 
 import array
+import math
 import os
+import select
+import termios
 
 from ..wire import FrameWriter
 
@@ -37,15 +43,37 @@ class SerialValves:
             cfg.device, cfg.baud, timeout=0, write_timeout=0)
         self._fd = self.port.fileno()
         self._write = os.write
-        self._every = max(1, round(loop_rate_hz / cfg.rate_hz))
+        self._every = max(1, math.ceil(loop_rate_hz / cfg.rate_hz - 1e-9))
         self._count = self._every - 1        # the first command goes out at once
         self._closed_cmd = [0.0] * (n + 1)
         # frames sent, dropped (driver full), errors
         self.counters = array.array("d", bytes(24))
+        self._frame_mv = memoryview(self._frame.buffer)
+        self._inflight = memoryview(bytearray(self._frame.size))  # a frame part-sent
+        self._rest_off = 0          # where the unsent rest of it starts (0: none)
         self._closed = False
         self._send(self._closed_cmd)         # closed before anything else
 
+    def _finish(self) -> bool:
+        """Send the rest of a part-sent frame; True once nothing is left of it."""
+        try:
+            sent = self._write(self._fd, self._inflight[self._rest_off:])
+        except BlockingIOError:
+            return False
+        except OSError:
+            self.counters[2] = self.counters[2] + 1.0
+            return False
+        self._rest_off += sent
+        if self._rest_off < self._frame.size:
+            return False
+        self._rest_off = 0
+        self.counters[0] = self.counters[0] + 1.0
+        return True
+
     def _send(self, command) -> None:
+        if self._rest_off and not self._finish():
+            self.counters[1] = self.counters[1] + 1.0
+            return
         frame = self._frame
         frame.fill(command, command[self.n] >= 0.5)
         try:
@@ -58,6 +86,10 @@ class SerialValves:
             return
         if sent == frame.size:
             self.counters[0] = self.counters[0] + 1.0
+        elif sent > 0:
+            # Part of it is on its way: keep the rest, to go before any new frame.
+            self._inflight[:] = self._frame_mv
+            self._rest_off = sent
         else:
             self.counters[1] = self.counters[1] + 1.0
 
@@ -70,12 +102,51 @@ class SerialValves:
         self._count = 0
         self._send(command)
 
+    def _send_blocking(self, data, deadline: float) -> bool:
+        import time
+
+        view = memoryview(data)
+        while view:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            try:
+                _, ready, _ = select.select([], [self._fd], [], left)
+            except (OSError, ValueError):
+                return False
+            if not ready:
+                return False
+            try:
+                view = view[os.write(self._fd, view):]
+            except BlockingIOError:
+                continue
+            except OSError:
+                return False
+        return True
+
     def close(self) -> None:
-        """Closed frames out, drained, port closed. Safe to call more than once."""
+        """Stale commands discarded, closed frames out and drained, port closed.
+        Safe to call more than once."""
+        import time
+
         if self._closed:
             return
+        try:
+            termios.tcflush(self._fd, termios.TCOFLUSH)
+        except (termios.error, OSError):
+            pass
+        # A frame cut short by the flush leaves a fragment on the wire; the closed
+        # frames that follow are found again by the board (its sync byte; zeros
+        # cannot be taken for one) and by a checked reader (its CRC).
+        self._rest_off = 0
+        deadline = time.monotonic() + 1.0
+        frame = self._frame
         for _ in range(3):
-            self._send(self._closed_cmd)
+            frame.fill(self._closed_cmd, False)
+            if self._send_blocking(frame.buffer, deadline):
+                self.counters[0] = self.counters[0] + 1.0
+            else:
+                self.counters[2] = self.counters[2] + 1.0
         try:
             self.port.flush()          # tcdrain: the bytes are on the wire
         except Exception:

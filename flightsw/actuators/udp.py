@@ -7,6 +7,7 @@ frame, counted) and never allocates.
 from __future__ import annotations
 
 import array
+import math
 import socket
 
 from ..wire import FrameWriter
@@ -22,7 +23,7 @@ class UdpValves:
         self.sock.setblocking(False)
         self.address = (cfg.host, cfg.port)
         self._sendto = self.sock.sendto
-        self._every = max(1, round(loop_rate_hz / cfg.rate_hz))
+        self._every = max(1, math.ceil(loop_rate_hz / cfg.rate_hz - 1e-9))
         self._count = self._every - 1
         self._closed_cmd = [0.0] * (n + 1)
         self.counters = array.array("d", bytes(24))   # sent, dropped, errors
