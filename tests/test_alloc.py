@@ -226,3 +226,111 @@ def test_gc_paused_restores_state():
         assert not gc.isenabled()
     finally:
         gc.enable()
+
+
+def test_tick_with_udp_poses_and_real_valves_allocates_nothing(cfg, tmp_path):
+    """The issue's extension: pose in over a real UDP socket, valves out over a real
+    pseudo-terminal (serial board) and a real UDP socket, telemetry to a live socket and
+    the log: the tick's peak is no higher than an empty function's."""
+    import os
+    import socket
+    import threading
+    import time
+    import tty
+
+    from flightsw.actuators.serial_board import SerialValves
+    from flightsw.actuators.udp import UdpValves
+    from flightsw.config import with_overrides
+    from flightsw.posein import UdpPoseSource
+    from flightsw.record import RecordLayout
+    from flightsw.telemetry import LiveStream, LogWriter, Telemetry
+    from flightsw.wire import pack_pose
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.setblocking(False)
+    c = with_overrides(cfg, **{
+        "pose.bind": "127.0.0.1", "pose.port": 29431, "pose.allow": ["127.0.0.1"],
+        "actuator.serial.device": os.ttyname(slave), "actuator.serial.framing": "checked",
+        "actuator.serial.rate_hz": 250.0, "actuator.udp.host": "127.0.0.1",
+        "actuator.udp.port": sink.getsockname()[1]})
+    layout = RecordLayout(8)
+    poses = UdpPoseSource(c.pose, lambda: 0.0)
+    assert poses.filtering == "kernel"
+    stop = threading.Event()
+
+    board = [bytearray(256)]
+
+    def drain_master():
+        # The board reads whatever comes. tracemalloc sees this thread too, so it
+        # allocates nothing either: blocking reads into one buffer, counts <= 256.
+        while not stop.is_set():
+            try:
+                os.readv(master, board)
+            except OSError:        # the slave side closed: the test is over
+                return
+
+    reader = threading.Thread(target=drain_master, daemon=True)
+    reader.start()
+    for valves in (SerialValves(c.actuator.serial, 8, 500.0), UdpValves(c.actuator.udp, 8, 500.0)):
+        log = LogWriter(tmp_path / f"{type(valves).__name__}.fswlog", layout, {},
+                        block_records=250, ring=32)
+        gate = threading.Event()
+        real = log._write_block
+        log._write_block = lambda i, real=real: (gate.wait(), real(i))   # off the loop
+        telemetry = Telemetry(LiveStream(layout, "127.0.0.1", sink.getsockname()[1], 50.0,
+                                         500.0), log)
+        p = Pipeline(c, poses, valves, telemetry, controller="sac")
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        n = 3000
+        packets = []
+        for k in range(n):
+            t = k * 0.002
+            phi = -math.pi / 2 + 2 * math.pi * t / 180.0
+            packets.append(pack_pose(1, k + 1, t, 1.752 + 0.803 * math.cos(phi),
+                                     1.206 + 0.803 * math.sin(phi),
+                                     math.remainder(phi + math.pi, 2 * math.pi)))
+        times = [k * 0.002 for k in range(n)]
+        address = poses.address
+        send = tx.sendto
+
+        def one(k, tick):
+            send(packets[k], address)
+            # the datagram is on loopback before the tick looks
+            tracemalloc.reset_peak()
+            before = tracemalloc.get_traced_memory()[0]
+            tick(times[k])
+            return tracemalloc.get_traced_memory()[1] - before
+
+        def empty(t):
+            pass
+
+        ks = list(range(n))
+        for k in ks[:1000]:
+            send(packets[k], address)
+            p.tick(times[k])
+        with gc_paused():
+            tracemalloc.start()
+            try:
+                worst_empty = max(one(k, empty) for k in ks[1000:1100])
+                p.tick(times[1099])          # take the datagrams the empty run left
+                worst = 0
+                for k in ks[1100:]:
+                    worst = max(worst, one(k, p.tick))
+            finally:
+                tracemalloc.stop()
+        assert worst <= worst_empty, (type(valves).__name__, worst, worst_empty)
+        i = p.layout.index
+        assert p.values[i["rx_accepted"]] >= n - 200
+        assert valves.counters[0] > 100 and valves.counters[2] == 0
+        gate.set()
+        valves.close()
+        telemetry.close()
+    stop.set()
+    os.close(slave)
+    reader.join(timeout=5)
+    poses.close()
+    os.close(master)
+    sink.close()
