@@ -1,0 +1,200 @@
+"""`flightsw run` as a process, over loopback: poses in over UDP, checked valve frames
+out over UDP, live telemetry out, the onboard log on disk.
+
+The test plays the motion-capture relay (it sends pose packets of a platform held
+30 mm outside the circle's start point) and the valves (it reads the frames)."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from flightsw.config import default_config_text
+from flightsw.telemetry import read_log
+from flightsw.wire import CheckedReader, decode_live, pack_pose
+
+
+def free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class Bench:
+    """Relay, valves and ground on loopback for one flightsw process."""
+
+    def __init__(self, tmp_path, **edits):
+        self.pose_port = free_udp_port()
+        self.valves = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.valves.bind(("127.0.0.1", 0))
+        self.valves.settimeout(0.05)
+        self.ground = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.ground.bind(("127.0.0.1", 0))
+        self.ground.settimeout(0.05)
+        text = default_config_text()
+        repl = {
+            'kind = "gpio" ': 'kind = "udp"  ',
+            "port = 25000": f"port = {self.pose_port}",
+            "port = 25001": f"port = {self.valves.getsockname()[1]}",
+            "port = 25002": f"port = {self.ground.getsockname()[1]}",
+            'bind = "0.0.0.0"': 'bind = "127.0.0.1"',
+            "allow = []": 'allow = ["127.0.0.1"]',
+            "start_timeout_s = 10.0": "start_timeout_s = 5.0",
+            # a shared CI machine: no SAFE on slips or a late pose unless we cause it
+            "max_consecutive_slips = 5": "max_consecutive_slips = 1000000",
+            **edits,
+        }
+        for a, b in repl.items():
+            assert a in text, a
+            text = text.replace(a, b)
+        self.cfg = tmp_path / "platform.toml"
+        self.cfg.write_text(text)
+        self.logs = tmp_path / "logs"
+        self.frames = bytearray()
+        self.live = []
+        self.stop_poses = threading.Event()
+        self.stop = threading.Event()
+
+    def start(self, *args):
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "flightsw", "run", "--config", str(self.cfg),
+             "--log-dir", str(self.logs), "--no-realtime", "--json", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.threads = [threading.Thread(target=f, daemon=True)
+                        for f in (self._send_poses, self._read_valves, self._read_ground)]
+        for t in self.threads:
+            t.start()
+
+    def _send_poses(self):
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        k = 0
+        while not self.stop.is_set() and not self.stop_poses.is_set():
+            k += 1
+            tx.sendto(pack_pose(1, k, time.time(), 1.752, 0.406 - 0.03, math.pi / 2),
+                      ("127.0.0.1", self.pose_port))
+            time.sleep(0.002)
+
+    def _read_valves(self):
+        while not self.stop.is_set():
+            try:
+                self.frames += self.valves.recv(1024)
+            except socket.timeout:
+                pass
+
+    def _read_ground(self):
+        while not self.stop.is_set():
+            try:
+                self.live.append(self.ground.recv(1024))
+            except socket.timeout:
+                pass
+
+    def finish(self, timeout=60):
+        try:
+            out, err = self.proc.communicate(timeout=timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+            time.sleep(0.2)               # the last frames on loopback
+            self.stop.set()
+            for t in self.threads:
+                t.join(timeout=2)
+        return self.proc.returncode, out, err
+
+
+@pytest.fixture
+def bench(tmp_path):
+    b = Bench(tmp_path)
+    yield b
+    b.stop.set()
+    if getattr(b, "proc", None) is not None and b.proc.poll() is None:
+        b.proc.kill()
+
+
+def test_a_run_end_to_end(bench):
+    bench.start("--duration", "3", "--controller", "pd", "--run-id", "e2e-run")
+    code, out, err = bench.finish()
+    assert code == 0, err
+    s = json.loads(out)
+    assert s["ended"] and s["faults"] == [] and s["state"] == "safe"
+    assert s["running_s"] == pytest.approx(3.0, abs=0.01)
+    assert s["pose_filtering"] == "kernel"
+    assert s["pose"]["accepted"] > 500 and s["pose"]["not_allowed"] == 0
+    # the valves: checked frames, decoded without a bad one, opened, then closed
+    reader = CheckedReader(8)
+    frames = reader.feed(bytes(bench.frames))
+    assert reader.bad_frames == 0 and len(frames) >= 1000
+    assert frames[0].duties == (0.0,) * 8                    # closed at start-up
+    assert any(max(f.duties) > 0 for f in frames)            # the PD pushed
+    assert all(f.duties == (0.0,) * 8 for f in frames[-3:])  # closed at the end
+    assert frames[-1].air_bearing is False
+    seqs = [f.seq for f in frames]
+    assert seqs == list(range(len(frames)))                  # nothing lost on loopback
+    # the live stream
+    live = [decode_live(b) for b in bench.live]
+    assert all(d is not None for d in live) and len(live) >= 100
+    assert [d["q"] for d in live] == list(range(1, len(live) + 1))
+    assert {d["state"] for d in live} >= {2.0}
+    # the onboard log: every tick, readable, the same run
+    log = read_log(bench.logs / "e2e-run.fswlog")
+    assert log.complete
+    assert log.records.shape[0] == s["ticks"]
+    assert log.header["run"] == "e2e-run" and "[control.pd]" in log.header["config"]
+    state = log.column("state")
+    assert state[-1] == 3.0 and np.sum(state == 2.0) >= 1400
+    running = state == 2.0
+    assert np.all(log.column("est_x")[running][10:] == pytest.approx(1.752))
+
+
+def test_poses_stop_safe_within_a_tick_of_the_timeout(bench):
+    bench.start("--duration", "60")
+    time.sleep(1.5)
+    bench.stop_poses.set()
+    code, out, err = bench.finish()
+    assert code == 1, err
+    s = json.loads(out)
+    assert s["faults"] == ["pose_timeout"] and not s["ended"]
+    log = read_log(next(bench.logs.glob("*.fswlog")))
+    t = log.column("t")
+    accepted = log.column("pose_accepted")
+    last_pose = t[np.argmax(accepted == accepted.max())]
+    safe = t[np.argmax(log.column("state") == 3.0)]
+    assert safe - last_pose == pytest.approx(0.1, abs=0.0021 + 1e-9)   # the next tick
+    first = log.fields.index("valve_0")
+    assert np.all(log.records[log.column("state") == 3.0, first:first + 8] == 0.0)
+    frames = CheckedReader(8).feed(bytes(bench.frames))
+    assert all(f.duties == (0.0,) * 8 for f in frames[-3:])
+
+
+def test_sigterm_ends_in_safe_with_valves_closed(bench):
+    bench.start("--duration", "60")
+    time.sleep(1.5)
+    bench.proc.send_signal(signal.SIGTERM)
+    code, out, err = bench.finish()
+    assert code == 1
+    s = json.loads(out)
+    assert s["faults"] == ["signal"]
+    frames = CheckedReader(8).feed(bytes(bench.frames))
+    assert any(max(f.duties) > 0 for f in frames)
+    assert all(f.duties == (0.0,) * 8 and not f.air_bearing for f in frames[-3:])
+    assert read_log(next(bench.logs.glob("*.fswlog"))).complete
+
+
+def test_a_bad_configuration_is_refused_before_anything_moves(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(default_config_text().replace("mass_kg = 17.24", "mass_kg = -1.0"))
+    p = subprocess.run([sys.executable, "-m", "flightsw", "run", "--config", str(cfg)],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2
+    assert p.stderr == ("flightsw: bad.toml: platform.mass_kg: expected a number > 0 (kg), "
+                        "got -1.0\n")
