@@ -372,7 +372,8 @@ class SpotReader(_Reader):
 #
 # The layout is fixed by (v, n), so the ground decodes every frame on its own; a
 # frame of another version, a wrong length or that is not msgpack is counted and
-# dropped. The frame is under 256 bytes for up to 28 valves.
+# dropped. A frame is 110 + 4n bytes; at most 256 (so that the size a send returns
+# is a cached small int): up to 36 valves.
 
 LIVE_VERSION = 1
 LIVE_FIELDS = (
@@ -402,9 +403,9 @@ class LiveFrame:
     def __init__(self, n_valves: int):
         count = len(LIVE_FIELDS) + n_valves
         payload = 4 * count
-        if payload > 255:
+        if _LIVE_HEAD + payload > 256:
             raise ValueError(f"LiveFrame: n_valves: expected at most "
-                             f"{(255 // 4) - len(LIVE_FIELDS)}, got {n_valves}")
+                             f"{(256 - _LIVE_HEAD) // 4 - len(LIVE_FIELDS)}, got {n_valves}")
         head = bytearray()
         head += b"\x84"                       # fixmap, 4 entries
         head += b"\xa1v" + bytes([LIVE_VERSION])
