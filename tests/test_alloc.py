@@ -277,9 +277,15 @@ def test_tick_with_udp_poses_and_real_valves_allocates_nothing(cfg, tmp_path):
     for valves in (SerialValves(c.actuator.serial, 8, 500.0), UdpValves(c.actuator.udp, 8, 500.0)):
         log = LogWriter(tmp_path / f"{type(valves).__name__}.fswlog", layout, {},
                         block_records=250, ring=32)
-        gate = threading.Event()
+        gate, waiting = threading.Event(), threading.Event()
         real = log._write_block
-        log._write_block = lambda i, real=real: (gate.wait(), real(i))   # off the loop
+
+        def gated(i, real=real, gate=gate, waiting=waiting):
+            waiting.set()
+            gate.wait()           # the writer thread waits here while we measure
+            real(i)
+
+        log._write_block = gated
         telemetry = Telemetry(LiveStream(layout, "127.0.0.1", sink.getsockname()[1], 50.0,
                                          500.0), log)
         p = Pipeline(c, poses, valves, telemetry, controller="sac")
@@ -311,13 +317,20 @@ def test_tick_with_udp_poses_and_real_valves_allocates_nothing(cfg, tmp_path):
         for k in ks[:1000]:
             send(packets[k], address)
             p.tick(times[k])
+        # tracemalloc sees every thread: the log writer must already be parked at the
+        # gate (entering it allocates a lock) before the measurement starts
+        assert waiting.wait(5.0)
+        time.sleep(0.05)          # ... and blocked in it
         with gc_paused():
             tracemalloc.start()
             try:
-                worst_empty = max(one(k, empty) for k in ks[1000:1100])
-                p.tick(times[1099])          # take the datagrams the empty run left
+                for k in ks[1000:1400]:      # settle under tracing, not measured
+                    send(packets[k], address)
+                    p.tick(times[k])
+                worst_empty = max(one(k, empty) for k in ks[1400:1500])
+                p.tick(times[1499])          # take the datagrams the empty run left
                 worst = 0
-                for k in ks[1100:]:
+                for k in ks[1500:]:
                     worst = max(worst, one(k, p.tick))
             finally:
                 tracemalloc.stop()

@@ -134,7 +134,9 @@ def test_interface_document_lists_every_record_field_in_order():
     from pathlib import Path
 
     doc = (Path(__file__).parent.parent / "docs" / "interfaces.md").read_text()
-    rows = [line.split("|") for line in doc.splitlines() if line.startswith("| ") and "`" in line]
+    section = doc.split("## Tick record")[1].split("\n## ")[0]
+    rows = [line.split("|") for line in section.splitlines()
+            if line.startswith("| ") and "`" in line]
     documented = [r[2].strip().strip("`") for r in rows if r[1].strip().isdigit()]
     assert documented == [f.name for f in FIELDS]
     offsets = [int(r[1]) for r in rows if r[1].strip().isdigit()]

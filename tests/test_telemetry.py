@@ -162,10 +162,11 @@ def test_no_allocation_per_tick(tmp_path):
     rx.setblocking(False)
     live = LiveStream(LAYOUT, "127.0.0.1", rx.getsockname()[1], 50.0, 500.0)
     w = LogWriter(tmp_path / "a.fswlog", LAYOUT, {}, block_records=250, ring=16)
-    gate = threading.Event()
+    gate, waiting = threading.Event(), threading.Event()
     real = w._write_block
 
     def gated(i):
+        waiting.set()
         gate.wait()
         real(i)
 
@@ -174,7 +175,8 @@ def test_no_allocation_per_tick(tmp_path):
     rec = LAYOUT.new_buffer()
     for _ in range(600):            # two blocks full: the writer now waits at the gate
         t.write(rec)
-    time.sleep(0.1)
+    assert waiting.wait(5.0)        # (entering the gate allocates: before measuring)
+    time.sleep(0.05)
 
     def empty(r):
         pass
