@@ -21,37 +21,27 @@ a second for room) and drained before the port closes.
 
 from __future__ import annotations
 
-import array
-import math
 import os
 import select
 import termios
 
-from ..wire import FrameWriter
+from .framed import FramedValves
 
 __all__ = ["SerialValves"]
 
 
-class SerialValves:
+class SerialValves(FramedValves):
     def __init__(self, cfg, n: int, loop_rate_hz: float, port=None):
         import serial   # pyserial
 
-        self.n = n
-        self.framing = cfg.framing
-        self._frame = FrameWriter(cfg.framing, n)
+        super().__init__(cfg.framing, n, loop_rate_hz, cfg.rate_hz)
         self.port = port if port is not None else serial.Serial(
             cfg.device, cfg.baud, timeout=0, write_timeout=0)
         self._fd = self.port.fileno()
         self._write = os.write
-        self._every = max(1, math.ceil(loop_rate_hz / cfg.rate_hz - 1e-9))
-        self._count = self._every - 1        # the first command goes out at once
-        self._closed_cmd = [0.0] * (n + 1)
-        # frames sent, dropped (driver full), errors
-        self.counters = array.array("d", bytes(24))
         self._frame_mv = memoryview(self._frame.buffer)
         self._inflight = memoryview(bytearray(self._frame.size))  # a frame part-sent
         self._rest_off = 0          # where the unsent rest of it starts (0: none)
-        self._closed = False
         self._send(self._closed_cmd)         # closed before anything else
 
     def _finish(self) -> bool:
@@ -92,15 +82,6 @@ class SerialValves:
             self._rest_off = sent
         else:
             self.counters[1] = self.counters[1] + 1.0
-
-    def write(self, command) -> None:
-        if self._closed:
-            return
-        self._count += 1
-        if self._count < self._every:
-            return
-        self._count = 0
-        self._send(command)
 
     def _send_blocking(self, data, deadline: float) -> bool:
         import time

@@ -6,28 +6,20 @@ frame, counted) and never allocates.
 
 from __future__ import annotations
 
-import array
-import math
 import socket
 
-from ..wire import FrameWriter
+from .framed import FramedValves
 
 __all__ = ["UdpValves"]
 
 
-class UdpValves:
+class UdpValves(FramedValves):
     def __init__(self, cfg, n: int, loop_rate_hz: float):
-        self.n = n
-        self._frame = FrameWriter("checked", n)
+        super().__init__("checked", n, loop_rate_hz, cfg.rate_hz)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)
         self.address = (cfg.host, cfg.port)
         self._sendto = self.sock.sendto
-        self._every = max(1, math.ceil(loop_rate_hz / cfg.rate_hz - 1e-9))
-        self._count = self._every - 1
-        self._closed_cmd = [0.0] * (n + 1)
-        self.counters = array.array("d", bytes(24))   # sent, dropped, errors
-        self._closed = False
         self._send(self._closed_cmd)
 
     def _send(self, command) -> None:
@@ -42,15 +34,6 @@ class UdpValves:
             self.counters[2] = self.counters[2] + 1.0
             return
         self.counters[0] = self.counters[0] + 1.0
-
-    def write(self, command) -> None:
-        if self._closed:
-            return
-        self._count += 1
-        if self._count < self._every:
-            return
-        self._count = 0
-        self._send(command)
 
     def close(self) -> None:
         if self._closed:
