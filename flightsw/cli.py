@@ -43,6 +43,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--run-id", help="name of the run (default: UTC time and controller)")
     r.add_argument("--no-realtime", action="store_true",
                    help="skip the real-time set-up (SCHED_FIFO, mlockall, affinity)")
+    r.add_argument("--clock", choices=("monotonic", "lockstep"), default="monotonic",
+                   help="lockstep: one tick per pose of a simulator, on its time (hil serve)")
+    r.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
+                   help="with --clock lockstep: seconds without a pose before SAFE (default 5)")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
     b = sub.add_parser("bench", help="time the tick stage by stage, or the loop's lateness")
@@ -85,9 +89,12 @@ def cmd_run(args) -> int:
     if args.actuator:
         cfg = with_overrides(cfg, **{"actuator.kind": args.actuator})
     text = args.config.read_text(encoding="utf-8")
+    lockstep = args.clock == "lockstep"
     flight = Flight(cfg, controller=args.controller, duration_s=args.duration,
                     log_dir=False if args.no_log else args.log_dir, run_id=args.run_id,
-                    realtime=not args.no_realtime, config_text=text)
+                    realtime=not args.no_realtime and not lockstep, config_text=text,
+                    clock="lockstep" if lockstep else None,
+                    lockstep_timeout_s=args.lockstep_timeout)
     summary = flight.run()
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
     if flight.error is not None:

@@ -70,3 +70,75 @@ class VirtualClock:
             raise ClockError(f"VirtualClock.set: t: expected a time >= now ({self._t!r}), "
                              f"got {t!r}")
         self._t = float(t)
+
+
+class LockstepClock:
+    """Simulated time from the simulator's pose packets (PX4-style lockstep).
+
+    The simulator sends one pose per tick, stamped with its simulated time, and steps
+    its plant only when the flight code has answered with a valve frame. Here,
+    ``sleep_until(deadline)`` waits for the first pose packet stamped at or after
+    ``deadline`` and makes its time "now"; packets stamped earlier (a repeated
+    first pose) are taken off the socket. The tick then reads that pose as usual.
+
+    When no packet comes for ``wall_timeout_s`` of real time (the simulator is gone),
+    time jumps ``jump_s`` past the deadline, which the safety monitor sees as a pose
+    timeout: the run ends in SAFE instead of waiting forever.
+
+    ``sock``: the pose socket (a dup of its descriptor is used, with a timeout, so the
+    pose source's own non-blocking reads are untouched). Time starts one period
+    before 0, so that the loop's first deadline is 0, the simulator's first pose.
+    """
+
+    def __init__(self, sock, period_s: float, wall_timeout_s: float = 5.0,
+                 jump_s: float = 1.0, source=None):
+        import os
+        import socket as _socket
+
+        self._sock = _socket.socket(fileno=os.dup(sock.fileno()))
+        self._sock.settimeout(wall_timeout_s)
+        self._peek_flags = _socket.MSG_PEEK
+        self._timeout = _socket.timeout
+        self._buf = bytearray(64)
+        self._time = memoryview(self._buf)[16:24].cast("d")
+        self._t = -period_s
+        self._jump = jump_s
+        self.stalls = 0
+        self.dropped = 0
+        # The pose source, told when a datagram is known to be waiting (it can skip
+        # asking the kernel once: lockstep's pace is a count of system calls).
+        self._source = source
+
+    def now(self) -> float:
+        return self._t
+
+    def capture_time(self) -> float:
+        return self._t
+
+    def sleep_until(self, deadline: float) -> None:
+        sock = self._sock
+        while True:
+            try:
+                n = sock.recv_into(self._buf, 64, self._peek_flags)
+            except self._timeout:
+                self.stalls += 1
+                self._t = deadline + self._jump
+                return
+            if n == 56:
+                t = self._time[0]
+                if t < deadline - 1e-9:       # an earlier time: a repeat, drop it
+                    sock.recv_into(self._buf, 64)
+                    self.dropped += 1
+                    continue
+                if t > self._t:
+                    self._t = t
+                if self._source is not None:
+                    self._source.seen_waiting = True
+                return
+            # not a pose packet: leave it to the pose source, which rejects it
+            if deadline > self._t:
+                self._t = deadline
+            return
+
+    def close(self) -> None:
+        self._sock.close()

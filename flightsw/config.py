@@ -61,6 +61,7 @@ __all__ = [
     "default_config_text",
     "build",
     "with_overrides",
+    "dumps",
 ]
 
 
@@ -708,6 +709,43 @@ def with_overrides(cfg: FlightConfig, **dotted: Any) -> FlightConfig:
             node = node[p]
         node[parts[-1]] = as_dict(value)   # tuples, as the config holds them, become lists
     return _from_data(data, "override")
+
+
+def dumps(cfg: FlightConfig) -> str:
+    """A configuration as TOML text that :func:`load_config_text` reads back equal
+    (for generated configurations: the HIL bench, tests). Comments are not kept."""
+    lines: list[str] = []
+
+    def scalar(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(scalar(x) for x in v) + "]"
+        raise TypeError(type(v))
+
+    def table(path: str, d: dict) -> None:
+        plain = {k: v for k, v in d.items() if not isinstance(v, dict)
+                 and not (isinstance(v, list) and v and isinstance(v[0], dict))}
+        if path:
+            lines.append(f"\n[{path}]")
+        for k, v in plain.items():
+            lines.append(f"{k} = {scalar(v)}")
+        for k, v in d.items():
+            sub = f"{path}.{k}" if path else k
+            if isinstance(v, dict):
+                table(sub, v)
+            elif isinstance(v, list) and v and isinstance(v[0], dict):
+                for item in v:
+                    lines.append(f"\n[[{sub}]]")
+                    for ik, iv in item.items():
+                        lines.append(f"{ik} = {scalar(iv)}")
+
+    table("", as_dict(cfg))
+    return "\n".join(lines) + "\n"
 
 
 def as_dict(obj: Any) -> Any:

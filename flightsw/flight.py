@@ -24,7 +24,7 @@ from pathlib import Path
 
 from . import __version__
 from .actuators import make_actuator
-from .clock import MonotonicClock
+from .clock import LockstepClock, MonotonicClock
 from .config import FlightConfig
 from .pipeline import Pipeline
 from .posein import RX_FIELDS, UdpPoseSource
@@ -51,6 +51,11 @@ class Flight:
         duration_s: run length once RUNNING (default ``run.duration_s``); None with
             ``until_stopped=True`` runs until a signal or a fault.
         clock, actuator, poses: ports to use instead of the real ones (tests, HIL).
+            ``clock="lockstep"``: simulated time from the simulator's pose packets
+            (flightsw.clock.LockstepClock); the log then holds no wall-clock time, so
+            that the same simulation gives the same bytes.
+        lockstep_timeout_s: with the lockstep clock, how long (real time) to wait for
+            the simulator before ending the run in SAFE.
         log_dir: where the onboard log goes (default ``telemetry.log_dir``); False: no log.
         live: False: no live stream.
         realtime: apply the real-time set-up (SCHED_FIFO, mlockall, affinity).
@@ -61,16 +66,24 @@ class Flight:
                  duration_s: float | None = None, until_stopped: bool = False,
                  clock=None, actuator=None, poses=None, log_dir=None, live: bool = True,
                  realtime: bool = True, run_id: str | None = None,
-                 config_text: str | None = None):
+                 config_text: str | None = None, lockstep_timeout_s: float = 5.0):
         self.cfg = cfg
         # 1. Valves closed before anything else happens.
         self.actuator = actuator if actuator is not None else make_actuator(cfg)
         try:
             self.controller = controller or cfg.control.position
             self.run_id = run_id or new_run_id(self.controller)
-            self.clock = clock if clock is not None else MonotonicClock()
-            self.poses = poses if poses is not None else UdpPoseSource(
-                cfg.pose, self.clock.capture_time)
+            self.lockstep = clock == "lockstep"
+            if self.lockstep:
+                self.poses = poses if poses is not None else UdpPoseSource(cfg.pose, None)
+                self.clock = LockstepClock(self.poses.sock, cfg.period_s, lockstep_timeout_s,
+                                           jump_s=cfg.pose.timeout_s + cfg.period_s,
+                                           source=self.poses)
+                self.poses.set_capture_clock(self.clock.capture_time)
+            else:
+                self.clock = clock if clock is not None else MonotonicClock()
+                self.poses = poses if poses is not None else UdpPoseSource(
+                    cfg.pose, self.clock.capture_time)
             layout = RecordLayout(len(cfg.thrusters.nozzle))
             live_stream = (LiveStream(layout, cfg.telemetry.host, cfg.telemetry.port,
                                       cfg.telemetry.rate_hz, cfg.loop.rate_hz)
@@ -80,10 +93,14 @@ class Flight:
             if log_dir is not False:
                 folder = Path(log_dir if log_dir is not None else cfg.telemetry.log_dir)
                 self.log_path = folder / f"{self.run_id}.fswlog"
-                log = LogWriter(self.log_path, layout, {
-                    "run": self.run_id, "release": __version__, "controller": self.controller,
-                    "rate_hz": cfg.loop.rate_hz, "config": config_text or ""},
-                    block_records=cfg.telemetry.block_records)
+                header = {"run": self.run_id, "release": __version__,
+                          "controller": self.controller, "rate_hz": cfg.loop.rate_hz,
+                          "clock": "lockstep" if self.lockstep else "monotonic",
+                          "config": config_text or ""}
+                if self.lockstep:
+                    header["started_utc"] = None
+                log = LogWriter(self.log_path, layout, header,
+                                block_records=cfg.telemetry.block_records)
             self.telemetry = Telemetry(live_stream, log)
             self.pipeline = Pipeline(cfg, self.poses, self.actuator, self.telemetry,
                                      controller=self.controller)
@@ -154,6 +171,8 @@ class Flight:
                 close = getattr(self.poses, "close", None)
                 if close is not None:
                     close()
+                if self.lockstep:
+                    self.clock.close()
                 if self.realtime:
                     restore()
                 for sig, handler in old.items():
@@ -192,6 +211,7 @@ class Flight:
             if hasattr(self.actuator, "counters") else None,
             "realtime": rt_summary(self.rt_steps),
             "pose_filtering": getattr(self.poses, "filtering", None),
+            "clock": "lockstep" if self.lockstep else type(self.clock).__name__,
         }
         return out
 

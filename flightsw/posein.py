@@ -62,6 +62,7 @@ _READ = 256          # bytes read of a datagram: a pose is 56, "256 or more" is 
                      # to reject one, and a count of at most 256 is never a new int
 _MAX_PER_TICK = 64   # datagrams drained per tick at most (the rest wait a tick)
 _FLUSH_AFTER = 5     # ticks without a datagram before one guarded read
+_REJECT_EVERY = 8    # the rejecting socket (kernel allow-list) is drained every 8th tick
 
 # Classic BPF (linux/filter.h) for the reuseport group's steering program.
 _SO_ATTACH_REUSEPORT_CBPF = 51
@@ -130,6 +131,8 @@ class UdpPoseSource:
         self._ioctl = fcntl.ioctl
         self._fionread = termios.FIONREAD
         self._quiet = 0
+        self._reject_tick = _REJECT_EVERY - 1    # the first poll looks
+        self.seen_waiting = False
         self._magic = list(POSE_MAGIC)
         self._body_lo = cfg.body_id & 0xFF
         self._body_hi = cfg.body_id >> 8
@@ -182,6 +185,11 @@ class UdpPoseSource:
         s.bind((cfg.bind, cfg.port))
         self.filtering = "python"
         return s, None
+
+    def set_capture_clock(self, capture_time) -> None:
+        """Judge capture times against ``capture_time()`` from now on (a lockstep clock
+        made after the socket)."""
+        self._capture_time = capture_time
 
     def attach(self, counters) -> None:
         """Count into ``counters`` (13 doubles: the record's "rx" group) from now on."""
@@ -314,14 +322,22 @@ class UdpPoseSource:
         b = self._mv
         have = False
         k = 0
-        if self._rfd >= 0:                       # the kernel's rejects: count them
-            while k < _MAX_PER_TICK and self._waiting(self._rfd):
-                self._reject.recv_into(b, _READ)
-                c[_DATAGRAMS] = c[_DATAGRAMS] + 1.0
-                c[_NOT_ALLOWED] = c[_NOT_ALLOWED] + 1.0
-                k += 1
+        if self._rfd >= 0:
+            # The kernel's rejects wait in their own queue; count them every few ticks
+            # (a system call saved on most ticks).
+            self._reject_tick += 1
+            if self._reject_tick >= _REJECT_EVERY:
+                self._reject_tick = 0
+                while k < _MAX_PER_TICK and self._waiting(self._rfd):
+                    self._reject.recv_into(b, _READ)
+                    c[_DATAGRAMS] = c[_DATAGRAMS] + 1.0
+                    c[_NOT_ALLOWED] = c[_NOT_ALLOWED] + 1.0
+                    k += 1
         j = 0
-        while j < _MAX_PER_TICK and self._waiting(self._fd):
+        seen = self.seen_waiting          # a lockstep clock has just seen one waiting
+        self.seen_waiting = False
+        while j < _MAX_PER_TICK and (seen or self._waiting(self._fd)):
+            seen = False
             if self._check_sender:
                 n, addr = self.sock.recvfrom_into(b, _READ)
             else:
@@ -332,7 +348,7 @@ class UdpPoseSource:
                 c[_NOT_ALLOWED] = c[_NOT_ALLOWED] + 1.0
                 continue
             have = self._consider(n, have)
-        if k == 0 and j == 0:
+        if j == 0:
             self._quiet += 1
             if self._quiet >= _FLUSH_AFTER:
                 self._quiet = 0

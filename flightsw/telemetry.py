@@ -139,6 +139,8 @@ class LogWriter:
                 "n_nozzles": layout.n_nozzles, "block_records": block_records,
                 "started_utc": _dt.datetime.now(_dt.timezone.utc).isoformat()}
         meta.update(header)
+        if meta.get("started_utc") is None:    # a deterministic (lockstep) log: no wall time
+            meta.pop("started_utc")
         head = msgpack.packb(meta, use_bin_type=True)
         os.write(self._fd, LOG_MAGIC + struct.pack("<I", len(head)) + head)
         self.record_bytes = 8 * layout.size

@@ -34,7 +34,7 @@ __all__ = [
     "POSE_MAGIC", "POSE_VERSION", "POSE_SIZE", "POSE_DTYPE", "pack_pose", "unpack_pose",
     "PoseFields", "SPOT_SYNC", "SPOT_FRAME_SIZE", "pack_spot_frame", "SpotReader",
     "CHECKED_SYNC", "CHECKED_VERSION", "checked_frame_size", "pack_checked_frame",
-    "CheckedReader", "crc16", "Crc16", "FrameWriter", "ValveFrame",
+    "CheckedReader", "decode_checked", "crc16", "Crc16", "FrameWriter", "ValveFrame",
     "LIVE_VERSION", "LIVE_FIELDS", "LiveFrame", "decode_live",
     "LOG_MAGIC", "LOG_VERSION", "BLOCK_MAGIC", "BLOCK_HEADER",
 ]
@@ -327,6 +327,19 @@ class CheckedReader(_Reader):
             vals = struct.unpack_from(f"<{self.n}ff", body, 4)
             del buf[:self.size]
             return ValveFrame(tuple(vals[:-1]), vals[-1] >= 0.5, seq)
+
+
+def decode_checked(data: bytes, n: int) -> ValveFrame | None:
+    """One checked frame that is a whole datagram (the UDP transport), or None if the
+    datagram is not exactly a valid frame for ``n`` valves (off the hot path)."""
+    size = checked_frame_size(n)
+    if len(data) != size or data[:2] != CHECKED_SYNC or data[2] != CHECKED_VERSION \
+            or data[3] != n:
+        return None
+    if binascii.crc_hqx(data[2:size - 2], 0xFFFF) != data[size - 2] | (data[size - 1] << 8):
+        return None
+    vals = struct.unpack_from(f"<{n}ff", data, 6)
+    return ValveFrame(vals[:-1], vals[-1] >= 0.5, data[4] | (data[5] << 8))
 
 
 class SpotReader(_Reader):

@@ -4,6 +4,11 @@
     hil run --scenario NAME|FILE[:NAME] --controller pd|sac [--config FILE] [--json]
             [--duration S] [--noise-m SIGMA] [--noise-rad SIGMA] [--seed N]
             [--substeps N] [--out DIR]
+    hil serve --platform HOST:PORT [--transport serial|udp] [--device DEV] [--udp-port P]
+              [--framing spot|checked] [--timing lockstep|realtime] [--valves ideal|pwm]
+              [--scenario NAME|FILE] [--duration S] [--config FILE] [...]
+    hil bench-run --scenario NAME --controller pd|sac [--transport serial|udp]
+                  [--timing lockstep|realtime] [--valves ideal|pwm] [--json] [...]
     hil scenarios
 
 Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr).
@@ -57,6 +62,42 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", type=Path, help="write summary.json, the CSV and a figure here")
     r.add_argument("--csv-every", type=int, default=25, metavar="N",
                    help="write every N-th tick to the CSV (default 25: 20 Hz)")
+
+    def wire_options(q, bench: bool):
+        q.add_argument("--scenario", default="nominal" if not bench else None, required=bench,
+                       help="nominal, unknown-mass, perturbation, off-nominal, or FILE[:NAME]")
+        q.add_argument("--config", type=Path, help="the flight configuration (default: shipped)")
+        q.add_argument("--transport", choices=("serial", "udp"), default="udp",
+                       help="how the valve frames come (default udp)")
+        q.add_argument("--framing", choices=("spot", "checked"), default="checked",
+                       help="serial framing (default checked)")
+        q.add_argument("--device", help="a real serial port instead of a pseudo-terminal")
+        q.add_argument("--timing", choices=("lockstep", "realtime"), default="lockstep")
+        q.add_argument("--valves", choices=("ideal", "pwm"), default="ideal")
+        q.add_argument("--pwm-hz", type=float, help="valve PWM frequency (default: the config's)")
+        q.add_argument("--duration", type=float, metavar="S")
+        q.add_argument("--latency", type=float, default=0.0, metavar="S", help="pose latency")
+        q.add_argument("--noise-m", type=float, metavar="SIGMA")
+        q.add_argument("--noise-rad", type=float, metavar="SIGMA")
+        q.add_argument("--drop", type=float, default=0.0, help="probability of a dropped pose")
+        q.add_argument("--dropout", action="append", default=[], metavar="START:LENGTH",
+                       help="withhold poses from START for LENGTH seconds (repeatable)")
+        q.add_argument("--dropout-silent", action="store_true",
+                       help="send nothing in a dropout (real time; default: untracked)")
+        q.add_argument("--seed", type=int, default=0)
+        q.add_argument("--json", action="store_true")
+
+    b = sub.add_parser("bench-run", help="the shim and an unmodified flightsw run, together")
+    wire_options(b, bench=True)
+    b.add_argument("--controller", choices=("pd", "sac"), required=True)
+    b.add_argument("--out", type=Path, help="output folder (default: hil-results/bench-run/...)")
+
+    sv = sub.add_parser("serve", help="the simulated plant for a flight process elsewhere")
+    wire_options(sv, bench=False)
+    sv.add_argument("--platform", required=True, metavar="HOST:PORT",
+                    help="where the pose packets go (the flight config's pose.port)")
+    sv.add_argument("--udp-port", type=int, default=0, help="with --transport udp: the board's port")
+    sv.add_argument("--log", type=Path, help="the shim's log (true state every tick)")
 
     sub.add_parser("scenarios", help="list the shipped scenarios")
     return p
@@ -124,6 +165,96 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _wire_common(args):
+    _positive("duration", args.duration)
+    _positive("pwm-hz", args.pwm_hz)
+    _positive("latency", args.latency, strict=False)
+    _positive("noise-m", args.noise_m, strict=False)
+    _positive("noise-rad", args.noise_rad, strict=False)
+    if not 0.0 <= args.drop < 1.0:
+        raise ConfigError(f"--drop: expected a probability in [0, 1), got {args.drop!r}")
+    dropouts = []
+    for d in args.dropout:
+        a, _, b = d.partition(":")
+        try:
+            dropouts.append((float(a), float(b)))
+        except ValueError:
+            raise ConfigError(f"--dropout: expected START:LENGTH in seconds, got {d!r}") from None
+    noise = None
+    if args.noise_m is not None or args.noise_rad is not None:
+        s = args.noise_m or 0.0
+        noise = PoseNoise(position_m=(s, s), attitude_rad=args.noise_rad or 0.0, seed=args.seed)
+    return load_config(args.config), get_scenario(args.scenario), noise, dropouts
+
+
+def cmd_bench_run(args) -> int:
+    from .benchrun import bench_run
+
+    cfg, scen, noise, dropouts = _wire_common(args)
+    out = args.out or Path("hil-results/bench-run") / (
+        f"{scen.name}-{args.controller}-{args.transport}-{args.timing}-{args.valves}")
+    summary = bench_run(cfg, scen, args.controller, transport=args.transport,
+                        framing=args.framing, timing=args.timing, valves=args.valves,
+                        pwm_hz=args.pwm_hz, duration_s=args.duration, out_dir=out,
+                        noise=noise, seed=args.seed, latency_s=args.latency, drop=args.drop,
+                        dropouts=dropouts, dropout_silent=args.dropout_silent,
+                        device=args.device,
+                        progress=lambda line: print(line, file=sys.stderr, flush=True))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"{summary['scenario']} {summary['controller'].upper()}, {summary['timing']} over "
+              f"{summary['transport']}, {summary['valves']} valves "
+              f"({summary['pwm_hz']:g} Hz PWM)")
+        print(f"  tracking error (true state, from 30 s): max {summary['steady_max_mm']} mm, "
+              f"RMS {summary['steady_rms_mm']} mm")
+        print(f"  {summary['ticks']} ticks in {summary['wall_s']:.1f} s; flight: "
+              f"{summary['flight_state']}, faults {summary['flight_faults']}, "
+              f"{summary['slips']} slips; shim: {summary['shim_ended']}")
+        print(f"  frames {summary['frames']} ({summary['bad_frames']} bad), "
+              f"watchdog trips {summary['watchdog_trips']}; results in {out}/")
+    ok = summary["shim_ended"] in ("duration", "flight ended") and summary["flight_exit"] == 0
+    return 0 if ok else 1
+
+
+def cmd_serve(args) -> int:
+    import signal
+
+    from .board import Board
+    from .serve import Shim
+
+    cfg, scen, noise, dropouts = _wire_common(args)
+    host, _, port = args.platform.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"--platform: expected HOST:PORT, got {args.platform!r}")
+    board = Board(len(cfg.thrusters.nozzle), args.transport, args.framing, device=args.device,
+                  udp_port=args.udp_port)
+    where = (f"serial {board.device} ({args.framing} framing)" if args.transport == "serial"
+             else f"udp {board.address[0]}:{board.address[1]} (checked framing)")
+    print(f"hil serve: valves on {where}; poses to {host}:{port}; {args.timing}, "
+          f"{args.valves} valves; scenario {scen.name}", flush=True)
+    shim = Shim(cfg, scen, board, (host, int(port)), timing=args.timing, valves=args.valves,
+                duration_s=args.duration, latency_s=args.latency, noise=noise, drop=args.drop,
+                dropouts=dropouts, dropout_silent=args.dropout_silent, seed=args.seed,
+                log=args.log)
+    signal.signal(signal.SIGTERM, lambda *a: shim.stop())
+    signal.signal(signal.SIGINT, lambda *a: shim.stop())
+    try:
+        res = shim.run()
+    finally:
+        board.close()
+    row = {"scenario": scen.name, "ticks": res.ticks, "ended": res.ended,
+           "steady_max_mm": res.metrics.steady.max_mm, "steady_rms_mm": res.metrics.steady.rms_mm,
+           "frames": res.frames, "bad_frames": res.bad_frames,
+           "watchdog_trips": res.watchdog_trips, "wall_s": round(res.wall_s, 3),
+           "log": str(res.log) if res.log else None}
+    print(json.dumps(row, indent=2) if args.json else
+          f"hil serve: {res.ended} after {res.ticks} ticks; tracking error from 30 s: max "
+          f"{row['steady_max_mm']:.2f} mm; {res.frames} frames ({res.bad_frames} bad), "
+          f"{res.watchdog_trips} watchdog trips")
+    return 0
+
+
 def cmd_scenarios(args) -> int:
     for name, s in builtin_scenarios().items():
         print(f"{name:<14}{s.description}")
@@ -133,7 +264,8 @@ def cmd_scenarios(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return {"thesis": cmd_thesis, "run": cmd_run, "scenarios": cmd_scenarios}[args.command](args)
+        return {"thesis": cmd_thesis, "run": cmd_run, "scenarios": cmd_scenarios,
+                "bench-run": cmd_bench_run, "serve": cmd_serve}[args.command](args)
     except ConfigError as exc:
         print(f"hil: {exc}", file=sys.stderr)
         return 2

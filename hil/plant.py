@@ -11,7 +11,10 @@ rate omega rad/s. Forces:
 
 Integration is explicit Euler at the tick (0.002 s), as in the thesis' simulations,
 optionally split into ``substeps`` equal sub-steps; the valve model is asked for the
-thrusts at the start of every sub-step, so a PWM model can switch inside a tick.
+mean thrust over every sub-step, so a PWM model can switch inside a tick.
+
+With the air bearing off (``floating = False``) the platform rests on the granite:
+friction holds it, so it does not move.
 
 Mass and inertia are the scenario's (nominal or off-nominal); nothing here is told to
 the flight code.
@@ -60,7 +63,8 @@ class Plant:
         slope_mps2: (ax, ay) table-slope acceleration
         directions: (n, 2) nozzle push directions, body frame
         positions: (n, 2) nozzle positions, body frame, m
-        valves: the valve model (``thrust(t, out)`` fills n thrusts in N)
+        valves: the valve model (``thrust(t, h, out)`` fills the n mean thrusts over
+            [t, t + h] in N)
         perturbation: a :class:`Perturbation` or None
         substeps: Euler sub-steps per tick
     """
@@ -89,6 +93,7 @@ class Plant:
         self.state_np = np.frombuffer(self.state, dtype=np.float64)
         # Table-frame force of the last sub-step (nozzles + perturbation), N, N m.
         self.force = array.array("d", bytes(24))
+        self.floating = True
 
     def set_state(self, x: float, y: float, theta: float, vx: float = 0.0, vy: float = 0.0,
                   omega: float = 0.0) -> None:
@@ -103,6 +108,10 @@ class Plant:
     def step(self, t: float, dt: float) -> None:
         """Advance from ``t`` to ``t + dt`` (s)."""
         s = self.state
+        if not self.floating:          # landed: friction holds it where it is
+            s[3] = s[4] = s[5] = 0.0
+            self.force[0] = self.force[1] = self.force[2] = 0.0
+            return
         x, y, th, vx, vy, w = s[0], s[1], s[2], s[3], s[4], s[5]
         n = self.n
         bx, by, bt = self._bx, self._by, self._bt
@@ -115,7 +124,7 @@ class Plant:
         k = 0
         while k < self.substeps:
             ts = t + k * h
-            thrust(ts, f)
+            thrust(ts, h, f)
             fbx = 0.0
             fby = 0.0
             tau = 0.0

@@ -1,0 +1,92 @@
+"""The motion-capture relay, as the simulator plays it: pose packets out over UDP.
+
+Each pose is the plant's true x, y, theta (theta wrapped into (-pi, pi] as a
+motion-capture system sends it), optionally
+
+- delayed by ``latency_s`` (the packet carries the pose of that long ago, stamped
+  when it is sent, as a relay that stamps on sending does);
+- with Gaussian noise per axis (``noise``: position m, attitude rad);
+- dropped at random with probability ``drop``;
+- withheld in dropout bursts (``dropouts``: (start s, length s) pairs). In a
+  dropout the relay sends the packet flagged untracked (the body lost), so that in
+  lockstep the flight code's time still moves on; with ``dropout_silent`` nothing is
+  sent at all (real time only).
+
+Random draws come from one seeded generator, so a seed gives the same poses.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import socket
+
+import numpy as np
+
+from flightsw.wire import pack_pose
+
+__all__ = ["Relay"]
+
+_TWO_PI = 2.0 * math.pi
+
+
+class Relay:
+    def __init__(self, address: tuple[str, int], body_id: int, *, latency_s: float = 0.0,
+                 noise: tuple[float, float, float] = (0.0, 0.0, 0.0), drop: float = 0.0,
+                 dropouts=(), dropout_silent: bool = False, seed: int = 0,
+                 period_s: float = 0.002):
+        self.address = address
+        self.body = body_id
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1" if address[0].startswith("127.") else "0.0.0.0", 0))
+        self.rng = np.random.default_rng(seed)
+        self.noise = noise
+        self.drop = drop
+        self.dropouts = [(float(a), float(a) + float(b)) for a, b in dropouts]
+        self.silent = dropout_silent
+        self.delay_ticks = int(round(latency_s / period_s))
+        self._history = collections.deque(maxlen=self.delay_ticks + 1)
+        self.seq = 0
+        self.sent = 0
+        self.untracked = 0
+        self.dropped = 0
+
+    def in_dropout(self, t: float) -> bool:
+        return any(a <= t < b for a, b in self.dropouts)
+
+    def send(self, t: float, x: float, y: float, theta: float,
+             stamp: float | None = None) -> bool:
+        """The pose of the plant at simulated time ``t``, stamped ``stamp`` (default
+        ``t``; the wall clock's Unix time in real time); returns whether a packet went
+        out."""
+        self._history.append((x, y, theta))
+        x, y, theta = self._history[0]          # the pose of ``latency`` ago
+        sx, sy, sth = self.noise
+        if sx or sy or sth:
+            nx, ny, nth = self.rng.normal(0.0, 1.0, 3)
+            x, y, theta = x + sx * nx, y + sy * ny, theta + sth * nth
+        if self.drop and self.rng.random() < self.drop:
+            self.dropped += 1
+            return False
+        tracked = True
+        if self.dropouts and self.in_dropout(t):
+            if self.silent:
+                self.dropped += 1
+                return False
+            tracked = False
+            self.untracked += 1
+        self.seq += 1
+        self._last = pack_pose(self.body, self.seq, t if stamp is None else stamp, x, y,
+                               math.remainder(theta, _TWO_PI),
+                               1.0 if tracked else 0.0, tracked=tracked)
+        self.sock.sendto(self._last, self.address)
+        self.sent += 1
+        return True
+
+    def resend_last(self) -> None:
+        """The last packet again, byte for byte (the lockstep hand-shake repeats the
+        first pose until the flight code answers; the repeat is dropped there)."""
+        self.sock.sendto(self._last, self.address)
+
+    def close(self) -> None:
+        self.sock.close()
