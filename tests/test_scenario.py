@@ -159,7 +159,7 @@ def test_perturbation_start_and_phase():
 
 
 class _NoThrust:
-    def thrust(self, t, out):
+    def thrust(self, t, h, out):
         for i in range(len(out)):
             out[i] = 0.0
 
