@@ -152,11 +152,11 @@ class SafetyMonitor:
                 self.t_last_pose = t
                 self._valves.enabled = True
                 r[self._i_state] = 2.0
-            elif t - self.t_armed >= self._start_timeout:
+            elif t - self.t_armed >= self._start_timeout - 1e-9:
                 self._safe(t, Fault.NO_POSE)
             return
         # RUNNING
-        if t - self.t_last_pose > self._timeout:
+        if t - self.t_last_pose > self._timeout + 1e-9:   # (not on rounding at the edge)
             self._safe(t, Fault.POSE_TIMEOUT)
             return
         x = r[self._i_x]

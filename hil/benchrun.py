@@ -77,13 +77,18 @@ def bench_run(base: FlightConfig, scenario: Scenario, controller: str, *,
               seed: int = 0, latency_s: float = 0.0, drop: float = 0.0, dropouts=(),
               dropout_silent: bool = False, device: str | None = None,
               run_id: str | None = None, on_start=None, timeout_s: float | None = None,
-              progress=None) -> dict:
-    """Run one bench run; returns its summary (the ``--json`` document)."""
+              progress=None, ports: tuple[int, int, int] | None = None) -> dict:
+    """Run one bench run; returns its summary (the ``--json`` document).
+
+    ``ports``: (pose, telemetry, UDP board) ports to use instead of free ones picked
+    now; the flight log holds the configuration's text, so two runs whose logs are to
+    match byte for byte need the same ports.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     n = len(base.thrusters.nozzle)
-    board = Board(n, transport, framing, device=device)
-    pose_port, tel_port = free_port(), free_port()
+    pose_port, tel_port, board_port = ports if ports else (free_port(), free_port(), 0)
+    board = Board(n, transport, framing, device=device, udp_port=board_port)
     cfg = bench_config(base, transport=transport, framing=framing, board=board,
                        pose_port=pose_port, telemetry_port=tel_port, timing=timing,
                        valves=valves, pwm_hz=pwm_hz)

@@ -223,11 +223,17 @@ class Shim:
         board = self.board
         deadline = time.monotonic() + self.answer_timeout
         next_resend = time.monotonic() + 0.05
+        quiet = 0
         while board.frames <= before:
             if board.wait(0.05):
                 board.poll(t)
-                continue
-            # 50 ms of silence: is there still someone to wait for?
+                if board.frames > before:
+                    break
+                quiet += 1                      # bytes, but no frame (garbage)
+                if quiet < 20:
+                    continue
+            quiet = 0
+            # silence (or only garbage): is there still someone to wait for?
             if time.monotonic() > deadline or self._stop:
                 return False
             if not self.alive():

@@ -66,14 +66,21 @@ class SerialValves(FramedValves):
             return
         frame = self._frame
         frame.fill(command, command[self.n] >= 0.5)
-        try:
-            sent = self._write(self._fd, frame.buffer)
-        except BlockingIOError:
-            self.counters[1] = self.counters[1] + 1.0
-            return
-        except OSError:
-            self.counters[2] = self.counters[2] + 1.0
-            return
+        tries = 0
+        while True:
+            try:
+                sent = self._write(self._fd, frame.buffer)
+                break
+            except BlockingIOError:
+                # A tty refuses a non-blocking write while another writer holds it,
+                # not only when it is full: try again at once, a few times.
+                tries += 1
+                if tries == 3:
+                    self.counters[1] = self.counters[1] + 1.0
+                    return
+            except OSError:
+                self.counters[2] = self.counters[2] + 1.0
+                return
         if sent == frame.size:
             self.counters[0] = self.counters[0] + 1.0
         elif sent > 0:
