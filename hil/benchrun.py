@@ -107,8 +107,11 @@ def bench_run(base: FlightConfig, scenario: Scenario, controller: str, *,
     say = progress or (lambda line: None)
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # In real time the flight's run starts at its first pose, a little after the shim
+    # starts: the shim flies on until the flight process has ended.
+    shim_duration = duration if timing == "lockstep" else duration + 2.0
     shim = Shim(cfg, scenario, board, ("127.0.0.1", pose_port), timing=timing, valves=valves,
-                duration_s=duration, latency_s=latency_s, noise=noise, drop=drop,
+                duration_s=shim_duration, latency_s=latency_s, noise=noise, drop=drop,
                 dropouts=dropouts, dropout_silent=dropout_silent, seed=seed,
                 log=out_dir / "shim.fswlog", alive=lambda: proc.poll() is None)
     if on_start is not None:
@@ -134,6 +137,7 @@ def bench_run(base: FlightConfig, scenario: Scenario, controller: str, *,
     except json.JSONDecodeError:
         flight = {"error": (stderr or stdout).strip().splitlines()[-1:] or ["no summary"]}
     m = result.metrics
+    flying = result.error_m[(result.t >= 15.0) & (result.t <= duration)]
 
     def r3(x):
         return None if x != x else round(x, 3)
@@ -144,6 +148,7 @@ def bench_run(base: FlightConfig, scenario: Scenario, controller: str, *,
         "valves": valves, "pwm_hz": cfg.actuator.pwm_hz,
         "steady_max_mm": r3(m.steady.max_mm), "steady_rms_mm": r3(m.steady.rms_mm),
         "steady_mean_mm": r3(m.steady.mean_mm), "transient_max_mm": r3(m.transient.max_mm),
+        "after_transient_max_mm": r3(float(flying.max() * 1000.0)) if flying.size else None,
         "wall_s": round(wall, 3), "ticks": result.ticks, "shim_ended": result.ended,
         "flight_exit": proc.returncode, "flight_state": flight.get("state"),
         "flight_faults": flight.get("faults"), "flight_ticks": flight.get("ticks"),

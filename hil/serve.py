@@ -287,6 +287,9 @@ class Shim:
             if self._stop:
                 state["ended"] = "stopped"
                 return False
+            if k % 50 == 0 and k and not self.alive():
+                state["ended"] = "flight ended"
+                return False
             board.poll(t)
             self._apply_board()
             if k:

@@ -186,3 +186,44 @@ def test_garbage_on_the_serial_line_is_skipped_and_counted(tmp_path):
     assert s["frames"] >= s["ticks"] + 1            # every frame: start-up and each tick
     clean = run_scenario(default_config(), OFF, "sac", duration_s=40.0)
     assert s["steady_max_mm"] == pytest.approx(clean.metrics.steady.max_mm, abs=0.05)
+
+
+def test_hil_serve_and_flightsw_run_as_two_commands(tmp_path):
+    """What a user types in two terminals: `hil serve`, then `flightsw run`."""
+    import json
+    import subprocess
+    import sys
+
+    from flightsw.config import dumps
+    from hil.benchrun import free_port
+
+    pose_port, board_port, tel_port = free_port(), free_port(), free_port()
+    cfg = with_overrides(default_config(), **{
+        "pose.bind": "127.0.0.1", "pose.port": pose_port, "actuator.kind": "udp",
+        "actuator.udp.port": board_port, "actuator.udp.rate_hz": 500.0,
+        "actuator.pwm_hz": 500.0, "actuator.min_on_time_s": 0.0,
+        "telemetry.port": tel_port})
+    path = tmp_path / "platform.toml"
+    path.write_text(dumps(cfg))
+    serve = subprocess.Popen(
+        [sys.executable, "-m", "hil", "serve", "--config", str(path), "--platform",
+         f"127.0.0.1:{pose_port}", "--transport", "udp", "--udp-port", str(board_port),
+         "--scenario", "perturbation", "--duration", "5", "--timing", "lockstep", "--json",
+         "--log", str(tmp_path / "shim.fswlog")], stdout=subprocess.PIPE, text=True)
+    try:
+        first = serve.stdout.readline()            # it says where the valves are expected
+        assert f"udp 127.0.0.1:{board_port}" in first and f"127.0.0.1:{pose_port}" in first
+        fly = subprocess.run([sys.executable, "-m", "flightsw", "run", "--config", str(path),
+                              "--clock", "lockstep", "--duration", "5", "--no-log", "--json",
+                              "--controller", "pd"],
+                             capture_output=True, text=True, timeout=120)
+        out, _ = serve.communicate(timeout=60)
+    finally:
+        if serve.poll() is None:
+            serve.kill()
+    flight = json.loads(fly.stdout)
+    assert fly.returncode == 0 and flight["ended"] and flight["clock"] == "lockstep"
+    shim = json.loads(out)
+    assert shim["ended"] == "duration" and shim["ticks"] == 2501
+    assert shim["frames"] >= 2502 and shim["bad_frames"] == 0
+    assert read_log(tmp_path / "shim.fswlog").records.shape[0] == 2501
