@@ -77,7 +77,8 @@ def bench_run(base: FlightConfig, scenario: Scenario, controller: str, *,
               seed: int = 0, latency_s: float = 0.0, drop: float = 0.0, dropouts=(),
               dropout_silent: bool = False, device: str | None = None,
               run_id: str | None = None, on_start=None, timeout_s: float | None = None,
-              progress=None, ports: tuple[int, int, int] | None = None) -> dict:
+              progress=None, ports: tuple[int, int, int] | None = None,
+              garbage: float = 0.0) -> dict:
     """Run one bench run; returns its summary (the ``--json`` document).
 
     ``ports``: (pose, telemetry, UDP board) ports to use instead of free ones picked
@@ -88,7 +89,8 @@ def bench_run(base: FlightConfig, scenario: Scenario, controller: str, *,
     out_dir.mkdir(parents=True, exist_ok=True)
     n = len(base.thrusters.nozzle)
     pose_port, tel_port, board_port = ports if ports else (free_port(), free_port(), 0)
-    board = Board(n, transport, framing, device=device, udp_port=board_port)
+    board = Board(n, transport, framing, device=device, udp_port=board_port,
+                  garbage=garbage, seed=seed)
     cfg = bench_config(base, transport=transport, framing=framing, board=board,
                        pose_port=pose_port, telemetry_port=tel_port, timing=timing,
                        valves=valves, pwm_hz=pwm_hz)
@@ -155,7 +157,8 @@ def bench_run(base: FlightConfig, scenario: Scenario, controller: str, *,
         "slips": flight.get("slips"), "lateness_p99_us": flight.get("lateness_p99_us"),
         "lateness_max_us": flight.get("lateness_max_us"),
         "frames": result.frames, "bad_frames": result.bad_frames,
-        "skipped_bytes": result.skipped_bytes, "watchdog_trips": result.watchdog_trips,
+        "skipped_bytes": result.skipped_bytes, "injected_bytes": board.injected_bytes,
+        "watchdog_trips": result.watchdog_trips,
         "poses_sent": result.poses_sent, "untracked_sent": result.untracked_sent,
         "flight_log": str(flight_logs / f"{run_id}.fswlog"), "shim_log": str(result.log),
         "flight_error": flight.get("error"),

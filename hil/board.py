@@ -35,7 +35,8 @@ class Board:
 
     def __init__(self, n: int, transport: str, framing: str = "checked", *,
                  device: str | None = None, baud: int = 115200, udp_port: int = 0,
-                 udp_host: str = "127.0.0.1", watchdog_s: float = 2.0):
+                 udp_host: str = "127.0.0.1", watchdog_s: float = 2.0,
+                 garbage: float = 0.0, seed: int = 0):
         if transport not in ("serial", "udp"):
             raise ValueError(f"Board: transport: expected 'serial' or 'udp', got {transport!r}")
         if transport == "udp" and framing != "checked":
@@ -50,6 +51,14 @@ class Board:
         self.last_seq: int | None = None
         self.last_frame_t: float | None = None
         self._reader = CheckedReader(n) if framing == "checked" else SpotReader()
+        # Fault injection (serial): with probability ``garbage`` per read, random bytes
+        # (a sync pattern among them) go in front of what was read, as line noise
+        # between frames would.
+        self.garbage = garbage
+        self.injected_bytes = 0
+        import random
+
+        self._rng = random.Random(seed)
         self._pty = None
         self._serial = None
         self.sock = None
@@ -94,11 +103,17 @@ class Board:
 
     def _read_bytes(self) -> bytes:
         try:
-            return os.read(self._fd, 65536)
+            data = os.read(self._fd, 65536)
         except (BlockingIOError, InterruptedError):
             return b""
         except OSError:          # the pty's other end closed (no writer yet, or gone)
             return b""
+        if self.garbage and data and self._rng.random() < self.garbage:
+            junk = bytes(self._rng.randrange(256) for _ in range(self._rng.randrange(1, 40)))
+            junk = junk[:len(junk) // 2] + b"\xa5\x5a\xaa" + junk[len(junk) // 2:]
+            self.injected_bytes += len(junk)
+            data = junk + data
+        return data
 
     def _udp_frames(self) -> list[ValveFrame]:
         """Over UDP a datagram is a frame: decoded on its own, a bad one counted."""

@@ -84,6 +84,8 @@ def _parser() -> argparse.ArgumentParser:
                        help="withhold poses from START for LENGTH seconds (repeatable)")
         q.add_argument("--dropout-silent", action="store_true",
                        help="send nothing in a dropout (real time; default: untracked)")
+        q.add_argument("--garbage", type=float, default=0.0, metavar="P",
+                       help="serial: probability per read of line noise before the bytes read")
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--json", action="store_true")
 
@@ -173,6 +175,8 @@ def _wire_common(args):
     _positive("noise-rad", args.noise_rad, strict=False)
     if not 0.0 <= args.drop < 1.0:
         raise ConfigError(f"--drop: expected a probability in [0, 1), got {args.drop!r}")
+    if not 0.0 <= args.garbage <= 1.0:
+        raise ConfigError(f"--garbage: expected a probability in [0, 1], got {args.garbage!r}")
     dropouts = []
     for d in args.dropout:
         a, _, b = d.partition(":")
@@ -198,7 +202,7 @@ def cmd_bench_run(args) -> int:
                         pwm_hz=args.pwm_hz, duration_s=args.duration, out_dir=out,
                         noise=noise, seed=args.seed, latency_s=args.latency, drop=args.drop,
                         dropouts=dropouts, dropout_silent=args.dropout_silent,
-                        device=args.device,
+                        device=args.device, garbage=args.garbage,
                         progress=lambda line: print(line, file=sys.stderr, flush=True))
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -228,7 +232,7 @@ def cmd_serve(args) -> int:
     if not host or not port.isdigit():
         raise ConfigError(f"--platform: expected HOST:PORT, got {args.platform!r}")
     board = Board(len(cfg.thrusters.nozzle), args.transport, args.framing, device=args.device,
-                  udp_port=args.udp_port)
+                  udp_port=args.udp_port, garbage=args.garbage, seed=args.seed)
     where = (f"serial {board.device} ({args.framing} framing)" if args.transport == "serial"
              else f"udp {board.address[0]}:{board.address[1]} (checked framing)")
     print(f"hil serve: valves on {where}; poses to {host}:{port}; {args.timing}, "

@@ -287,7 +287,11 @@ class Shim:
             if self._stop:
                 state["ended"] = "stopped"
                 return False
-            if k % 50 == 0 and k and not self.alive():
+            if k % 50 == 0 and k and state.get("t_dead") is None and not self.alive():
+                state["t_dead"] = t
+            # After the flight process has gone, fly on past the board's watchdog
+            # (a real board would), then stop.
+            if state.get("t_dead") is not None and t - state["t_dead"] > board.watchdog_s + 0.5:
                 state["ended"] = "flight ended"
                 return False
             board.poll(t)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import os
 import select
 import termios
+import time
 
 from .framed import FramedValves
 
@@ -39,6 +40,7 @@ class SerialValves(FramedValves):
             cfg.device, cfg.baud, timeout=0, write_timeout=0)
         self._fd = self.port.fileno()
         self._write = os.write
+        self._clock = time.perf_counter
         self._frame_mv = memoryview(self._frame.buffer)
         self._inflight = memoryview(bytearray(self._frame.size))  # a frame part-sent
         self._rest_off = 0          # where the unsent rest of it starts (0: none)
@@ -66,16 +68,19 @@ class SerialValves(FramedValves):
             return
         frame = self._frame
         frame.fill(command, command[self.n] >= 0.5)
-        tries = 0
+        give_up = 0.0
         while True:
             try:
                 sent = self._write(self._fd, frame.buffer)
                 break
             except BlockingIOError:
                 # A tty refuses a non-blocking write while another writer holds it,
-                # not only when it is full: try again at once, a few times.
-                tries += 1
-                if tries == 3:
+                # not only when it is full: try again for up to 0.3 ms (bounded;
+                # this path is taken only when the line is busy).
+                now = self._clock()
+                if give_up == 0.0:
+                    give_up = now + 3e-4
+                elif now > give_up:
                     self.counters[1] = self.counters[1] + 1.0
                     return
             except OSError:
@@ -91,8 +96,6 @@ class SerialValves(FramedValves):
             self.counters[1] = self.counters[1] + 1.0
 
     def _send_blocking(self, data, deadline: float) -> bool:
-        import time
-
         view = memoryview(data)
         while view:
             left = deadline - time.monotonic()
@@ -115,8 +118,6 @@ class SerialValves(FramedValves):
     def close(self) -> None:
         """Stale commands discarded, closed frames out and drained, port closed.
         Safe to call more than once."""
-        import time
-
         if self._closed:
             return
         try:

@@ -156,20 +156,32 @@ def test_sigkill_the_board_watchdog_closes_the_valves_after_2_s(tmp_path):
 
 
 def test_garbage_on_the_serial_line_is_skipped_and_counted(tmp_path):
-    """Another writer on the pseudo-terminal puts garbage between the frames; the
-    board resynchronises, counts it, and the run is as if nothing happened."""
+    """Line noise between the frames (the board's fault injection: random bytes, sync
+    patterns among them, in front of one read in five): the board resynchronises,
+    counts what it skipped, and the run is as if nothing happened."""
+    s = bench_run(default_config(), OFF, "sac", transport="serial", framing="checked",
+                  timing="lockstep", duration_s=40.0, out_dir=tmp_path, garbage=0.2, seed=3)
+    assert s["shim_ended"] == "duration" and s["flight_exit"] == 0
+    assert s["injected_bytes"] > 50_000
+    assert s["bad_frames"] > 1000 and s["skipped_bytes"] == s["injected_bytes"]
+    assert s["frames"] >= s["ticks"] + 1            # every frame: start-up and each tick
+    clean = run_scenario(default_config(), OFF, "sac", duration_s=40.0)
+    assert s["steady_max_mm"] == pytest.approx(clean.metrics.steady.max_mm, abs=0.05)
+
+
+def test_a_second_writer_on_the_line_costs_no_frame(tmp_path):
+    """Another process writing garbage to the pseudo-terminal: a tty refuses a
+    non-blocking write while another writer holds it, and the flight code tries again
+    rather than drop an answer (which would stall the lockstep)."""
     stop = threading.Event()
 
     def inject(proc, shim):
-        path = shim.board.device
-
         def run():
-            fd = os.open(path, os.O_WRONLY | os.O_NOCTTY)
+            fd = os.open(shim.board.device, os.O_WRONLY | os.O_NOCTTY)
             rng = np.random.default_rng(3)
             try:
                 while not stop.is_set():
-                    junk = bytes(rng.integers(0, 256, 23, dtype=np.uint8))
-                    os.write(fd, b"\xa5\x5a" + junk)      # even a sync to mislead it
+                    os.write(fd, b"\xa5\x5a" + bytes(rng.integers(0, 256, 23, dtype=np.uint8)))
                     time.sleep(0.01)
             finally:
                 os.close(fd)
@@ -178,14 +190,11 @@ def test_garbage_on_the_serial_line_is_skipped_and_counted(tmp_path):
 
     try:
         s = bench_run(default_config(), OFF, "sac", transport="serial", framing="checked",
-                      timing="lockstep", duration_s=40.0, out_dir=tmp_path, on_start=inject)
+                      timing="lockstep", duration_s=10.0, out_dir=tmp_path, on_start=inject)
     finally:
         stop.set()
-    assert s["shim_ended"] == "duration" and s["flight_exit"] == 0
-    assert s["bad_frames"] > 100 and s["skipped_bytes"] > 1000
-    assert s["frames"] >= s["ticks"] + 1            # every frame: start-up and each tick
-    clean = run_scenario(default_config(), OFF, "sac", duration_s=40.0)
-    assert s["steady_max_mm"] == pytest.approx(clean.metrics.steady.max_mm, abs=0.05)
+    assert s["bad_frames"] > 10
+    assert s["shim_ended"] == "duration" and s["flight_faults"] == []
 
 
 def test_hil_serve_and_flightsw_run_as_two_commands(tmp_path):
