@@ -4,6 +4,8 @@
     flightsw bench [--controller pd|sac] [--config FILE] [--ticks N] [--json]
     flightsw bench --loop [--seconds S] [--config FILE] [--json]
     flightsw valves-off [--config FILE]
+    flightsw daemon --config FILE   the platform service (systemd)
+    flightsw selftest               check this release
     flightsw log show FILE | flightsw log csv FILE [--out CSV]
     flightsw config show            print the shipped configuration (Table 4.1)
     flightsw config check FILE      validate a configuration file
@@ -47,6 +49,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="lockstep: one tick per pose of a simulator, on its time (hil serve)")
     r.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                    help="with --clock lockstep: seconds without a pose before SAFE (default 5)")
+    r.add_argument("--telemetry-token", type=int, default=0, metavar="N",
+                   help="the run's token in every live frame (the ground's, 0..2^32-1)")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
     b = sub.add_parser("bench", help="time the tick stage by stage, or the loop's lateness")
@@ -58,6 +62,10 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--seconds", type=float, default=10.0, help="with --loop: how long (default 10)")
     b.add_argument("--no-realtime", action="store_true", help="with --loop: skip the real-time set-up")
     b.add_argument("--json", action="store_true", help="print one JSON object")
+
+    d = sub.add_parser("daemon", help="the platform service: the ground's command link")
+    d.add_argument("--config", type=Path, required=True, help="daemon configuration (TOML)")
+    sub.add_parser("selftest", help="check this release: imports, configuration, a short flight")
 
     v = sub.add_parser("valves-off", help="drive every valve and the air bearing closed")
     v.add_argument("--config", type=Path, help="configuration (default: shipped)")
@@ -94,7 +102,8 @@ def cmd_run(args) -> int:
                     log_dir=False if args.no_log else args.log_dir, run_id=args.run_id,
                     realtime=not args.no_realtime and not lockstep, config_text=text,
                     clock="lockstep" if lockstep else None,
-                    lockstep_timeout_s=args.lockstep_timeout)
+                    lockstep_timeout_s=args.lockstep_timeout,
+                    telemetry_token=args.telemetry_token)
     summary = flight.run()
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
     if flight.error is not None:
@@ -120,6 +129,18 @@ def cmd_bench(args) -> int:
     result = run_bench(cfg, args.controller, ticks=args.ticks)
     print(json.dumps(result, indent=2) if args.json else format_bench(result))
     return 0
+
+
+def cmd_daemon(args) -> int:
+    from .daemon import main as daemon_main
+
+    return daemon_main(args.config)
+
+
+def cmd_selftest(args) -> int:
+    from .selftest import main as selftest_main
+
+    return selftest_main()
 
 
 def cmd_valves_off(args) -> int:
@@ -171,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return {"run": cmd_run, "bench": cmd_bench, "valves-off": cmd_valves_off,
-                "log": cmd_log, "config": cmd_config}[args.command](args)
+                "log": cmd_log, "config": cmd_config, "daemon": cmd_daemon,
+                "selftest": cmd_selftest}[args.command](args)
     except ConfigError as exc:
         print(f"flightsw: {exc}", file=sys.stderr)
         return 2

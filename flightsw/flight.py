@@ -6,8 +6,9 @@ Order matters and is fixed here:
 
 1. the actuator is made first: every valve driven closed before anything else;
 2. the pose socket, the telemetry, the pipeline and its monitor;
-3. signal handlers (SIGTERM, SIGINT: a SAFE request acted on at the next tick), the
-   real-time set-up, the GC paused;
+3. signal handlers (SIGTERM, SIGINT: a SAFE request acted on at the next tick;
+   SIGUSR1: an abort, the same with the abort fault), the real-time set-up, the GC
+   paused;
 4. the loop runs ARMED -> RUNNING -> SAFE (flightsw.safety);
 5. whatever ended it (normal end, a fault, a signal, an exception in the tick), the
    valves are closed, the log is flushed and fsynced, and a summary is returned.
@@ -66,7 +67,8 @@ class Flight:
                  duration_s: float | None = None, until_stopped: bool = False,
                  clock=None, actuator=None, poses=None, log_dir=None, live: bool = True,
                  realtime: bool = True, run_id: str | None = None,
-                 config_text: str | None = None, lockstep_timeout_s: float = 5.0):
+                 config_text: str | None = None, lockstep_timeout_s: float = 5.0,
+                 telemetry_token: int = 0):
         self.cfg = cfg
         # 1. Valves closed before anything else happens.
         self.actuator = actuator if actuator is not None else make_actuator(cfg)
@@ -86,8 +88,8 @@ class Flight:
                     cfg.pose, self.clock.capture_time)
             layout = RecordLayout(len(cfg.thrusters.nozzle))
             live_stream = (LiveStream(layout, cfg.telemetry.host, cfg.telemetry.port,
-                                      cfg.telemetry.rate_hz, cfg.loop.rate_hz)
-                           if live else None)
+                                      cfg.telemetry.rate_hz, cfg.loop.rate_hz,
+                                      telemetry_token) if live else None)
             self.log_path = None
             log = None
             if log_dir is not False:
@@ -147,9 +149,10 @@ class Flight:
         old = {}
 
         def on_signal(signum, frame):
-            self.monitor.request(Fault.SIGNAL)
+            # SIGUSR1 is the daemon's abort; SIGTERM and SIGINT are a stop from outside
+            self.monitor.request(Fault.ABORT if signum == signal.SIGUSR1 else Fault.SIGNAL)
 
-        for sig in (signal.SIGTERM, signal.SIGINT):
+        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
             try:
                 old[sig] = signal.signal(sig, on_signal)
             except ValueError:      # not the main thread: the owner handles signals

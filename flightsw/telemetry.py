@@ -59,9 +59,9 @@ class LiveStream:
     """The decimated live stream. ``write(record)`` every tick."""
 
     def __init__(self, layout: RecordLayout, host: str, port: int, rate_hz: float,
-                 loop_rate_hz: float):
+                 loop_rate_hz: float, token: int = 0):
         assert tuple(_LIVE_SOURCE) == LIVE_FIELDS
-        self.frame = LiveFrame(layout.n_nozzles)
+        self.frame = LiveFrame(layout.n_nozzles, token)
         self.address = (host, port)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setblocking(False)

@@ -375,18 +375,20 @@ class SpotReader(_Reader):
 
 # ----------------------------------------------------------------------------------
 # Live telemetry frame v1 (platform -> ground, UDP, one datagram per frame): a
-# msgpack map with four keys, in this order:
+# msgpack map with five keys, in this order:
 #
 #   "v": 1                     schema version (positive fixint)
 #   "q": u32                   frame sequence number, per run (msgpack uint 32, 0xce)
+#   "r": u32                   the run's token, given by the ground when it starts the
+#                              run (0 otherwise): frames of runs are told apart by it
 #   "n": u8                    number of valves
 #   "d": bin8                  (len(LIVE_FIELDS) + n) float32, little-endian:
 #                              LIVE_FIELDS in order, then the n valve duties (%)
 #
 # The layout is fixed by (v, n), so the ground decodes every frame on its own; a
 # frame of another version, a wrong length or that is not msgpack is counted and
-# dropped. A frame is 110 + 4n bytes; at most 256 (so that the size a send returns
-# is a cached small int): up to 36 valves.
+# dropped. A frame is 117 + 4n bytes; at most 256 (so that the size a send returns
+# is a cached small int): up to 34 valves.
 
 LIVE_VERSION = 1
 LIVE_FIELDS = (
@@ -404,7 +406,7 @@ LIVE_FIELDS = (
     "rx_accepted", "rx_rejected", "pose_missing",   # counts
     "sat_force",    # count
 )
-_LIVE_HEAD = 18     # bytes before the payload: map, "v", "q" (uint 32), "n", "d" (bin 8)
+_LIVE_HEAD = 25     # bytes before the payload: map, "v", "q" (u32), "r" (u32), "n", "d" (bin 8)
 _LIVE_SEQ = 7       # offset of the sequence number's first (most significant) byte
 
 
@@ -413,16 +415,19 @@ class LiveFrame:
     its payload (len(LIVE_FIELDS) + n values) that the caller fills; ``stamp()`` writes
     the next sequence number. Nothing here allocates per frame."""
 
-    def __init__(self, n_valves: int):
+    def __init__(self, n_valves: int, token: int = 0):
         count = len(LIVE_FIELDS) + n_valves
         payload = 4 * count
         if _LIVE_HEAD + payload > 256:
             raise ValueError(f"LiveFrame: n_valves: expected at most "
                              f"{(256 - _LIVE_HEAD) // 4 - len(LIVE_FIELDS)}, got {n_valves}")
+        if not 0 <= token < 2 ** 32:
+            raise ValueError(f"LiveFrame: token: expected an integer in [0, 2^32), got {token!r}")
         head = bytearray()
-        head += b"\x84"                       # fixmap, 4 entries
+        head += b"\x85"                       # fixmap, 5 entries
         head += b"\xa1v" + bytes([LIVE_VERSION])
         head += b"\xa1q" + b"\xce\x00\x00\x00\x00"
+        head += b"\xa1r" + b"\xce" + struct.pack(">I", token)
         head += b"\xa1n" + bytes([n_valves])
         head += b"\xa1d" + b"\xc4" + bytes([payload])
         assert len(head) == _LIVE_HEAD
@@ -455,7 +460,7 @@ class LiveFrame:
 
 
 def decode_live(data: bytes) -> dict | None:
-    """Decode a live frame into {"v", "q", "n", field: value..., "valves": [...]}, or None
+    """Decode a live frame into {"v", "q", "r", "n", field: value..., "valves": [...]}, or None
     if it is not a valid v1 frame (off the hot path)."""
     import msgpack
 
@@ -465,17 +470,18 @@ def decode_live(data: bytes) -> dict | None:
         return None
     if not isinstance(m, dict):
         return None
-    v, n, q, d = m.get("v"), m.get("n"), m.get("q"), m.get("d")
-    if not all(isinstance(x, int) and not isinstance(x, bool) for x in (v, n, q)):
+    v, n, q, r, d = m.get("v"), m.get("n"), m.get("q"), m.get("r"), m.get("d")
+    if not all(isinstance(x, int) and not isinstance(x, bool) for x in (v, n, q, r)):
         return None
-    if v != LIVE_VERSION or not 0 <= n <= 255 or not 0 <= q <= 0xFFFFFFFF:
+    if v != LIVE_VERSION or not 0 <= n <= 255 or not 0 <= q <= 0xFFFFFFFF \
+            or not 0 <= r <= 0xFFFFFFFF:
         return None
     if not isinstance(d, bytes):
         return None
     if len(d) != 4 * (len(LIVE_FIELDS) + n):
         return None
     vals = struct.unpack(f"<{len(LIVE_FIELDS) + n}f", d)
-    out = {"v": LIVE_VERSION, "q": q, "n": n}
+    out = {"v": LIVE_VERSION, "q": q, "r": r, "n": n}
     out.update(zip(LIVE_FIELDS, vals))
     out["valves"] = list(vals[len(LIVE_FIELDS):])
     return out

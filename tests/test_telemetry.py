@@ -138,7 +138,7 @@ def test_live_frames_decode_to_the_record():
     for q, raw in enumerate(frames, start=1):
         assert len(raw) < 256
         m = msgpack.unpackb(raw)
-        assert (m["v"], m["q"], m["n"]) == (1, q, 8)
+        assert (m["v"], m["q"], m["r"], m["n"]) == (1, q, 0, 8)
         d = decode_live(raw)
         k = 10 * (q - 1)
         assert d["t"] == pytest.approx(k * 0.002)
@@ -146,7 +146,7 @@ def test_live_frames_decode_to_the_record():
         assert d["late_us"] == pytest.approx(25.0)
         assert d["rx_rejected"] == 5.0
         assert d["valves"][3] == 42.5
-        assert len(d) == len(LIVE_FIELDS) + 4
+        assert len(d) == len(LIVE_FIELDS) + 5
     live.close()
     rx.close()
 

@@ -585,9 +585,9 @@ def test_spot_reader_never_raises_and_only_emits_plausible_frames(data):
 
 
 def test_live_frame_layout_and_sequence_carries():
-    frame = LiveFrame(8)
+    frame = LiveFrame(8, token=0xDEADBEEF)
     count = len(LIVE_FIELDS) + 8
-    assert frame.size == len(frame.buffer) == 18 + 4 * count < 256
+    assert frame.size == len(frame.buffer) == 25 + 4 * count < 256
     assert len(frame.values) == count
     values = [float(i) * 1.25 - 3.0 for i in range(count)]
     for i, v in enumerate(values):
@@ -600,12 +600,12 @@ def test_live_frame_layout_and_sequence_carries():
         if q in checkpoints:
             data = bytes(frame.buffer)
             m = msgpack.unpackb(data, raw=False)
-            assert list(m) == ["v", "q", "n", "d"]
-            assert m["v"] == 1 and m["q"] == q and m["n"] == 8
+            assert list(m) == ["v", "q", "r", "n", "d"]
+            assert m["v"] == 1 and m["q"] == q and m["n"] == 8 and m["r"] == 0xDEADBEEF
             assert isinstance(m["d"], bytes) and len(m["d"]) == 4 * count
             assert list(struct.unpack(f"<{count}f", m["d"])) == [f32(v) for v in values]
             d = decode_live(data)
-            assert d["v"] == 1 and d["q"] == q and d["n"] == 8
+            assert d["v"] == 1 and d["q"] == q and d["n"] == 8 and d["r"] == 0xDEADBEEF
             for name, v in zip(LIVE_FIELDS, values):
                 assert d[name] == f32(v)
             assert d["valves"] == [f32(v) for v in values[len(LIVE_FIELDS):]]
@@ -618,7 +618,8 @@ def test_live_frame_bytes_written_out_by_hand():
         frame.values[i] = i
     frame.stamp()
     frame.stamp()
-    expected = (b"\x84" + b"\xa1v\x01" + b"\xa1q\xce" + (2).to_bytes(4, "big")
+    expected = (b"\x85" + b"\xa1v\x01" + b"\xa1q\xce" + (2).to_bytes(4, "big")
+                + b"\xa1r\xce" + (0).to_bytes(4, "big")
                 + b"\xa1n\x08" + b"\xa1d\xc4" + bytes([4 * count])
                 + struct.pack(f"<{count}f", *range(count)))
     assert bytes(frame.buffer) == expected
@@ -640,10 +641,12 @@ def test_live_frame_upper_carries():
 
 
 def test_live_frame_valve_bounds():
-    assert LiveFrame(1).size == 18 + 4 * (len(LIVE_FIELDS) + 1)
-    assert LiveFrame(28).size < 256
-    with pytest.raises(ValueError, match="n_valves"):
-        LiveFrame(255 // 4 - len(LIVE_FIELDS) + 1)
+    assert LiveFrame(1).size == 25 + 4 * (len(LIVE_FIELDS) + 1)
+    assert LiveFrame(34).size <= 256
+    with pytest.raises(ValueError, match=r"^LiveFrame: n_valves: expected at most 34, got 35$"):
+        LiveFrame(35)
+    with pytest.raises(ValueError, match="token"):
+        LiveFrame(8, token=2 ** 32)
 
 
 def _live_payload(n: int, count: int | None = None) -> bytes:
@@ -659,16 +662,18 @@ def test_decode_live_rejects_bad_frames():
     bad = [
         b"", b"\x00", b"\xc1", good[:-1], good + b"\x00", good[1:],
         good[:3] + b"\x02" + good[4:],                                  # version 2
-        msgpack.packb({"v": 2, "q": 1, "n": 8, "d": _live_payload(8)}),
-        msgpack.packb({"v": 0, "q": 1, "n": 8, "d": _live_payload(8)}),
-        msgpack.packb({"q": 1, "n": 8, "d": _live_payload(8)}),
-        msgpack.packb({"v": 1, "q": 1, "n": 8, "d": _live_payload(8, 30)}),   # short
-        msgpack.packb({"v": 1, "q": 1, "n": 8, "d": _live_payload(8, 32)}),   # long
-        msgpack.packb({"v": 1, "q": 1, "n": 7, "d": _live_payload(8)}),
-        msgpack.packb({"v": 1, "q": 1, "n": 8, "d": "not bytes"}),
-        msgpack.packb({"v": 1, "q": "1", "n": 8, "d": _live_payload(8)}),
-        msgpack.packb({"v": 1, "q": 1, "n": 8.0, "d": _live_payload(8)}),
-        msgpack.packb({"v": 1, "q": 1, "n": None, "d": _live_payload(8)}),
+        msgpack.packb({"v": 2, "q": 1, "r": 0, "n": 8, "d": _live_payload(8)}),
+        msgpack.packb({"v": 0, "q": 1, "r": 0, "n": 8, "d": _live_payload(8)}),
+        msgpack.packb({"q": 1, "r": 0, "n": 8, "d": _live_payload(8)}),
+        msgpack.packb({"v": 1, "q": 1, "n": 8, "d": _live_payload(8)}),         # no token
+        msgpack.packb({"v": 1, "q": 1, "r": -1, "n": 8, "d": _live_payload(8)}),
+        msgpack.packb({"v": 1, "q": 1, "r": 0, "n": 8, "d": _live_payload(8, 30)}),   # short
+        msgpack.packb({"v": 1, "q": 1, "r": 0, "n": 8, "d": _live_payload(8, 32)}),   # long
+        msgpack.packb({"v": 1, "q": 1, "r": 0, "n": 7, "d": _live_payload(8)}),
+        msgpack.packb({"v": 1, "q": 1, "r": 0, "n": 8, "d": "not bytes"}),
+        msgpack.packb({"v": 1, "q": "1", "r": 0, "n": 8, "d": _live_payload(8)}),
+        msgpack.packb({"v": 1, "q": 1, "r": 0, "n": 8.0, "d": _live_payload(8)}),
+        msgpack.packb({"v": 1, "q": 1, "r": 0, "n": None, "d": _live_payload(8)}),
         msgpack.packb([1, 1, 8, _live_payload(8)]),
         msgpack.packb(1),
         pack_pose(1, 1, 0.0, 0.0, 0.0, 0.0),
@@ -679,10 +684,10 @@ def test_decode_live_rejects_bad_frames():
 
 
 @pytest.mark.parametrize("header", [
-    {"v": 1, "q": 1, "n": -1},
-    {"v": 1, "q": 1, "n": -23},
-    {"v": True, "q": 1, "n": 8},
-    {"v": 1, "q": -1, "n": 8},
+    {"v": 1, "q": 1, "r": 0, "n": -1},
+    {"v": 1, "q": 1, "r": 0, "n": -23},
+    {"v": True, "q": 1, "r": 0, "n": 8},
+    {"v": 1, "q": -1, "r": 0, "n": 8},
 ])
 def test_decode_live_rejects_out_of_range_header(header):
     n = header["n"]
@@ -702,7 +707,7 @@ def test_decode_live_never_raises_on_bytes(data):
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.dictionaries(st.sampled_from(["v", "q", "n", "d", "x"]),
+@given(st.dictionaries(st.sampled_from(["v", "q", "r", "n", "d", "x"]),
                        st.one_of(st.integers(-2**40, 2**40), st.binary(max_size=200),
                                  st.floats(), st.text(max_size=3), st.none(),
                                  st.lists(st.integers(-2**63, 2**64 - 1), max_size=3))))
