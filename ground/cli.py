@@ -1,25 +1,358 @@
-"""``ground``: the ground-station command line.
+"""``ground``: the ground station's command line.
 
-The command link to the platforms, deploys, runs, live telemetry and log collection
-arrive with the ground daemon; until then the command reports its version only.
+    ground daemon --config FILE          the ground station's service
+    ground keygen [--out FILE]           a new pre-shared key (64 hex digits)
+    ground platforms | runs
+    ground status PLATFORM | releases PLATFORM | rollback PLATFORM | abort PLATFORM
+    ground deploy PLATFORM [WHEEL]       (a wheel of this checkout when none is given)
+    ground run PLATFORM --controller pd|sac [--scenario NAME] [--duration S]
+               [--config FLIGHT.toml] [--wait]
+    ground watch PLATFORM [--once] [--interval S]
+    ground logs list PLATFORM | ground logs fetch RUN
+    ground report RUN [--figures]
+
+Every command but ``daemon``, ``keygen`` and ``report`` talks to the daemon over its
+Unix socket. ``--config`` (default ``$FLIGHTSW_GROUND_CONFIG`` or
+/etc/flightsw/ground.toml) says where that is. ``--json`` prints the answer as one
+JSON document. Exit status: 0 on success; 1 when the operation failed (the reason in
+one line on stderr); 2 for a usage or configuration error.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import socket
+import subprocess
 import sys
+import tempfile
+import time
+from pathlib import Path
 
 from flightsw import __version__
+from flightsw.config import ConfigError
 
 __all__ = ["main"]
 
+DEFAULT_CONFIG = "/etc/flightsw/ground.toml"
 
-def main(argv: list[str] | None = None) -> int:
+
+class Failed(Exception):
+    """The operation failed: exit 1 with this reason."""
+
+
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ground", description="Ground station for flightsw platforms.")
     p.add_argument("--version", action="version", version=f"ground (flightsw) {__version__}")
-    p.parse_args(argv)
-    p.print_help()
+    p.add_argument("--config", type=Path,
+                   default=Path(os.environ.get("FLIGHTSW_GROUND_CONFIG", DEFAULT_CONFIG)),
+                   help=f"ground configuration (default: $FLIGHTSW_GROUND_CONFIG or {DEFAULT_CONFIG})")
+    p.add_argument("--json", action="store_true", help="print the answer as JSON")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub.add_parser("daemon", help="run the ground station's service")
+    k = sub.add_parser("keygen", help="a new pre-shared key for a platform")
+    k.add_argument("--out", type=Path, help="write it here (mode 0600) instead of printing")
+    sub.add_parser("platforms", help="the platforms and their links")
+    sub.add_parser("runs", help="the runs on record")
+    for name, helptext in (("status", "a platform's state, release and health"),
+                           ("releases", "the builds installed on a platform"),
+                           ("rollback", "back to the previous build that passed its selftest"),
+                           ("abort", "end the running run: SAFE, valves closed")):
+        sp = sub.add_parser(name, help=helptext)
+        sp.add_argument("platform")
+    d = sub.add_parser("deploy", help="send a build, selftest it, switch to it")
+    d.add_argument("platform")
+    d.add_argument("wheel", nargs="?", type=Path, help="default: build one of this checkout")
+    r = sub.add_parser("run", help="start a run")
+    r.add_argument("platform")
+    r.add_argument("--controller", choices=("pd", "sac"), required=True)
+    r.add_argument("--scenario", default="", help="what was set up (recorded with the run)")
+    r.add_argument("--duration", type=float, metavar="S")
+    r.add_argument("--flight-config", type=Path, metavar="FILE",
+                   help="the flight configuration (default: the platform's in the ground config)")
+    r.add_argument("--wait", action="store_true", help="until the run ends and its log is in")
+    w = sub.add_parser("watch", help="the live telemetry of a platform")
+    w.add_argument("platform")
+    w.add_argument("--once", action="store_true", help="one reading, then exit")
+    w.add_argument("--interval", type=float, default=0.2, help="refresh period, s")
+    lg = sub.add_parser("logs", help="onboard logs")
+    lsub = lg.add_subparsers(dest="action", required=True, metavar="ACTION")
+    ll = lsub.add_parser("list", help="the logs on a platform")
+    ll.add_argument("platform")
+    lf = lsub.add_parser("fetch", help="collect (or finish collecting) a run's log")
+    lf.add_argument("run")
+    rp = sub.add_parser("report", help="the metrics of a collected run")
+    rp.add_argument("run")
+    rp.add_argument("--figures", action="store_true", help="also draw them (matplotlib)")
+    return p
+
+
+# -- talking to the daemon ------------------------------------------------------------
+
+def _ground_config(args):
+    from .config import load_ground_config
+
+    return load_ground_config(args.config)
+
+
+def call(args, op: str, **params) -> dict:
+    cfg = _ground_config(args)
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        s.connect(cfg.ground.socket)
+    except OSError as exc:
+        raise Failed(f"the ground daemon is not running ({cfg.ground.socket}: "
+                     f"{exc.strerror})") from None
+    with s, s.makefile("rwb") as f:
+        f.write((json.dumps({"op": op, **params}) + "\n").encode())
+        f.flush()
+        for line in f:
+            msg = json.loads(line)
+            if "progress" in msg:
+                _progress(msg, args)
+                continue
+            if not msg.get("ok"):
+                raise Failed(msg.get("error") or "failed")
+            return msg
+    raise Failed("the ground daemon closed the connection")
+
+
+def _progress(msg: dict, args) -> None:
+    if args.json:
+        return
+    if "total" in msg:
+        pct = 100.0 * msg["done"] / max(1, msg["total"])
+        print(f"\r{msg['progress']}: {msg['done']}/{msg['total']} bytes ({pct:.0f} %)",
+              end="", file=sys.stderr, flush=True)
+        if msg["done"] >= msg["total"]:
+            print(file=sys.stderr)
+    else:
+        print(f"{msg['progress']}: {msg.get('detail') or msg.get('run', '')}", file=sys.stderr)
+
+
+def _out(args, obj, text: str) -> None:
+    print(json.dumps(obj, indent=2) if args.json else text)
+
+
+# -- commands ---------------------------------------------------------------------------
+
+def cmd_keygen(args) -> int:
+    from flightsw.link import new_key
+
+    key = new_key().hex()
+    if args.out is None:
+        print(key)
+        return 0
+    fd = os.open(args.out, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(key + "\n")
+    print(f"key written to {args.out}", file=sys.stderr)
     return 0
+
+
+def cmd_platforms(args) -> int:
+    r = call(args, "platforms")
+    lines = [f"{p['name']:<12}{p['address']:<24}"
+             + ("connected" if p["connected"] else f"not connected ({p['error']})")
+             for p in r["platforms"]]
+    _out(args, r["platforms"], "\n".join(lines) or "no platforms configured")
+    return 0
+
+
+def cmd_status(args) -> int:
+    r = call(args, "status", platform=args.platform)
+    h = r["health"]
+    run = r["run"]
+    last = r["last_run"]
+    temp = f"{h['cpu_temp_c']:.1f} C" if h.get("cpu_temp_c") is not None else "n/a"
+    text = "\n".join([
+        f"{r['platform']}: {r['state']}, release {r['release'] or '(none deployed)'}",
+        f"  run: {run['run'] if run else '-'}; last run: "
+        + (f"{last['run']} (exit {last['exit']})" if last else "-"),
+        f"  health: cpu {temp}, load {h['load'][0]:.2f}, disk free "
+        f"{h['disk_free_bytes'] / 1e9:.1f} GB, clock {time.strftime('%H:%M:%S', time.gmtime(h['time_unix']))} UTC "
+        f"({h['time_unix'] - time.time():+.3f} s from here)",
+    ])
+    _out(args, r, text)
+    return 0
+
+
+def cmd_releases(args) -> int:
+    r = call(args, "releases", platform=args.platform)
+    lines = [f"{'*' if x['current'] else ' '} {x['id']:<30}{x['installed_utc'][:19]}  "
+             f"selftest {'passed' if x['selftest']['ok'] else 'FAILED'}" for x in r["releases"]]
+    _out(args, r, "\n".join(lines) or "no releases")
+    return 0
+
+
+def cmd_rollback(args) -> int:
+    r = call(args, "rollback", platform=args.platform)
+    _out(args, r, f"{args.platform}: current release {r['current']}")
+    return 0
+
+
+def cmd_abort(args) -> int:
+    r = call(args, "abort", platform=args.platform)
+    _out(args, r, f"{args.platform}: run {r['run']} aborted")
+    return 0
+
+
+def find_checkout(start: Path) -> Path | None:
+    import tomllib
+
+    for d in [start, *start.parents]:
+        p = d / "pyproject.toml"
+        if p.is_file():
+            try:
+                if tomllib.loads(p.read_text()).get("project", {}).get("name") == "flightsw":
+                    return d
+            except (OSError, tomllib.TOMLDecodeError):
+                pass
+    return None
+
+
+def build_wheel(checkout: Path, out: Path) -> Path:
+    """A wheel of ``checkout`` in ``out``: with this environment's setuptools if it
+    can build wheels (no network), else in pip's isolated build environment."""
+    base = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out)]
+    p = subprocess.run(base + ["--no-build-isolation", str(checkout)], capture_output=True,
+                       text=True)
+    if p.returncode != 0:
+        p = subprocess.run(base + [str(checkout)], capture_output=True, text=True)
+    wheels = sorted(out.glob("flightsw-*.whl"))
+    if p.returncode != 0 or not wheels:
+        raise Failed(f"building a wheel of {checkout} failed: "
+                     f"{(p.stderr or p.stdout).strip().splitlines()[-1:]}")
+    return wheels[-1]
+
+
+def cmd_deploy(args) -> int:
+    wheel = args.wheel
+    tmp = None
+    if wheel is None:
+        checkout = find_checkout(Path.cwd())
+        if checkout is None:
+            raise Failed("no wheel given and no flightsw checkout here to build one")
+        tmp = tempfile.TemporaryDirectory()
+        print(f"building a wheel of {checkout} ...", file=sys.stderr)
+        wheel = build_wheel(checkout, Path(tmp.name))
+    elif not wheel.is_file():
+        raise ConfigError(f"{wheel}: expected a wheel file, got nothing there")
+    try:
+        r = call(args, "deploy", platform=args.platform, wheel=str(wheel.resolve()))
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    _out(args, r, f"{args.platform}: release {r['release']} installed, selftest passed, "
+                  f"current ({r['seconds']:.1f} s)")
+    return 0
+
+
+def cmd_run(args) -> int:
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError(f"--duration: expected a number > 0, got {args.duration!r}")
+    r = call(args, "run", platform=args.platform, controller=args.controller,
+             scenario=args.scenario, duration=args.duration,
+             config=str(args.flight_config.resolve()) if args.flight_config else None,
+             wait=args.wait)
+    if args.wait:
+        live = r.get("live") or {}
+        _out(args, r, f"run {r['run']}: {r['state']}, exit {r.get('exit')}; log "
+                      f"{(r.get('log') or {}).get('size', 0)} bytes collected; live frames "
+                      f"{live.get('frames', 0)} ({live.get('lost', 0)} lost)")
+        if r.get("exit") not in (0, None):
+            raise Failed(f"run {r['run']} ended with exit {r.get('exit')}")
+    else:
+        _out(args, r, f"run {r['run']} started on {args.platform} (release {r.get('release')})")
+    return 0
+
+
+def _watch_line(r: dict) -> str:
+    f = r.get("frame")
+    if not f:
+        return "no live telemetry yet"
+    states = {0: "idle", 1: "armed", 2: "running", 3: "safe"}
+    from flightsw.safety import Fault
+
+    valves = " ".join(f"{v:5.1f}" for v in f["valves"])
+    live = r.get("live") or {}
+    return (f"{r['run']}  t {f['t']:7.2f} s  {states.get(int(f['state']), '?'):<7} "
+            f"faults {','.join(Fault.names(int(f['faults']))) or '-'}  "
+            f"x {f['x']:.4f} y {f['y']:.4f} th {f['theta']:+.3f}  "
+            f"err {f['track_err'] * 1000:6.2f} mm  slips {int(f['slips'])}  "
+            f"valves [{valves}]  lost {live.get('lost', 0)}")
+
+
+def cmd_watch(args) -> int:
+    while True:
+        r = call(args, "watch", platform=args.platform)
+        if args.json:
+            print(json.dumps(r), flush=True)
+        else:
+            print("\r" + _watch_line(r) if not args.once else _watch_line(r),
+                  end="" if not args.once else "\n", flush=True)
+        if args.once:
+            return 0
+        time.sleep(args.interval)
+
+
+def cmd_runs(args) -> int:
+    r = call(args, "runs")
+    lines = [f"{m['run']:<40}{m['platform']:<10}{m['controller']:<5}{m['state']:<10}"
+             f"{m.get('scenario', '')}" for m in r["runs"]]
+    _out(args, r["runs"], "\n".join(lines) or "no runs on record")
+    return 0
+
+
+def cmd_logs(args) -> int:
+    if args.action == "list":
+        r = call(args, "logs", platform=args.platform)
+        _out(args, r["logs"], "\n".join(f"{x['run']:<40}{x['size']:>12} bytes"
+                                        for x in r["logs"]) or "no logs")
+        return 0
+    r = call(args, "fetch", run=args.run)
+    _out(args, r, f"{args.run}: {r['log']['size']} bytes, sha256 {r['log']['sha256']}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import report
+
+    cfg = _ground_config(args)
+    r = report(Path(cfg.ground.runs_dir) / args.run, figures=args.figures)
+    from .report import format_report
+
+    _out(args, r, format_report(r))
+    return 0
+
+
+def cmd_daemon(args) -> int:
+    from .daemon import main as daemon_main
+
+    return daemon_main(str(args.config))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    handlers = {"daemon": cmd_daemon, "keygen": cmd_keygen, "platforms": cmd_platforms,
+                "status": cmd_status, "releases": cmd_releases, "rollback": cmd_rollback,
+                "abort": cmd_abort, "deploy": cmd_deploy, "run": cmd_run, "watch": cmd_watch,
+                "runs": cmd_runs, "logs": cmd_logs, "report": cmd_report}
+    try:
+        return handlers[args.command](args)
+    except ConfigError as exc:
+        print(f"ground: {exc}", file=sys.stderr)
+        return 2
+    except Failed as exc:
+        print(f"ground: {exc}", file=sys.stderr)
+        return 1
+    except FileExistsError as exc:
+        print(f"ground: {exc.filename}: exists already", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -100,6 +100,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="where the pose packets go (the flight config's pose.port)")
     sv.add_argument("--udp-port", type=int, default=0, help="with --transport udp: the board's port")
     sv.add_argument("--log", type=Path, help="the shim's log (true state every tick)")
+    sv.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
+                    help="lockstep: how long to wait for the flight process (default 60)")
 
     sub.add_parser("scenarios", help="list the shipped scenarios")
     return p
@@ -240,7 +242,7 @@ def cmd_serve(args) -> int:
     shim = Shim(cfg, scen, board, (host, int(port)), timing=args.timing, valves=args.valves,
                 duration_s=args.duration, latency_s=args.latency, noise=noise, drop=args.drop,
                 dropouts=dropouts, dropout_silent=args.dropout_silent, seed=args.seed,
-                log=args.log)
+                log=args.log, start_timeout_s=args.start_timeout)
     signal.signal(signal.SIGTERM, lambda *a: shim.stop())
     signal.signal(signal.SIGINT, lambda *a: shim.stop())
     try:

@@ -122,7 +122,8 @@ class Shim:
                  latency_s: float = 0.0, noise: PoseNoise | None = None, drop: float = 0.0,
                  dropouts=(), dropout_silent: bool = False, seed: int = 0,
                  log: str | Path | None = None, answer_timeout_s: float = 10.0,
-                 alive: Callable[[], bool] | None = None, substeps: int | None = None):
+                 alive: Callable[[], bool] | None = None, substeps: int | None = None,
+                 start_timeout_s: float = 60.0):
         if timing not in ("lockstep", "realtime"):
             raise ValueError(f"Shim: timing: expected 'lockstep' or 'realtime', got {timing!r}")
         self.cfg = cfg
@@ -146,6 +147,7 @@ class Shim:
         self.layout = ShimLayout(board.n)
         self.log_path = Path(log) if log is not None else None
         self.answer_timeout = answer_timeout_s
+        self.start_timeout = start_timeout_s
         self.alive = alive or (lambda: True)
         self._stop = False
 
@@ -218,10 +220,11 @@ class Shim:
                           untracked_sent=self.relay.untracked, log=self.log_path,
                           valves=values[:, 16:])
 
-    def _wait_answer(self, before: int, t: float, resend: bool) -> bool:
+    def _wait_answer(self, before: int, t: float, resend: bool,
+                     timeout: float | None = None) -> bool:
         """Lockstep: wait for a frame beyond the first ``before``; True if one came."""
         board = self.board
-        deadline = time.monotonic() + self.answer_timeout
+        deadline = time.monotonic() + (self.answer_timeout if timeout is None else timeout)
         next_resend = time.monotonic() + 0.05
         quiet = 0
         while board.frames <= before:
@@ -250,7 +253,7 @@ class Shim:
         plant = self.plant
         dt = self.dt
         # The flight process is up once its actuator has sent the closed frame.
-        if not self._wait_answer(0, 0.0, resend=False):
+        if not self._wait_answer(0, 0.0, resend=False, timeout=self.start_timeout):
             return 0, "no frame from the flight code"
         k = 0
         while k < n_ticks:
