@@ -239,11 +239,15 @@ def cmd_deploy(args) -> int:
         wheel = build_wheel(checkout, Path(tmp.name))
     elif not wheel.is_file():
         raise ConfigError(f"{wheel}: expected a wheel file, got nothing there")
+    import base64
+
     try:
-        r = call(args, "deploy", platform=args.platform, wheel=str(wheel.resolve()))
+        data = wheel.read_bytes()
     finally:
         if tmp is not None:
             tmp.cleanup()
+    r = call(args, "deploy", platform=args.platform, name=wheel.name,
+             wheel_b64=base64.b64encode(data).decode("ascii"))
     _out(args, r, f"{args.platform}: release {r['release']} installed, selftest passed, "
                   f"current ({r['seconds']:.1f} s)")
     return 0
@@ -252,10 +256,15 @@ def cmd_deploy(args) -> int:
 def cmd_run(args) -> int:
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration: expected a number > 0, got {args.duration!r}")
+    text = None
+    if args.flight_config is not None:
+        try:
+            text = args.flight_config.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"{args.flight_config}: expected a readable file, got: "
+                              f"{exc.strerror}") from None
     r = call(args, "run", platform=args.platform, controller=args.controller,
-             scenario=args.scenario, duration=args.duration,
-             config=str(args.flight_config.resolve()) if args.flight_config else None,
-             wait=args.wait)
+             scenario=args.scenario, duration=args.duration, config_text=text, wait=args.wait)
     if args.wait:
         live = r.get("live") or {}
         _out(args, r, f"run {r['run']}: {r['state']}, exit {r.get('exit')}; log "

@@ -34,7 +34,7 @@ import struct
 import time
 from pathlib import Path
 
-from flightsw.config import ConfigError, dumps, load_config, with_overrides
+from flightsw.config import ConfigError, dumps, load_config, load_config_text, with_overrides
 from flightsw.link import LinkError, client_handshake, read_key
 from flightsw.sdnotify import notify, watchdog_interval
 from flightsw.wire import decode_live
@@ -207,7 +207,9 @@ class GroundDaemon:
         path.parent.mkdir(parents=True, exist_ok=True)
         if path.exists() or path.is_socket():
             path.unlink()
-        self._server = await asyncio.start_unix_server(self._client, path=str(path))
+        # A request is one JSON line; a deploy's carries the wheel (base64).
+        self._server = await asyncio.start_unix_server(self._client, path=str(path),
+                                                       limit=128 << 20)
         os.chmod(path, 0o660)
         for folder in sorted(self.runs_dir.iterdir()):
             if (folder / "run.json").is_file():
@@ -258,10 +260,12 @@ class GroundDaemon:
         return name
 
     async def start_run(self, platform: str, controller: str, scenario: str,
-                        duration: float | None, config_path: str | None) -> dict:
+                        duration: float | None, config_text: str | None) -> dict:
+        """``config_text``: a flight configuration to use instead of the platform's."""
         link = self.links[platform]
         entry = link.entry
-        cfg = load_config(config_path or entry.config)
+        cfg = (load_config_text(config_text, source="--flight-config") if config_text
+               else load_config(entry.config))
         if link.link is None:
             try:
                 await asyncio.wait_for(link.connected.wait(), 5.0)
@@ -416,12 +420,15 @@ class GroundDaemon:
     async def op_rollback(self, say, platform: str) -> dict:
         return await self._link(platform).call({"cmd": "rollback"}, timeout=300)
 
-    async def op_deploy(self, say, platform: str, wheel: str) -> dict:
+    async def op_deploy(self, say, platform: str, name: str, wheel_b64: str) -> dict:
+        """The CLI sends the wheel itself (base64): the service may not see its files."""
+        import base64
+
         link = self._link(platform)
-        data = Path(wheel).read_bytes()
+        data = base64.b64decode(wheel_b64)
         sha = hashlib.sha256(data).hexdigest()
         t0 = time.perf_counter()
-        r = await link.call({"cmd": "deploy_begin", "name": Path(wheel).name,
+        r = await link.call({"cmd": "deploy_begin", "name": Path(name).name,
                              "size": len(data), "sha256": sha})
         if not r.get("ok"):
             return r
@@ -439,10 +446,10 @@ class GroundDaemon:
         return r
 
     async def op_run(self, say, platform: str, controller: str, scenario: str = "",
-                     duration: float | None = None, config: str | None = None,
+                     duration: float | None = None, config_text: str | None = None,
                      wait: bool = False) -> dict:
         self._link(platform)
-        r = await self.start_run(platform, controller, scenario, duration, config)
+        r = await self.start_run(platform, controller, scenario, duration, config_text)
         if not r.get("ok") or not wait:
             return r
         rec = self.runs[r["run"]]

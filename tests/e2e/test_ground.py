@@ -1,0 +1,217 @@
+"""The ground station and the platform daemon, end to end on loopback: real daemons,
+`hil serve` in lockstep standing in for the hardware, and the `ground` CLI."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from flightsw.config import default_config
+from flightsw.telemetry import read_log
+from hil.runner import run_scenario
+from hil.scenario import builtin_scenarios
+
+from station import Station, checkout_wheel, wait_for
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def wheels(tmp_path_factory):
+    """A wheel of the checkout, and one of a copy whose selftest fails."""
+    out = tmp_path_factory.mktemp("wheels")
+    good = checkout_wheel(out / "good")
+    src = Path(__file__).resolve().parents[2]
+    broken = out / "broken-src"
+    shutil.copytree(src, broken, ignore=shutil.ignore_patterns(
+        ".git", ".venv*", "hil-results", "*.egg-info", "build", "__pycache__"))
+    st = broken / "flightsw" / "selftest.py"
+    st.write_text(st.read_text().replace('    check("imports", imports)',
+                                         '    check("imports", imports)\n'
+                                         '    check("broken", lambda: 1 / 0)'))
+    pp = broken / "pyproject.toml"
+    pp.write_text(pp.read_text().replace('version = "0.1.0"', 'version = "0.1.0.post1"'))
+    bad = checkout_wheel(out / "bad", broken)
+    return good, bad
+
+
+@pytest.fixture
+def station(tmp_path):
+    s = Station(tmp_path).start()
+    yield s
+    s.stop()
+
+
+def test_deploy_run_collect_report(station, wheels):
+    good, _ = wheels
+    code, out, err = station.ground("deploy", "red", str(good))
+    assert "selftest passed" in out and "upload" in err
+    status = json.loads(station.ground("--json", "status", "red")[1])
+    assert status["release"].startswith("0.1.0-") and status["state"] == "idle"
+    serve = station.platforms["red"].serve("off-nominal", 60.0)
+    code, out, _ = station.ground("--json", "run", "red", "--controller", "sac",
+                                  "--scenario", "off-nominal", "--duration", "60", "--wait")
+    r = json.loads(out)
+    assert r["state"] == "collected" and r["exit"] == 0
+    run = r["run"]
+    shim = json.loads(serve.communicate(timeout=60)[0])
+    assert shim["ended"] == "duration" and shim["bad_frames"] == 0
+    # the log collected by itself, byte for byte the platform's
+    ours = station.runs / run / "flight.fswlog"
+    theirs = station.platforms["red"].root / "runs" / run / f"{run}.fswlog"
+    assert hashlib.sha256(ours.read_bytes()).hexdigest() == \
+        hashlib.sha256(theirs.read_bytes()).hexdigest() == r["log"]["sha256"]
+    # the report against the in-process runner
+    rep = json.loads(station.ground("--json", "report", run)[1])
+    clean = run_scenario(default_config(), builtin_scenarios()["off-nominal"], "sac",
+                         duration_s=60.0)
+    assert abs(rep["steady_max_mm"] - clean.metrics.steady.max_mm) <= 0.5
+    assert rep["faults"] == [] and rep["release"] == status["release"]
+    # what the run record holds
+    meta = json.loads((station.runs / run / "run.json").read_text())
+    assert meta["scenario"] == "off-nominal" and meta["live"]["frames"] > 2500
+    assert meta["live"]["lost"] == 0
+    assert (station.runs / run / "config.toml").read_text().count("[pose]") == 1
+    runs = json.loads(station.ground("--json", "runs")[1])
+    assert [m["run"] for m in runs] == [run]
+
+
+def test_a_failed_selftest_is_rolled_back(station, wheels):
+    good, bad = wheels
+    station.ground("deploy", "red", str(good))
+    code, out, err = station.ground("deploy", "red", str(bad), check=False)
+    assert code == 1 and "selftest failed; rolled back" in err
+    rel = json.loads(station.ground("--json", "releases", "red")[1])
+    assert [r["version"] for r in rel["releases"]] == ["0.1.0", "0.1.0.post1"]
+    assert [r["selftest"]["ok"] for r in rel["releases"]] == [True, False]
+    assert rel["current"] == rel["releases"][0]["id"]
+    # the earlier release still runs
+    station.platforms["red"].serve("nominal", 5.0)
+    r = json.loads(station.ground("--json", "run", "red", "--controller", "pd",
+                                  "--duration", "5", "--wait")[1])
+    assert r["exit"] == 0 and r["state"] == "collected"
+    meta = json.loads((station.runs / r["run"] / "run.json").read_text())
+    assert meta["release"] == rel["releases"][0]["id"]
+
+
+def test_the_ground_daemon_killed_mid_run(station, wheels):
+    station.ground("deploy", "red", str(wheels[0]))
+    serve = station.platforms["red"].serve("perturbation", 40.0)
+    r = station.call("run", platform="red", controller="pd", scenario="perturbation",
+                     duration=40.0)
+    assert r["ok"]
+    run = r["run"]
+    time.sleep(0.5)
+    station.ground_proc.kill()                        # SIGKILL, mid-run
+    station.ground_proc.wait()
+    time.sleep(2.0)
+    station.start_ground()
+    meta = wait_for(lambda: _collected(station, run), timeout=120, what="the log collected")
+    assert json.loads(serve.communicate(timeout=60)[0])["ended"] == "duration"
+    log = read_log(station.runs / run / "flight.fswlog")
+    assert log.complete and log.records.shape[0] == 20001
+    assert meta["exit"] == 0
+
+
+def _collected(station, run):
+    meta = json.loads((station.runs / run / "run.json").read_text())
+    return meta if meta["state"] == "collected" else None
+
+
+def test_abort_closes_the_valves_within_50_ms(station, wheels):
+    """The shim runs here, in a thread, so that the moment its board sees the valves
+    closed can be compared with the moment the command went out."""
+    from flightsw.config import load_config
+    from hil.board import Board
+    from hil.serve import Shim
+
+    station.ground("deploy", "red", str(wheels[0]))
+    p = station.platforms["red"]
+    cfg = load_config(p.flight_cfg)
+    board = Board(8, "udp", udp_port=p.board_port)
+    seen = []
+    apply = board._apply
+
+    def stamped(frame, now):
+        seen.append((time.monotonic(), max(frame.duties)))
+        apply(frame, now)
+
+    board._apply = stamped
+    shim = Shim(cfg, builtin_scenarios()["off-nominal"], board, ("127.0.0.1", p.pose_port),
+                duration_s=120.0)
+    result = {}
+    t = threading.Thread(target=lambda: result.update(r=shim.run()), daemon=True)
+    t.start()
+    r = station.call("run", platform="red", controller="pd", duration=120.0)
+    assert r["ok"]
+    wait_for(lambda: len(seen) > 2000 and any(d > 0 for _, d in seen[-50:]),
+             what="the run flying")
+    sent = time.monotonic()
+    assert station.call("abort", platform="red")["ok"]
+    t.join(timeout=60)
+    board.close()
+    after = [(ts, d) for ts, d in seen if ts >= sent]
+    first_zero = next(ts for ts, d in after if d == 0.0)
+    assert first_zero - sent <= 0.050, first_zero - sent
+    assert all(d == 0.0 for ts, d in after if ts >= first_zero)
+    meta = wait_for(lambda: _collected(station, r["run"]), timeout=60, what="collection")
+    assert meta["summary"]["faults"] == ["abort"]
+
+
+def test_two_platforms_at_once(tmp_path, wheels):
+    s = Station(tmp_path, names=("red", "black")).start()
+    try:
+        for name in ("red", "black"):
+            s.ground("deploy", name, str(wheels[0]))
+        s.platforms["red"].serve("nominal", 20.0)
+        s.platforms["black"].serve("perturbation", 20.0)
+        runs = {}
+        for name, ctl in (("red", "sac"), ("black", "pd")):
+            r = s.call("run", platform=name, controller=ctl, duration=20.0)
+            assert r["ok"]
+            runs[name] = r["run"]
+        metas = {n: wait_for(lambda run=run: _collected(s, run), timeout=120,
+                             what=f"{n}'s log") for n, run in runs.items()}
+        for name, run in runs.items():
+            m = metas[name]
+            assert m["platform"] == name and m["exit"] == 0
+            # every live frame of the run, and only its own (its token)
+            live = (s.runs / run / "live.bin").read_bytes()
+            frames, off = [], 0
+            while off < len(live):
+                n = int.from_bytes(live[off:off + 2], "big")
+                frames.append(live[off + 2:off + 2 + n])
+                off += 2 + n
+            from flightsw.wire import decode_live
+
+            decoded = [decode_live(f) for f in frames]
+            assert {d["r"] for d in decoded} == {m["token"]}
+            assert m["live"]["lost"] == 0 and m["live"]["frames"] == len(frames) > 900
+            log = read_log(s.runs / run / "flight.fswlog")
+            assert log.header["run"] == run and log.header["controller"] == m["controller"]
+            assert log.complete and log.records.shape[0] == 10001
+        assert metas["red"]["token"] != metas["black"]["token"]
+    finally:
+        s.stop()
+
+
+def test_systemd_units_verify(tmp_path):
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        pytest.skip("systemd-analyze is not installed (.ci/run installs it)")
+    bindir = Path(sys.executable).parent
+    for unit in ("flightsw.service", "ground.service"):
+        text = (Path(__file__).resolve().parents[2] / "systemd" / unit).read_text()
+        (tmp_path / unit).write_text(text.replace("/opt/flightsw/venv/bin/", f"{bindir}/"))
+    p = subprocess.run([tool, "verify", str(tmp_path / "flightsw.service"),
+                        str(tmp_path / "ground.service")], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "Unknown" not in p.stderr and "Ignoring" not in p.stderr, p.stderr
