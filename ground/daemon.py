@@ -30,6 +30,7 @@ import logging
 import os
 import secrets
 import signal
+import socket
 import struct
 import time
 from pathlib import Path
@@ -205,8 +206,10 @@ class GroundDaemon:
                                            self.cfg.ground.telemetry_port))
         path = Path(self.cfg.ground.socket)
         path.parent.mkdir(parents=True, exist_ok=True)
+        if path.is_socket() and _listening(path):
+            raise SystemExit(f"ground daemon: another daemon is serving {path}")
         if path.exists() or path.is_socket():
-            path.unlink()
+            path.unlink()                     # a stale socket from a daemon that died
         # A request is one JSON line; a deploy's carries the wheel (base64).
         self._server = await asyncio.start_unix_server(self._client, path=str(path),
                                                        limit=128 << 20)
@@ -498,3 +501,13 @@ def main(config: str) -> int:
     asyncio.run(GroundDaemon(cfg).serve())
     return 0
 
+
+
+def _listening(path: Path) -> bool:
+    """Whether a process accepts connections on the Unix socket at ``path``."""
+    with socket.socket(socket.AF_UNIX) as s:
+        try:
+            s.connect(str(path))
+        except OSError:
+            return False
+    return True

@@ -123,9 +123,17 @@ class Station:
         self.ground_proc = subprocess.Popen(
             [sys.executable, "-m", "ground", "--config", str(self.config), "daemon"],
             stdout=subprocess.DEVNULL, stderr=open(self.dir / "ground.log", "ab"))
-        wait_for(lambda: self.socket.exists(), what="the ground daemon's socket")
+        wait_for(self._serving, what="the ground daemon's socket")
         wait_for(lambda: all(p["connected"] for p in self.call("platforms")["platforms"]),
                  what="the links to the platforms")
+
+    def _serving(self) -> bool:
+        with socket.socket(socket.AF_UNIX) as s:
+            try:
+                s.connect(str(self.socket))
+            except OSError:             # not there yet, or a stale one from a killed daemon
+                return False
+        return True
 
     def ground(self, *args, check=True, timeout=300):
         """The `ground` CLI; returns (exit code, stdout, stderr)."""

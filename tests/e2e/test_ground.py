@@ -31,8 +31,15 @@ def wheels(tmp_path_factory):
     good = checkout_wheel(out / "good")
     src = Path(__file__).resolve().parents[2]
     broken = out / "broken-src"
-    shutil.copytree(src, broken, ignore=shutil.ignore_patterns(
-        ".git", ".venv*", "hil-results", "*.egg-info", "build", "__pycache__"))
+    # only what git tracks (plus what is staged or new but not ignored): a working tree
+    # can hold sockets, fifos and build output that a copy must not take
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=src,
+                           capture_output=True, check=True).stdout.decode().split("\0")
+    for rel in filter(None, files):
+        f = src / rel
+        if f.is_file():
+            (broken / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(f, broken / rel)
     st = broken / "flightsw" / "selftest.py"
     st.write_text(st.read_text().replace('    check("imports", imports)',
                                          '    check("imports", imports)\n'
