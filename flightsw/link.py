@@ -63,8 +63,20 @@ def new_key() -> bytes:
 
 
 def read_key(path: str | Path) -> bytes:
-    """A key file: 64 hex digits (``ground keygen``), whitespace ignored."""
-    text = Path(path).read_text(encoding="ascii").strip()
+    """A key file: 64 hex digits (``ground keygen``), whitespace ignored. Like ssh with
+    a private key, a file that others than its owner can read or write is refused:
+    whoever can read the key can command the platform."""
+    path = Path(path)
+    try:
+        mode = path.stat().st_mode & 0o777
+        text = path.read_text(encoding="ascii").strip()
+    except OSError as exc:
+        raise ValueError(f"{path}: expected a readable key file, got: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: expected a key of 64 hex digits, got binary data") from None
+    if mode & 0o077:
+        raise ValueError(f"{path}: expected mode 0600 or stricter (the key readable by its "
+                         f"owner only), got {mode:04o}; chmod 600 {path}")
     try:
         key = bytes.fromhex(text)
     except ValueError:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -212,15 +213,43 @@ def find_checkout(start: Path) -> Path | None:
     return None
 
 
+def _source_files(checkout: Path) -> list[str] | None:
+    """What git tracks in ``checkout`` (and new files it does not ignore), or None
+    when it is not a git work tree."""
+    try:
+        p = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"],
+                           cwd=checkout, capture_output=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if p.returncode != 0:
+        return None
+    return [f for f in p.stdout.decode().split("\0") if f]
+
+
 def build_wheel(checkout: Path, out: Path) -> Path:
     """A wheel of ``checkout`` in ``out``: with this environment's setuptools if it
-    can build wheels (no network), else in pip's isolated build environment."""
-    base = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out)]
-    p = subprocess.run(base + ["--no-build-isolation", str(checkout)], capture_output=True,
-                       text=True)
-    if p.returncode != 0:
-        p = subprocess.run(base + [str(checkout)], capture_output=True, text=True)
-    wheels = sorted(out.glob("flightsw-*.whl"))
+    can build wheels (no network), else in pip's isolated build environment.
+
+    It is built from a clean copy of the files git knows: setuptools reuses a
+    ``build/`` folder in the source tree, and a module deleted from the checkout
+    would otherwise still fly."""
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="flightsw-src-") as tmp:
+        files = _source_files(checkout)
+        src = checkout
+        if files is not None:
+            src = Path(tmp) / "src"
+            for rel in files:
+                f = checkout / rel
+                if f.is_file():
+                    (src / rel).parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copy2(f, src / rel)
+        base = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out)]
+        p = subprocess.run(base + ["--no-build-isolation", str(src)], capture_output=True,
+                           text=True)
+        if p.returncode != 0:
+            p = subprocess.run(base + [str(src)], capture_output=True, text=True)
+    wheels = sorted(out.glob("flightsw-*.whl"), key=lambda w: w.stat().st_mtime)
     if p.returncode != 0 or not wheels:
         raise Failed(f"building a wheel of {checkout} failed: "
                      f"{(p.stderr or p.stdout).strip().splitlines()[-1:]}")

@@ -42,6 +42,7 @@ class Platform:
         self.dir.mkdir()
         self.key = self.dir / "key"
         self.key.write_text(new_key().hex() + "\n")
+        self.key.chmod(0o600)
         self.port = free_port(socket.SOCK_STREAM)
         self.pose_port = free_port()
         self.board_port = free_port()

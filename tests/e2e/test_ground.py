@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from flightsw.config import default_config
+from ground.cli import _source_files
 from flightsw.telemetry import read_log
 from hil.runner import run_scenario
 from hil.scenario import builtin_scenarios
@@ -31,15 +32,10 @@ def wheels(tmp_path_factory):
     good = checkout_wheel(out / "good")
     src = Path(__file__).resolve().parents[2]
     broken = out / "broken-src"
-    # only what git tracks (plus what is staged or new but not ignored): a working tree
-    # can hold sockets, fifos and build output that a copy must not take
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "-z"], cwd=src,
-                           capture_output=True, check=True).stdout.decode().split("\0")
-    for rel in filter(None, files):
-        f = src / rel
-        if f.is_file():
+    for rel in _source_files(src):            # what git knows: no sockets, no build/
+        if (src / rel).is_file():
             (broken / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(f, broken / rel)
+            shutil.copy2(src / rel, broken / rel)
     st = broken / "flightsw" / "selftest.py"
     st.write_text(st.read_text().replace('    check("imports", imports)',
                                          '    check("imports", imports)\n'
@@ -222,3 +218,15 @@ def test_systemd_units_verify(tmp_path):
                         str(tmp_path / "ground.service")], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     assert "Unknown" not in p.stderr and "Ignoring" not in p.stderr, p.stderr
+
+
+def test_the_wheel_holds_exactly_the_checkouts_modules(wheels):
+    """Built from what git knows, not from a stale build/ folder."""
+    import zipfile
+
+    src = Path(__file__).resolve().parents[2]
+    want = {f for f in _source_files(src) if f.endswith(".py")
+            and f.split("/")[0] in ("flightsw", "ground", "hil")}
+    with zipfile.ZipFile(wheels[0]) as z:
+        have = {n for n in z.namelist() if n.endswith(".py")}
+    assert have == want

@@ -1,0 +1,304 @@
+"""The command link (flightsw.link) over real TCP sockets on 127.0.0.1: the hand-shake,
+and every way a peer can break the protocol, each ending in a LinkError that names it."""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import hmac
+import struct
+
+import msgpack
+import pytest
+
+from flightsw.link import (MAX_FRAME, TAG, LinkError, client_handshake, new_key, read_key,
+                           server_handshake)
+
+KEY = bytes(range(32))
+
+
+def mac(key, *parts):
+    return hmac.new(key, b"".join(parts), hashlib.sha256).digest()
+
+
+class Pair:
+    """A platform side and a ground side joined over loopback TCP."""
+
+    def __init__(self, server_key=KEY, client_key=KEY, max_frame=MAX_FRAME):
+        self.server_key, self.client_key, self.max_frame = server_key, client_key, max_frame
+
+    async def __aenter__(self):
+        self.server_side = asyncio.get_running_loop().create_future()
+        self.server = await asyncio.start_server(self._accept, "127.0.0.1", 0)
+        port = self.server.sockets[0].getsockname()[1]
+        self.reader, self.writer = await asyncio.open_connection("127.0.0.1", port)
+        return self
+
+    async def _accept(self, reader, writer):
+        try:
+            link = await server_handshake(reader, writer, self.server_key, "red",
+                                          self.max_frame, timeout=2.0)
+            self.server_side.set_result(link)
+        except Exception as exc:
+            self.server_side.set_exception(exc)
+
+    async def __aexit__(self, *exc):
+        self.writer.close()
+        self.server.close()
+        await self.server.wait_closed()
+
+
+def run(coro):
+    return asyncio.run(asyncio.wait_for(coro, 10))
+
+
+def test_hand_shake_and_requests_both_ways():
+    async def main():
+        async with Pair() as p:
+            ground, hello = await client_handshake(p.reader, p.writer, KEY)
+            platform = await p.server_side
+            assert hello["platform"] == "red" and len(hello["nonce"]) == 32
+            for i in range(3):
+                await ground.send({"cmd": "status", "id": i, "blob": bytes(1000)})
+                req = await platform.recv()
+                assert req == {"cmd": "status", "id": i, "blob": bytes(1000)}
+                await platform.send({"ok": True, "id": i})
+                assert await ground.recv() == {"ok": True, "id": i}
+    run(main())
+
+
+def test_each_connection_has_its_own_session_key():
+    async def session():
+        async with Pair() as p:
+            ground, _ = await client_handshake(p.reader, p.writer, KEY)
+            await p.server_side
+            return ground._key
+    assert run(session()) != run(session())
+
+
+@pytest.mark.parametrize("side", ["platform", "ground"])
+def test_a_wrong_key_is_refused_by_both_sides(side):
+    other = bytes(32)
+
+    async def main():
+        kw = {"server_key": other} if side == "platform" else {"client_key": other}
+        async with Pair(**kw) as p:
+            with pytest.raises(LinkError, match="another key"):
+                await client_handshake(p.reader, p.writer, p.client_key)
+    run(main())
+
+
+def test_a_client_with_the_wrong_key_never_gets_a_session():
+    """A client that ignores the hello's tag and answers anyway: the platform refuses
+    its authentication frame."""
+    async def main():
+        async with Pair() as p:
+            head = await p.reader.readexactly(4)
+            await p.reader.readexactly(struct.unpack(">I", head)[0])
+            wrong = bytes(32)
+            auth = msgpack.packb({"v": 1, "kind": "auth", "nonce": bytes(32),
+                                  "proof": bytes(32)})
+            frame = struct.pack(">Q", 0) + auth + mac(wrong, b"fsw1 auth", auth)
+            p.writer.write(struct.pack(">I", len(frame)) + frame)
+            with pytest.raises(LinkError, match="bad tag"):
+                await p.server_side
+    run(main())
+
+
+async def _connected():
+    p = Pair()
+    await p.__aenter__()
+    ground, _ = await client_handshake(p.reader, p.writer, KEY)
+    platform = await p.server_side
+    return p, ground, platform
+
+
+def _raw(ground, seq, payload, tag=None, key=None):
+    body = msgpack.packb(payload, use_bin_type=True)
+    s = struct.pack(">Q", seq)
+    t = tag if tag is not None else mac(key or ground._key, b"G", s, body)
+    frame = s + body + t
+    return struct.pack(">I", len(frame)) + frame
+
+
+def test_a_forged_tag_is_refused():
+    async def main():
+        p, ground, platform = await _connected()
+        frame = bytearray(_raw(ground, 1, {"cmd": "log_delete", "run": "a"}))
+        frame[-1] ^= 1
+        p.writer.write(bytes(frame))
+        with pytest.raises(LinkError, match="bad tag"):
+            await platform.recv()
+        await p.__aexit__()
+    run(main())
+
+
+def test_an_altered_payload_is_refused():
+    async def main():
+        p, ground, platform = await _connected()
+        frame = bytearray(_raw(ground, 1, {"cmd": "log_delete", "run": "a"}))
+        i = frame.index(b"a", 20)
+        frame[i] = ord("b")
+        p.writer.write(bytes(frame))
+        with pytest.raises(LinkError, match="bad tag"):
+            await platform.recv()
+        await p.__aexit__()
+    run(main())
+
+
+def test_a_frame_replayed_within_the_connection_is_refused():
+    async def main():
+        p, ground, platform = await _connected()
+        frame = _raw(ground, 1, {"cmd": "status"})
+        p.writer.write(frame)
+        assert await platform.recv() == {"cmd": "status"}
+        p.writer.write(frame)                               # the same bytes again
+        with pytest.raises(LinkError, match="sequence 1, expected 2"):
+            await platform.recv()
+        await p.__aexit__()
+    run(main())
+
+
+def test_a_frame_skipped_ahead_is_refused():
+    async def main():
+        p, ground, platform = await _connected()
+        p.writer.write(_raw(ground, 2, {"cmd": "status"}))
+        with pytest.raises(LinkError, match="sequence 2, expected 1"):
+            await platform.recv()
+        await p.__aexit__()
+    run(main())
+
+
+def test_a_frame_from_another_connection_is_refused():
+    async def main():
+        p1, g1, pl1 = await _connected()
+        captured = _raw(g1, 1, {"cmd": "log_delete", "run": "a"})
+        await p1.__aexit__()
+        p2, g2, pl2 = await _connected()
+        p2.writer.write(captured)                 # right sequence, the old session's key
+        with pytest.raises(LinkError, match="bad tag"):
+            await pl2.recv()
+        await p2.__aexit__()
+    run(main())
+
+
+def test_the_platforms_frames_cannot_be_reflected_back():
+    """A frame the platform sent, echoed to it: the direction is in the tag."""
+    async def main():
+        p, ground, platform = await _connected()
+        body = msgpack.packb({"cmd": "status"})
+        s = struct.pack(">Q", 1)
+        frame = s + body + mac(ground._key, b"P", s, body)
+        p.writer.write(struct.pack(">I", len(frame)) + frame)
+        with pytest.raises(LinkError, match="bad tag"):
+            await platform.recv()
+        await p.__aexit__()
+    run(main())
+
+
+def test_a_truncated_frame_is_refused():
+    async def main():
+        p, ground, platform = await _connected()
+        frame = _raw(ground, 1, {"cmd": "status"})
+        p.writer.write(frame[:-5])
+        await p.writer.drain()
+        p.writer.write_eof()
+        with pytest.raises(LinkError, match="truncated frame"):
+            await platform.recv()
+        await p.__aexit__()
+    run(main())
+
+
+def test_a_truncated_length_is_refused():
+    async def main():
+        p, ground, platform = await _connected()
+        p.writer.write(b"\x00\x00")
+        p.writer.write_eof()
+        with pytest.raises(LinkError, match="truncated length"):
+            await platform.recv()
+        await p.__aexit__()
+    run(main())
+
+
+def test_an_oversized_frame_is_refused_before_it_is_read():
+    async def main():
+        p = Pair(max_frame=64 * 1024)
+        await p.__aenter__()
+        ground, _ = await client_handshake(p.reader, p.writer, KEY, max_frame=64 * 1024)
+        platform = await p.server_side
+        p.writer.write(struct.pack(">I", 64 * 1024 + 1))     # and no body at all
+        with pytest.raises(LinkError, match="65537 bytes announced, at most 65536"):
+            await platform.recv()
+        # and a sender will not build one
+        with pytest.raises(LinkError, match="at most 65536"):
+            await ground.send({"data": bytes(70000)})
+        await p.__aexit__()
+    run(main())
+
+
+def test_a_frame_too_short_for_its_tag_is_refused():
+    async def main():
+        p, ground, platform = await _connected()
+        p.writer.write(struct.pack(">I", 8 + TAG - 1) + bytes(8 + TAG - 1))
+        with pytest.raises(LinkError, match="too short"):
+            await platform.recv()
+        await p.__aexit__()
+    run(main())
+
+
+@pytest.mark.parametrize("payload,why", [([1, 2, 3], "is a list, expected a map"),
+                                         ("status", "is a str, expected a map")])
+def test_a_payload_that_is_not_a_map_is_refused(payload, why):
+    async def main():
+        p, ground, platform = await _connected()
+        p.writer.write(_raw(ground, 1, payload))
+        with pytest.raises(LinkError, match=why):
+            await platform.recv()
+        await p.__aexit__()
+    run(main())
+
+
+def test_a_tagged_payload_that_is_not_msgpack_is_refused():
+    async def main():
+        p, ground, platform = await _connected()
+        body = b"\xc1\xc1\xc1"                    # 0xc1 is never used in msgpack
+        s = struct.pack(">Q", 1)
+        frame = s + body + mac(ground._key, b"G", s, body)
+        p.writer.write(struct.pack(">I", len(frame)) + frame)
+        with pytest.raises(LinkError, match="not msgpack"):
+            await platform.recv()
+        await p.__aexit__()
+    run(main())
+
+
+def test_a_silent_client_is_dropped():
+    async def main():
+        p = Pair()
+        await p.__aenter__()
+        with pytest.raises(LinkError, match="no authentication in time"):
+            await p.server_side                       # 2 s timeout in Pair
+        await p.__aexit__()
+    run(main())
+
+
+def test_key_files(tmp_path):
+    k = new_key()
+    assert len(k) == 32 and k != new_key()
+    f = tmp_path / "key"
+    f.write_text("  " + k.hex() + "\n")
+    f.chmod(0o644)
+    with pytest.raises(ValueError, match="expected mode 0600 or stricter .* got 0644"):
+        read_key(f)
+    f.chmod(0o600)
+    assert read_key(f) == k
+    f.chmod(0o400)
+    assert read_key(f) == k
+    f.chmod(0o600)
+    f.write_text(k.hex()[:-2])
+    with pytest.raises(ValueError, match="expected a key of 64 hex digits, got 62"):
+        read_key(f)
+    f.write_text("zz" * 32)
+    with pytest.raises(ValueError, match="expected a key of 64 hex digits"):
+        read_key(f)
+    with pytest.raises(ValueError, match="expected a readable key file"):
+        read_key(tmp_path / "absent")
