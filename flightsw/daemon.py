@@ -116,7 +116,10 @@ class PlatformDaemon:
     def __init__(self, cfg: DaemonConfig):
         d = cfg.daemon
         self.cfg = d
-        self.key = read_key(d.key_file)
+        try:
+            self.key = read_key(d.key_file)
+        except ValueError as exc:
+            raise ConfigError(f"daemon.key_file: {exc}") from None
         self.root = Path(d.root)
         self.runs_dir = self.root / "runs"
         self.uploads = self.root / "uploads"
@@ -380,10 +383,12 @@ class PlatformDaemon:
     def _run_log(self, name) -> Path:
         if not isinstance(name, str) or not RUN_NAME.match(name):
             raise ValueError(f"expected a run name, got {name!r}")
-        folder = (self.runs_dir / name).resolve()
-        if folder.parent != self.runs_dir.resolve():
-            raise ValueError(f"expected a run name, got {name!r}")
+        # neither the run's folder nor its log may be a link out of the runs directory
+        runs = self.runs_dir.resolve()
+        folder = self.runs_dir / name
         path = folder / f"{name}.fswlog"
+        if folder.is_symlink() or path.is_symlink() or folder.resolve().parent != runs:
+            raise ValueError(f"expected a run in {self.runs_dir}, got {name!r}")
         if not path.is_file():
             raise ValueError(f"no log for run {name}")
         return path
@@ -392,7 +397,8 @@ class PlatformDaemon:
         out = []
         for d in sorted(self.runs_dir.iterdir()):
             p = d / f"{d.name}.fswlog"
-            if p.is_file():
+            if (RUN_NAME.match(d.name) and not d.is_symlink() and not p.is_symlink()
+                    and p.is_file()):
                 st = p.stat()
                 out.append({"run": d.name, "size": st.st_size, "mtime": st.st_mtime,
                             "running": self.run is not None and self.run.name == d.name})

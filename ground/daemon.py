@@ -53,7 +53,10 @@ class PlatformLink:
 
     def __init__(self, entry: PlatformEntry):
         self.entry = entry
-        self.key = read_key(entry.key_file)
+        try:
+            self.key = read_key(entry.key_file)
+        except ValueError as exc:
+            raise ConfigError(f"platform {entry.name!r}: key_file: {exc}") from None
         self.link = None
         self.hello: dict | None = None
         self.local_address: str | None = None
