@@ -30,10 +30,10 @@ __all__ = ["GroundConfig", "PlatformEntry", "load_ground_config"]
 
 @dataclass(frozen=True, kw_only=True)
 class GroundSection:
-    socket: str = text()
-    runs_dir: str = text()
+    socket: str = text(default="/run/flightsw-ground/ground.sock")
+    runs_dir: str = text(default="/var/lib/flightsw-ground/runs")
     telemetry_bind: str = text(default="0.0.0.0")
-    telemetry_port: int = integer(ge=1, le=65535)
+    telemetry_port: int = integer(ge=1, le=65535, default=25002)
     telemetry_host: str = text(default="")
 
 
@@ -49,7 +49,7 @@ class PlatformEntry:
 @dataclass(frozen=True)
 class GroundConfig:
     ground: GroundSection = section()
-    platform: tuple[PlatformEntry, ...] = sections()
+    platform: tuple[PlatformEntry, ...] = sections(default=())
 
     def find(self, name: str) -> PlatformEntry:
         for p in self.platform:
@@ -68,6 +68,9 @@ def load_ground_config(path: str | Path) -> GroundConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path.name}: expected TOML, got a syntax error: {exc}") from None
     cfg = build(GroundConfig, data, source=path.name)
+    if len(cfg.ground.socket.encode()) > 107:          # sun_path holds 108 bytes with its NUL
+        raise ConfigError(f"{path.name}: ground.socket: expected a path of at most 107 bytes, "
+                          f"got {len(cfg.ground.socket.encode())}")
     names = [p.name for p in cfg.platform]
     for i, p in enumerate(cfg.platform):
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]{0,31}", p.name):

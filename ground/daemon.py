@@ -116,7 +116,8 @@ class PlatformLink:
                 return await asyncio.wait_for(self.link.request(req), timeout)
             except (LinkError, OSError, asyncio.TimeoutError, asyncio.IncompleteReadError) as exc:
                 self._drop(str(exc) or type(exc).__name__)
-                raise ConnectionError(f"{self.entry.name}: {exc or type(exc).__name__}") from None
+                raise ConnectionError(f"{self.entry.name} is not reachable (link lost: "
+                                      f"{exc or type(exc).__name__})") from None
 
 
 class LiveReceiver(asyncio.DatagramProtocol):
@@ -250,7 +251,7 @@ class GroundDaemon:
 
     def _adopt(self, rec: RunRecord) -> None:
         self.runs[rec.name] = rec
-        if rec.meta["state"] != "collected":
+        if rec.meta["state"] in ("started", "running", "ended"):
             self.runs_by_token[rec.meta["token"]] = rec
             self._collectors[rec.name] = asyncio.create_task(self._collect_when_done(rec))
 
@@ -292,13 +293,23 @@ class GroundDaemon:
                 "requested_utc": _dt.datetime.now(_dt.timezone.utc).isoformat()}
         rec = RunRecord(folder, meta)
         rec.save()
-        resp = await link.call({"cmd": "run_start", "run": name, "config": text,
-                                "controller": controller, "duration": meta["duration"],
-                                "scenario": scenario, "token": token})
+        try:
+            resp = await link.call({"cmd": "run_start", "run": name, "config": text,
+                                    "controller": controller, "duration": meta["duration"],
+                                    "scenario": scenario, "token": token})
+        except ConnectionError as exc:
+            # The command may or may not have reached the platform: its collector
+            # finds out (the run on the platform, or no log there: "failed").
+            meta["error"] = str(exc)
+            rec.save()
+            self._adopt(rec)
+            raise ConnectionError(f"{exc}; run {name} may have started: `ground runs` "
+                                  f"says what became of it") from None
         if not resp.get("ok"):
             meta["state"] = "refused"
             meta["error"] = resp.get("error")
             rec.save()
+            self.runs[name] = rec                 # on record, as after a restart
             return resp
         meta["state"] = "running"
         meta["release"] = resp.get("release")
@@ -328,6 +339,16 @@ class GroundDaemon:
                         rec.meta["exit"] = last.get("exit")
                         rec.meta["summary"] = last.get("summary")
                     rec.save()
+                info = await link.call({"cmd": "log_info", "run": rec.name})
+                if not info.get("ok") and str(info.get("error", "")).startswith("no log for"):
+                    # the run never flew (or never reached the platform): nothing to fetch
+                    rec.meta["state"] = "failed"
+                    rec.meta["error"] = info["error"]
+                    rec.close_live()
+                    rec.save()
+                    self.runs_by_token.pop(rec.meta["token"], None)
+                    log.warning("%s: run %s has no onboard log", link.entry.name, rec.name)
+                    return
                 await self.fetch_log(rec)
                 return
             except (ConnectionError, OSError, ValueError) as exc:
