@@ -10,6 +10,7 @@ frames) and answers commands, one connection at a time per client:
     run_start               a run: its configuration travels with the command and is
                             validated before anything moves
     abort                   the running run goes SAFE (SIGUSR1 to its process)
+    run_info                how a run ended (exit code, summary), or that it runs
     logs | log_info | log_read | log_delete    onboard logs, by run id
 
 A run is a child process (``flightsw run`` of the current release, with the real-time
@@ -379,6 +380,28 @@ class PlatformDaemon:
         self.run.proc.send_signal(signal.SIGUSR1)       # flightsw run: SAFE, fault abort
         log.info("abort of run %s", self.run.name)
         return {"run": self.run.name}
+
+    async def cmd_run_info(self, req) -> dict:
+        """How a run ended (its exit.json), or that it is still running."""
+        name = req.get("run")
+        folder = self._run_folder(name)
+        if self.run is not None and self.run.name == name:
+            return {"run": name, "running": True}
+        try:
+            return {"run": name, "running": False,
+                    "exit": json.loads((folder / "exit.json").read_text())}
+        except FileNotFoundError:
+            return {"ok": False, "error": f"no record of how run {name} ended"}
+
+    def _run_folder(self, name) -> Path:
+        if not isinstance(name, str) or not RUN_NAME.match(name):
+            raise ValueError(f"expected a run name, got {name!r}")
+        folder = self.runs_dir / name
+        if folder.is_symlink() or folder.resolve().parent != self.runs_dir.resolve():
+            raise ValueError(f"expected a run in {self.runs_dir}, got {name!r}")
+        if not folder.is_dir():
+            raise ValueError(f"no run {name}")
+        return folder
 
     def _run_log(self, name) -> Path:
         if not isinstance(name, str) or not RUN_NAME.match(name):

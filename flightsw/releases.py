@@ -69,6 +69,8 @@ class Releases:
         out = []
         cur = self.current()
         for d in sorted(self.dir.iterdir()):
+            if d.name.startswith("."):                # staging, or being replaced
+                continue
             meta = d / "release.json"
             if meta.is_file():
                 info = json.loads(meta.read_text())
@@ -79,7 +81,14 @@ class Releases:
 
     def install(self, wheel: Path, name: str, sha256: str) -> dict:
         """Check, unpack and selftest ``wheel``; switch ``current`` to it if it passes.
-        Returns the release's record (``selftest.ok`` says which way it went)."""
+        Returns the release's record (``selftest.ok`` says which way it went).
+
+        It is unpacked and selftested in a staging folder and only then renamed into
+        place, so that ``current`` never points at a half-written release, even when
+        the same build is deployed again over itself."""
+        import time
+
+        t0 = time.perf_counter()
         m = _WHEEL.match(name)
         if not m:
             raise ReleaseError(f"{name!r} is not a wheel file name")
@@ -87,37 +96,63 @@ class Releases:
         if digest != sha256:
             raise ReleaseError(f"sha256 {digest[:16]}... does not match {sha256[:16]}...")
         rid = f"{m['version']}-{digest[:12]}"
-        target = self.dir / rid
-        if target.exists():
-            shutil.rmtree(target)
-        site = target / "site"
+        staging = self.dir / f".staging-{rid}-{os.getpid()}"
+        if staging.exists():
+            shutil.rmtree(staging)
+        site = staging / "site"
         site.mkdir(parents=True)
-        with zipfile.ZipFile(wheel) as z:
-            meta = [n for n in z.namelist() if n.endswith(".dist-info/WHEEL")]
-            if not meta or b"Root-Is-Purelib: true" not in z.read(meta[0]):
-                shutil.rmtree(target)
-                raise ReleaseError("not a pure-Python wheel")
-            for info in z.infolist():
-                dest = (site / info.filename).resolve()
-                if not str(dest).startswith(str(site.resolve()) + os.sep):
-                    shutil.rmtree(target)
-                    raise ReleaseError(f"wheel member {info.filename!r} escapes the release")
-            z.extractall(site)
-        shutil.copyfile(wheel, target / name)
-        test = self.selftest(rid)
+        try:
+            with zipfile.ZipFile(wheel) as z:
+                meta = [n for n in z.namelist() if n.endswith(".dist-info/WHEEL")]
+                if not meta or b"Root-Is-Purelib: true" not in z.read(meta[0]):
+                    raise ReleaseError("not a pure-Python wheel")
+                for info in z.infolist():
+                    dest = (site / info.filename).resolve()
+                    if not str(dest).startswith(str(site.resolve()) + os.sep):
+                        raise ReleaseError(f"wheel member {info.filename!r} escapes the release")
+                z.extractall(site)
+            shutil.copyfile(wheel, staging / name)
+            t1 = time.perf_counter()
+            test = self.selftest(staging)
+            t2 = time.perf_counter()
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        test["seconds"] = round(t2 - t1, 3)
         record = {"id": rid, "version": m["version"], "wheel": name, "sha256": digest,
                   "installed_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(),
-                  "selftest": test, "previous": self.current()}
-        (target / "release.json").write_text(json.dumps(record, indent=2))
+                  "selftest": test, "previous": self.current(),
+                  "unpack_seconds": round(t1 - t0, 3)}
+        (staging / "release.json").write_text(json.dumps(record, indent=2))
+        target = self.dir / rid
+        if target.exists():                   # the same build again: replace it whole
+            old = self.dir / f".old-{rid}-{os.getpid()}"
+            os.rename(target, old)
+            os.rename(staging, target)
+            shutil.rmtree(old)
+        else:
+            os.rename(staging, target)
         if test["ok"]:
             self.switch(rid)
+        elif self.current() == rid:
+            # the same build, failing now where it passed before: off it
+            good = [r["id"] for r in self.list() if r["selftest"]["ok"] and r["id"] != rid]
+            if good:
+                self.switch(good[-1])
+            else:
+                self.current_link.unlink()
         return record
 
-    def selftest(self, release: str, timeout: float = 300.0) -> dict:
+    def selftest(self, release: str | Path, timeout: float = 300.0) -> dict:
+        """``python -m flightsw selftest`` of a release (an id, or a folder)."""
+        folder = release if isinstance(release, Path) else self.dir / release
+        env = dict(os.environ)
+        env["PYTHONPATH"] = str(folder / "site") + (os.pathsep + env["PYTHONPATH"]
+                                                    if env.get("PYTHONPATH") else "")
         try:
             p = subprocess.run([self.python, "-m", "flightsw", "selftest"],
-                               env=self.env(release), capture_output=True, text=True,
-                               timeout=timeout, cwd=self.dir / release)
+                               env=env, capture_output=True, text=True,
+                               timeout=timeout, cwd=folder)
         except subprocess.TimeoutExpired:
             return {"ok": False, "exit": None, "detail": f"no answer in {timeout:g} s"}
         detail = (p.stdout.strip() or p.stderr.strip())[-2000:]

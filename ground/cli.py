@@ -278,7 +278,8 @@ def cmd_deploy(args) -> int:
     r = call(args, "deploy", platform=args.platform, name=wheel.name,
              wheel_b64=base64.b64encode(data).decode("ascii"))
     _out(args, r, f"{args.platform}: release {r['release']} installed, selftest passed, "
-                  f"current ({r['seconds']:.1f} s)")
+                  f"current ({r['seconds']:.2f} s: upload {r['upload_seconds']:.2f} s, "
+                  f"selftest {r['selftest'].get('seconds', 0.0):.2f} s)")
     return 0
 
 

@@ -12,8 +12,9 @@
 Runs directory (``ground.runs_dir``)::
 
     <run>/run.json        platform, controller, scenario, duration, token, release,
-                          state (started | running | ended | collected), live counts,
-                          the log's size and sha256 once collected
+                          state (started | running | ended | collected, or refused |
+                          failed), live counts, the log's size and sha256 once
+                          collected (docs/interfaces.md)
     <run>/config.toml     the flight configuration the run was started with
     <run>/live.bin        every live frame received: u16 big-endian length, frame
     <run>/flight.fswlog   the onboard log, once collected (its sha256 is the
@@ -180,6 +181,15 @@ class RunRecord:
             s["last_q"] = q
         self.last_frame = frame
 
+    def account_live(self) -> None:
+        """Against what the flight process says it sent: frames missing however they
+        went (gaps, the tail, while this daemon was down)."""
+        sent = (self.meta.get("summary") or {}).get("live_frames")
+        if isinstance(sent, int):
+            s = self._stats
+            s["sent"] = sent
+            s["missing"] = max(0, sent - (s["frames"] - s["repeated"]))
+
     def close_live(self) -> None:
         if self._live is not None:
             self._live.close()
@@ -208,6 +218,12 @@ class GroundDaemon:
         self._udp, _ = await loop.create_datagram_endpoint(
             lambda: self.live, local_addr=(self.cfg.ground.telemetry_bind,
                                            self.cfg.ground.telemetry_port))
+        try:
+            # room for seconds of every platform's 500 Hz stream while the loop is busy
+            self._udp.get_extra_info("socket").setsockopt(socket.SOL_SOCKET,
+                                                          socket.SO_RCVBUF, 4 << 20)
+        except OSError:
+            pass
         path = Path(self.cfg.ground.socket)
         path.parent.mkdir(parents=True, exist_ok=True)
         if path.is_socket() and _listening(path):
@@ -327,17 +343,19 @@ class GroundDaemon:
         delay = 0.5
         while True:
             try:
-                status = await link.call({"cmd": "status"})
-                cur = status.get("run") or {}
-                if cur.get("run") == rec.name:
+                ri = await link.call({"cmd": "run_info", "run": rec.name})
+                if str(ri.get("error", "")).startswith("unknown command"):
+                    ri = await self._run_info_from_status(link, rec.name)   # older daemon
+                if ri.get("ok") and ri.get("running"):
                     await asyncio.sleep(0.5)
                     continue
                 if rec.meta["state"] != "ended":
+                    ended = ri.get("exit") or {}
                     rec.meta["state"] = "ended"
-                    last = status.get("last_run") or {}
-                    if last.get("run") == rec.name:
-                        rec.meta["exit"] = last.get("exit")
-                        rec.meta["summary"] = last.get("summary")
+                    rec.meta["exit"] = ended.get("exit")
+                    rec.meta["summary"] = ended.get("summary")
+                    rec.meta["valves_off"] = ended.get("valves_off")
+                    rec.account_live()
                     rec.save()
                 info = await link.call({"cmd": "log_info", "run": rec.name})
                 if not info.get("ok") and str(info.get("error", "")).startswith("no log for"):
@@ -356,6 +374,14 @@ class GroundDaemon:
                          rec.name, exc, delay)
                 await asyncio.sleep(delay)
                 delay = min(10.0, delay * 2)
+
+    @staticmethod
+    async def _run_info_from_status(link: PlatformLink, run: str) -> dict:
+        status = await link.call({"cmd": "status"})
+        if (status.get("run") or {}).get("run") == run:
+            return {"ok": True, "running": True}
+        last = status.get("last_run") or {}
+        return {"ok": True, "running": False, "exit": last if last.get("run") == run else None}
 
     async def fetch_log(self, rec: RunRecord, progress=None) -> dict:
         link = self.links[rec.meta["platform"]]
@@ -380,7 +406,7 @@ class GroundDaemon:
                     have += len(r["data"])
                     if progress is not None:
                         await progress(have, size)
-            got = hashlib.sha256(part.read_bytes()).hexdigest()
+            got = await asyncio.to_thread(_sha256, part)    # the live frames keep coming
             if got == sha:
                 os.replace(part, final)
                 rec.meta["state"] = "collected"
@@ -466,9 +492,11 @@ class GroundDaemon:
             if not r.get("ok"):
                 return r
             await say({"progress": "upload", "done": r["have"], "total": len(data)})
+        t1 = time.perf_counter()
         await say({"progress": "install", "detail": "unpacking and selftest"})
         r = await link.call({"cmd": "deploy_commit", "upload": up}, timeout=600)
         r["seconds"] = round(time.perf_counter() - t0, 3)
+        r["upload_seconds"] = round(t1 - t0, 3)
         r["sha256"] = sha
         return r
 
@@ -525,6 +553,13 @@ def main(config: str) -> int:
     asyncio.run(GroundDaemon(cfg).serve())
     return 0
 
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def _listening(path: Path) -> bool:

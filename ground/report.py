@@ -110,8 +110,9 @@ def format_report(r: dict) -> str:
     if r.get("transient_max_mm") is not None:
         lines.append(f"  first 15 s: max {r['transient_max_mm']:.1f} mm")
     live = r.get("live") or {}
-    lines.append(f"  live telemetry: {live.get('frames', 0)} frames, {live.get('lost', 0)} "
-                 f"lost in {live.get('gaps', 0)} gaps")
+    sent = f" of {live['sent']} sent ({live['missing']} missing)" if "sent" in live else ""
+    lines.append(f"  live telemetry: {live.get('frames', 0)} frames{sent}, "
+                 f"{live.get('lost', 0)} lost in {live.get('gaps', 0)} gaps")
     if r.get("figure"):
         lines.append(f"  figure: {r['figure']}")
     return "\n".join(lines)

@@ -9,6 +9,8 @@
               [--scenario NAME|FILE] [--duration S] [--config FILE] [...]
     hil bench-run --scenario NAME --controller pd|sac [--transport serial|udp]
                   [--timing lockstep|realtime] [--valves ideal|pwm] [--json] [...]
+    hil bench-ground [--wheel WHEEL] [--deploys N] [--rates 50,500] [--duration S]
+                     [--keep DIR] [--json]
     hil scenarios
 
 Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr).
@@ -102,6 +104,18 @@ def _parser() -> argparse.ArgumentParser:
     sv.add_argument("--log", type=Path, help="the shim's log (true state every tick)")
     sv.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
                     help="lockstep: how long to wait for the flight process (default 60)")
+
+    gb = sub.add_parser("bench-ground", help="deploy round trip and live-telemetry loss "
+                                             "of a ground station on loopback")
+    gb.add_argument("--wheel", type=Path, help="the build to deploy (default: one of this "
+                                               "checkout, built first and not counted)")
+    gb.add_argument("--deploys", type=int, default=5)
+    gb.add_argument("--rates", default="50,500", help="live rates to measure, Hz (default 50,500)")
+    gb.add_argument("--duration", type=float, default=60.0, metavar="S",
+                    help="each real-time run (default 60)")
+    gb.add_argument("--keep", type=Path, metavar="DIR",
+                    help="build the station in DIR and keep it (keys, logs, runs)")
+    gb.add_argument("--json", action="store_true")
 
     sub.add_parser("scenarios", help="list the shipped scenarios")
     return p
@@ -223,6 +237,27 @@ def cmd_bench_run(args) -> int:
     return 0 if ok else 1
 
 
+def cmd_bench_ground(args) -> int:
+    from .groundbench import bench_ground, format_bench
+
+    try:
+        rates = tuple(float(x) for x in args.rates.split(","))
+    except ValueError:
+        raise ConfigError(f"--rates: expected numbers separated by commas, got {args.rates!r}") \
+            from None
+    for r in rates:
+        _positive("rates", r)
+    _positive("duration", args.duration)
+    if args.deploys < 1:
+        raise ConfigError(f"--deploys: expected an integer >= 1, got {args.deploys}")
+    if args.wheel is not None and not args.wheel.is_file():
+        raise ConfigError(f"--wheel: expected a wheel file, got nothing at {args.wheel}")
+    r = bench_ground(args.wheel, args.deploys, rates, args.duration, folder=args.keep,
+                     progress=lambda line: print(line, file=sys.stderr, flush=True))
+    print(json.dumps(r, indent=2) if args.json else format_bench(r))
+    return 0
+
+
 def cmd_serve(args) -> int:
     import signal
 
@@ -271,7 +306,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return {"thesis": cmd_thesis, "run": cmd_run, "scenarios": cmd_scenarios,
-                "bench-run": cmd_bench_run, "serve": cmd_serve}[args.command](args)
+                "bench-run": cmd_bench_run, "serve": cmd_serve,
+                "bench-ground": cmd_bench_ground}[args.command](args)
     except ConfigError as exc:
         print(f"hil: {exc}", file=sys.stderr)
         return 2

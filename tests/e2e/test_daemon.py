@@ -28,7 +28,7 @@ import pytest
 from flightsw.link import new_key
 from flightsw.wire import CheckedReader
 
-from station import free_port, wait_for
+from hil.station import free_port, wait_for
 from test_run_udp import Bench
 
 pytestmark = pytest.mark.slow
@@ -300,7 +300,7 @@ def test_protocol_violations_close_the_connection_and_change_nothing(daemon, att
 def test_log_names_cannot_leave_the_log_directory(daemon, name):
     before = snapshot(daemon.root)
     c = daemon.client()
-    for cmd in ("log_info", "log_read", "log_delete"):
+    for cmd in ("log_info", "log_read", "log_delete", "run_info"):
         r = c.request({"cmd": cmd, "run": name, "offset": 0, "length": 1000})
         assert r["ok"] is False and "data" not in r and "sha256" not in r, (cmd, r)
     assert c.request({"cmd": "status"})["ok"] is True          # the link is still up
@@ -428,6 +428,8 @@ def test_a_killed_run_leaves_the_daemon_up_and_every_valve_closed(daemon, tmp_pa
         assert s["last_run"]["valves_off"] is True
         ex = json.loads((daemon.root / "runs" / "crash" / "exit.json").read_text())
         assert ex["exit"] == -9 and ex["valves_off"] is True
+        assert c.request({"cmd": "run_info", "run": "crash"}) == {
+            "ok": True, "run": "crash", "running": False, "exit": ex}
         # and the platform takes the next command
         assert c.request({"cmd": "logs"})["ok"]
         c.close()

@@ -20,7 +20,7 @@ from flightsw.telemetry import read_log
 from hil.runner import run_scenario
 from hil.scenario import builtin_scenarios
 
-from station import Station, checkout_wheel, wait_for
+from hil.station import Station, checkout_wheel, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -121,7 +121,11 @@ def test_the_ground_daemon_killed_mid_run(station, wheels):
     assert json.loads(serve.communicate(timeout=60)[0])["ended"] == "duration"
     log = read_log(station.runs / run / "flight.fswlog")
     assert log.complete and log.records.shape[0] == 20001
-    assert meta["exit"] == 0
+    assert meta["exit"] == 0 and meta["valves_off"] is True
+    # the live frames sent while no ground daemon listened are counted, not hidden
+    live = meta["live"]
+    assert live["sent"] == meta["summary"]["live_frames"] == 2001
+    assert live["missing"] == live["sent"] - (live["frames"] - live["repeated"]) > 0
 
 
 def _collected(station, run):
@@ -230,3 +234,25 @@ def test_the_wheel_holds_exactly_the_checkouts_modules(wheels):
     with zipfile.ZipFile(wheels[0]) as z:
         have = {n for n in z.namelist() if n.endswith(".py")}
     assert have == want
+
+
+def test_hil_bench_ground(wheels, tmp_path):
+    """The command that measures the closing note's figures, on a short run."""
+    p = subprocess.run([sys.executable, "-m", "hil", "bench-ground", "--wheel", str(wheels[0]),
+                        "--deploys", "2", "--duration", "3", "--json",
+                        "--keep", str(tmp_path / "st")],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    d = r["deploy"]
+    assert d["count"] == 2
+    assert 0 < d["upload_s"]["median"] < d["daemon_s"]["median"] <= d["wall_s"]["median"]
+    assert 0 < d["selftest_s"]["median"] < d["daemon_s"]["median"]
+    assert [x["rate_hz"] for x in r["live"]] == [50.0, 500.0]
+    for x, per_s in zip(r["live"], (50, 500)):
+        # a 3 s run: about 3 s of frames were sent, and the ground counted what it got
+        assert 2.5 * per_s < x["sent"] <= 3 * per_s + 1
+        assert x["received"] + x["lost"] == x["sent"]
+        assert x["received"] > 0.9 * x["sent"]
+    runs = sorted((tmp_path / "st" / "station" / "runs").iterdir())
+    assert len(runs) == 2 and all((f / "flight.fswlog").is_file() for f in runs)

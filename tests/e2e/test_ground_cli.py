@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from station import Station, wait_for
+from hil.station import Station, wait_for
 
 pytestmark = pytest.mark.slow
 

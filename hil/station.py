@@ -1,6 +1,10 @@
-"""A ground station and its platforms on loopback, for the end-to-end tests: real
-`flightsw daemon` and `ground daemon` processes, `hil serve` in lockstep standing in
-for each platform's hardware, and the `ground` CLI as a user runs it."""
+"""A ground station and its platforms on one machine, over loopback: real
+``flightsw daemon`` and ``ground daemon`` processes, ``hil serve`` standing in for each
+platform's hardware, and the ``ground`` CLI as a user runs it. The end-to-end tests
+and ``hil bench-ground`` are built on it.
+
+Everything lives in one folder (keys, configurations, the platforms' roots, the runs
+directory, each process's log); ports are free ones of 127.0.0.1."""
 
 from __future__ import annotations
 
@@ -14,7 +18,7 @@ from pathlib import Path
 from flightsw.config import default_config, dumps, with_overrides
 from flightsw.link import new_key
 
-__all__ = ["Station", "free_port", "wait_for"]
+__all__ = ["Station", "Platform", "free_port", "wait_for", "checkout_wheel"]
 
 
 def free_port(kind=socket.SOCK_DGRAM) -> int:
@@ -36,10 +40,15 @@ def wait_for(predicate, timeout=30.0, every=0.05, what="the condition"):
 
 
 class Platform:
-    def __init__(self, station: "Station", name: str):
+    """One platform: its daemon (``clock``: "lockstep" for a lockstep ``hil serve``,
+    "monotonic" for real time) and the flight configuration the ground runs it with
+    (valve frames over UDP to ``hil serve``, ``overrides`` on top)."""
+
+    def __init__(self, station: "Station", name: str, clock: str = "lockstep",
+                 overrides: dict | None = None):
         self.name = name
         self.dir = station.dir / name
-        self.dir.mkdir()
+        self.dir.mkdir(parents=True)
         self.key = self.dir / "key"
         self.key.write_text(new_key().hex() + "\n")
         self.key.chmod(0o600)
@@ -50,33 +59,34 @@ class Platform:
         self.daemon_cfg = self.dir / "daemon.toml"
         self.daemon_cfg.write_text(
             f'[daemon]\nname = "{name}"\nlisten = "127.0.0.1"\nport = {self.port}\n'
-            f'key_file = "{self.key}"\nroot = "{self.root}"\nclock = "lockstep"\n'
+            f'key_file = "{self.key}"\nroot = "{self.root}"\nclock = "{clock}"\n'
             f"realtime = false\n")
         cfg = with_overrides(default_config(), **{
             "pose.bind": "127.0.0.1", "pose.port": self.pose_port,
             "pose.allow": ["127.0.0.1"], "actuator.kind": "udp",
             "actuator.udp.port": self.board_port, "actuator.udp.rate_hz": 500.0,
             "actuator.pwm_hz": 500.0, "actuator.min_on_time_s": 0.0,
-            "telemetry.log_dir": str(self.dir / "unused")})
+            "telemetry.log_dir": str(self.dir / "unused"), **(overrides or {})})
         self.flight_cfg = self.dir / "platform.toml"
         self.flight_cfg.write_text(dumps(cfg))
         self.proc = None
         self.serves: list[subprocess.Popen] = []
 
     def start(self, env=None):
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "flightsw", "daemon", "--config", str(self.daemon_cfg)],
-            stdout=subprocess.DEVNULL, stderr=open(self.dir / "daemon.log", "ab"),
-            env=env)
+        with open(self.dir / "daemon.log", "ab") as err:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "flightsw", "daemon", "--config", str(self.daemon_cfg)],
+                stdout=subprocess.DEVNULL, stderr=err, env=env)
         wait_for(lambda: _port_open(self.port), what=f"{self.name}'s daemon to listen")
         return self
 
-    def serve(self, scenario="off-nominal", duration=60.0, *extra) -> subprocess.Popen:
-        """`hil serve` in lockstep, for the next run on this platform."""
+    def serve(self, scenario="off-nominal", duration=60.0, *extra,
+              timing="lockstep") -> subprocess.Popen:
+        """``hil serve`` for the next run on this platform (its JSON result on stdout)."""
         p = subprocess.Popen(
             [sys.executable, "-m", "hil", "serve", "--config", str(self.flight_cfg),
              "--platform", f"127.0.0.1:{self.pose_port}", "--transport", "udp",
-             "--udp-port", str(self.board_port), "--timing", "lockstep", "--scenario", scenario,
+             "--udp-port", str(self.board_port), "--timing", timing, "--scenario", scenario,
              "--duration", str(duration), "--json", "--start-timeout", "120", *extra],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         p.stdout.readline()               # "hil serve: valves on ..." once it is bound
@@ -99,9 +109,11 @@ def _port_open(port: int) -> bool:
 
 
 class Station:
-    def __init__(self, tmp_path: Path, names=("red",)):
-        self.dir = tmp_path
-        self.platforms = {n: Platform(self, n) for n in names}
+    def __init__(self, tmp_path: Path, names=("red",), clock: str = "lockstep",
+                 overrides: dict | None = None):
+        self.dir = Path(tmp_path)
+        tmp_path = self.dir
+        self.platforms = {n: Platform(self, n, clock, overrides) for n in names}
         self.telemetry_port = free_port()
         self.socket = tmp_path / "ground.sock"
         self.runs = tmp_path / "runs"
@@ -121,9 +133,10 @@ class Station:
         return self
 
     def start_ground(self):
-        self.ground_proc = subprocess.Popen(
-            [sys.executable, "-m", "ground", "--config", str(self.config), "daemon"],
-            stdout=subprocess.DEVNULL, stderr=open(self.dir / "ground.log", "ab"))
+        with open(self.dir / "ground.log", "ab") as err:
+            self.ground_proc = subprocess.Popen(
+                [sys.executable, "-m", "ground", "--config", str(self.config), "daemon"],
+                stdout=subprocess.DEVNULL, stderr=err)
         wait_for(self._serving, what="the ground daemon's socket")
         wait_for(lambda: all(p["connected"] for p in self.call("platforms")["platforms"]),
                  what="the links to the platforms")
@@ -170,6 +183,9 @@ class Station:
 
 def checkout_wheel(dest: Path, source: Path | None = None) -> Path:
     """A wheel built from the checkout (or a copy of it)."""
-    from ground.cli import build_wheel
+    from ground.cli import build_wheel, find_checkout
 
-    return build_wheel(source or Path(__file__).resolve().parents[2], dest)
+    checkout = source or find_checkout(Path(__file__).resolve().parent)
+    if checkout is None:
+        raise FileNotFoundError("no flightsw checkout to build a wheel of")
+    return build_wheel(checkout, dest)
