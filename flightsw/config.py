@@ -59,6 +59,7 @@ __all__ = [
     "load_config_text",
     "default_config",
     "default_config_text",
+    "read_toml",
     "build",
     "with_overrides",
     "dumps",
@@ -659,6 +660,20 @@ def load_config_text(text_: str, source: str = "config") -> FlightConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: expected TOML, got a syntax error: {exc}") from None
     return _from_data(data, source)
+
+
+def read_toml(path: str | Path) -> dict:
+    """A TOML file as a dict; ConfigError naming the file if unreadable or not TOML.
+    (The daemons' own files: ``daemon.toml``, ``ground.toml``.)"""
+    path = Path(path)
+    try:
+        text_ = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: expected a readable file, got: {exc.strerror}") from None
+    try:
+        return tomllib.loads(text_)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path.name}: expected TOML, got a syntax error: {exc}") from None
 
 
 def load_config(path: str | Path | None = None) -> FlightConfig:

@@ -47,8 +47,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from . import __version__
-from .config import (ConfigError, build, choice, flag, integer, load_config_text, section,
-                     text)
+from .config import (ConfigError, build, choice, flag, integer, load_config_text, read_toml,
+                     section, text)
 from .link import MAX_FRAME, LinkError, read_key, server_handshake
 from .releases import ReleaseError, Releases
 from .sdnotify import notify, watchdog_interval
@@ -80,16 +80,7 @@ class DaemonConfig:
 
 
 def load_daemon_config(path: str | Path) -> DaemonConfig:
-    import tomllib
-
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"{path}: expected a readable file, got: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path.name}: expected TOML, got a syntax error: {exc}") from None
-    return build(DaemonConfig, data, source=path.name)
+    return build(DaemonConfig, read_toml(path), source=Path(path).name)
 
 
 def health(root: Path) -> dict:

@@ -19,11 +19,10 @@
 from __future__ import annotations
 
 import re
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from flightsw.config import ConfigError, build, integer, section, sections, text
+from flightsw.config import ConfigError, build, integer, read_toml, section, sections, text
 
 __all__ = ["GroundConfig", "PlatformEntry", "load_ground_config"]
 
@@ -61,13 +60,7 @@ class GroundConfig:
 
 def load_ground_config(path: str | Path) -> GroundConfig:
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"{path}: expected a readable file, got: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path.name}: expected TOML, got a syntax error: {exc}") from None
-    cfg = build(GroundConfig, data, source=path.name)
+    cfg = build(GroundConfig, read_toml(path), source=path.name)
     if len(cfg.ground.socket.encode()) > 107:          # sun_path holds 108 bytes with its NUL
         raise ConfigError(f"{path.name}: ground.socket: expected a path of at most 107 bytes, "
                           f"got {len(cfg.ground.socket.encode())}")
