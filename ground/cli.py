@@ -157,7 +157,11 @@ def cmd_platforms(args) -> int:
     lines = [f"{p['name']:<12}{p['address']:<24}"
              + ("connected" if p["connected"] else f"not connected ({p['error']})")
              for p in r["platforms"]]
-    _out(args, r["platforms"], "\n".join(lines) or "no platforms configured")
+    t = r["telemetry"]
+    lines = lines or ["no platforms configured"]
+    lines.append(f"live telemetry on UDP {t['port']}: {t['malformed']} malformed datagrams, "
+                 f"{t['unknown_run']} frames of no run of ours")
+    _out(args, r["platforms"], "\n".join(lines))
     return 0
 
 

@@ -133,10 +133,13 @@ class LiveReceiver(asyncio.DatagramProtocol):
         frame = decode_live(data)
         if frame is None:
             self.malformed += 1
+            if self.malformed & (self.malformed - 1) == 0:      # 1, 2, 4, 8, ...: not a flood
+                log.warning("live telemetry: %d malformed datagrams (latest from %s)",
+                            self.malformed, addr[0])
             return
         run = self.daemon.runs_by_token.get(frame["r"])
         if run is None:
-            self.unknown += 1
+            self.unknown += 1     # a run not started here, or already collected
             return
         run.live(frame, data)
 
@@ -204,7 +207,6 @@ class GroundDaemon:
         self.links = {p.name: PlatformLink(p) for p in cfg.platform}
         self.runs: dict[str, RunRecord] = {}
         self.runs_by_token: dict[int, RunRecord] = {}
-        self.latest: dict[str, dict] = {}       # platform -> last live frame
         self._stopping = asyncio.Event()
         self._collectors: dict[str, asyncio.Task] = {}
 
@@ -456,7 +458,9 @@ class GroundDaemon:
             {"name": n, "address": f"{l.entry.address}:{l.entry.port}",
              "connected": l.link is not None, "error": l.error,
              "platform": (l.hello or {}).get("platform")}
-            for n, l in self.links.items()]}
+            for n, l in self.links.items()],
+            "telemetry": {"port": self.cfg.ground.telemetry_port,
+                          "malformed": self.live.malformed, "unknown_run": self.live.unknown}}
 
     def _link(self, platform: str) -> PlatformLink:
         if platform not in self.links:

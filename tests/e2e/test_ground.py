@@ -167,6 +167,7 @@ def test_abort_closes_the_valves_within_50_ms(station, wheels):
     board.close()
     after = [(ts, d) for ts, d in seen if ts >= sent]
     first_zero = next(ts for ts, d in after if d == 0.0)
+    print(f"abort: every valve at zero {(first_zero - sent) * 1000:.1f} ms after the command")
     assert first_zero - sent <= 0.050, first_zero - sent
     assert all(d == 0.0 for ts, d in after if ts >= first_zero)
     meta = wait_for(lambda: _collected(station, r["run"]), timeout=60, what="collection")

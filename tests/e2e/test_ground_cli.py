@@ -79,6 +79,25 @@ def test_usage_and_refusals(station):
                                               "connected"]
     code, out, _ = ground(c, "--json", "platforms")
     assert json.loads(out)[0]["connected"] is True
+    # datagrams on the telemetry port that are not live frames, or of no run: counted
+    import socket
+
+    from flightsw.wire import LiveFrame
+
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    before = station.call("platforms")["telemetry"]
+    for junk in (b"", b"\x85garbage", bytes(149)):
+        tx.sendto(junk, ("127.0.0.1", station.telemetry_port))
+    stray = LiveFrame(8, token=12345)             # a valid frame of a run we never started
+    stray.stamp()
+    tx.sendto(bytes(stray.buffer), ("127.0.0.1", station.telemetry_port))
+    after = wait_for(lambda: (t := station.call("platforms")["telemetry"])["malformed"]
+                     == before["malformed"] + 3 and t["unknown_run"] == before["unknown_run"] + 1
+                     and t, timeout=10, what="the datagrams counted")
+    assert after["port"] == station.telemetry_port
+    tx.close()
+    out = ground(c, "platforms")[1]
+    assert f"{after['malformed']} malformed datagrams" in out
     code, _, err = ground(c, "status", "blue")
     assert code == 1 and "platform: expected one of red, got 'blue'" in one_line(err)
     code, _, err = ground(c, "abort", "red")
