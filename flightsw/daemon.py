@@ -29,6 +29,13 @@ Layout under ``daemon.root``::
     runs/<run>/summary.json the run's summary (flightsw run --json)
     runs/<run>/exit.json    how the process ended
     uploads/                wheels being received
+
+Requirements (tests/e2e/test_daemon.py, tests/e2e/test_ground.py): DAEMON-1 a
+protocol violation closes the connection, is logged and counted, and changes nothing
+under the root; DAEMON-2 no run name reads or deletes outside ``runs/``, links
+included; DAEMON-3 a refused command changes nothing; DAEMON-4 a run killed mid-flight
+leaves the daemon serving and every valve closed; DAEMON-5 READY, WATCHDOG and
+STOPPING reach $NOTIFY_SOCKET; DAEMON-6 abort closes the valves within 50 ms.
 """
 
 from __future__ import annotations

@@ -32,6 +32,12 @@ sequence.
 A receiver closes the connection, without acting, on: a length over ``max_frame``, a
 short read (truncated frame), a bad tag, a wrong sequence number, a payload that is
 not a msgpack map. :class:`LinkError` says which.
+
+Requirements (tests/test_link.py; against a real daemon, tests/e2e/test_daemon.py):
+LINK-1 only a peer with the key completes the hand-shake, on either side; LINK-2 a
+forged, altered, reflected or replayed frame (within or across connections) is
+refused; LINK-3 truncated, oversized (before its body is read), too short and non-map
+frames are refused; LINK-4 a key file others can read is refused.
 """
 
 from __future__ import annotations

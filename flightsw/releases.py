@@ -14,6 +14,12 @@ Deploying: the wheel's bytes are checked against the sha256 the ground sent, unp
 into a new directory, and ``python -m flightsw selftest`` runs from there. Only if it
 passes does ``current`` move to it; otherwise it stays where it was, and the new
 release is kept, marked failed, for the record.
+
+Requirements (tests/test_releases.py): REL-1 a failed selftest never moves
+``current``; REL-2 a wrong sha256, a platform wheel or a member escaping the release
+installs nothing; REL-3 the same build deployed again replaces itself whole, and
+leaves ``current`` if it now fails; REL-4 rollback goes to the previous release that
+passed.
 """
 
 from __future__ import annotations

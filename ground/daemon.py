@@ -19,6 +19,12 @@ Runs directory (``ground.runs_dir``)::
     <run>/live.bin        every live frame received: u16 big-endian length, frame
     <run>/flight.fswlog   the onboard log, once collected (its sha256 is the
                           platform's)
+
+Requirements (tests/e2e/test_ground.py, tests/e2e/test_ground_cli.py): GROUND-1 a
+run's log is collected by itself, its sha256 the platform's; GROUND-2 killed mid-run
+and restarted, it collects the run complete and counts the live frames it missed;
+GROUND-3 two platforms' runs keep their telemetry and logs apart; GROUND-4 stray and
+malformed datagrams are counted, never routed.
 """
 
 from __future__ import annotations
