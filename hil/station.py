@@ -185,7 +185,10 @@ def checkout_wheel(dest: Path, source: Path | None = None) -> Path:
     """A wheel built from the checkout (or a copy of it)."""
     from ground.cli import build_wheel, find_checkout
 
-    checkout = source or find_checkout(Path(__file__).resolve().parent)
+    checkout = source or find_checkout(Path.cwd()) or find_checkout(Path(__file__).resolve().parent)
     if checkout is None:
-        raise FileNotFoundError("no flightsw checkout to build a wheel of")
+        from flightsw.config import ConfigError
+
+        raise ConfigError("--wheel: expected a wheel, or to be run in a flightsw checkout "
+                          "to build one, got neither")
     return build_wheel(checkout, dest)
