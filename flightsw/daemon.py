@@ -58,7 +58,7 @@ from .config import (ConfigError, build, choice, flag, integer, load_config_text
                      section, text)
 from .link import MAX_FRAME, LinkError, read_key, server_handshake
 from .releases import ReleaseError, Releases
-from .sdnotify import notify, watchdog_interval
+from .sdnotify import until_stopped
 
 __all__ = ["DaemonConfig", "PlatformDaemon", "load_daemon_config", "RUN_NAME"]
 
@@ -129,7 +129,6 @@ class PlatformDaemon:
         self.last_run: dict | None = self._read_last_run()
         self._uploads: dict[str, dict] = {}
         self._server = None
-        self._stopping = asyncio.Event()
         self.rejected = 0            # connections closed for protocol violations
 
     # -- life -----------------------------------------------------------------------
@@ -139,16 +138,9 @@ class PlatformDaemon:
         self.address = self._server.sockets[0].getsockname()
         log.info("listening on %s:%s (release %s)", *self.address[:2],
                  self.releases.current() or f"installed {__version__}")
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, self._stopping.set)
-        notify(f"READY=1\nSTATUS=listening on port {self.address[1]}")
-        dog = asyncio.create_task(self._watchdog())
         try:
-            await self._stopping.wait()
+            await until_stopped(f"READY=1\nSTATUS=listening on port {self.address[1]}")
         finally:
-            dog.cancel()
-            notify("STOPPING=1")
             self._server.close()
             await self._server.wait_closed()
             if self.run is not None:
@@ -156,14 +148,6 @@ class PlatformDaemon:
                 self.run.proc.send_signal(signal.SIGTERM)
                 await self.run.proc.wait()
                 await self._finish_run()
-
-    async def _watchdog(self) -> None:
-        interval = watchdog_interval()
-        if interval is None:
-            return
-        while True:
-            notify("WATCHDOG=1")
-            await asyncio.sleep(interval)
 
     def _read_last_run(self) -> dict | None:
         best = None
@@ -391,27 +375,25 @@ class PlatformDaemon:
         except FileNotFoundError:
             return {"ok": False, "error": f"no record of how run {name} ended"}
 
-    def _run_folder(self, name) -> Path:
+    def _run_folder(self, name, must_exist: bool = True) -> Path:
+        """The folder of run ``name``: a checked name, and never a link out of the
+        runs directory."""
         if not isinstance(name, str) or not RUN_NAME.match(name):
             raise ValueError(f"expected a run name, got {name!r}")
         folder = self.runs_dir / name
         if folder.is_symlink() or folder.resolve().parent != self.runs_dir.resolve():
             raise ValueError(f"expected a run in {self.runs_dir}, got {name!r}")
-        if not folder.is_dir():
+        if must_exist and not folder.is_dir():
             raise ValueError(f"no run {name}")
         return folder
 
     def _run_log(self, name) -> Path:
-        if not isinstance(name, str) or not RUN_NAME.match(name):
-            raise ValueError(f"expected a run name, got {name!r}")
-        # neither the run's folder nor its log may be a link out of the runs directory
-        runs = self.runs_dir.resolve()
-        folder = self.runs_dir / name
-        path = folder / f"{name}.fswlog"
-        if folder.is_symlink() or path.is_symlink() or folder.resolve().parent != runs:
+        """The onboard log of run ``name`` (a file, not a link)."""
+        path = self._run_folder(name, must_exist=False) / f"{name}.fswlog"
+        if path.is_symlink():
             raise ValueError(f"expected a run in {self.runs_dir}, got {name!r}")
         if not path.is_file():
-            raise ValueError(f"no log for run {name}")
+            raise ValueError(f"no log for run {name}")   # the ground's collector reads this
         return path
 
     async def cmd_logs(self, req) -> dict:

@@ -4,10 +4,13 @@ $NOTIFY_SOCKET) every call does nothing."""
 
 from __future__ import annotations
 
+import asyncio
 import os
+import signal
 import socket
+from typing import Callable
 
-__all__ = ["notify", "watchdog_interval"]
+__all__ = ["notify", "watchdog_interval", "until_stopped"]
 
 
 def notify(message: str) -> bool:
@@ -36,3 +39,34 @@ def watchdog_interval() -> float | None:
         return int(usec) / 2e6
     except ValueError:
         return None
+
+
+async def until_stopped(ready: str, housekeeping: Callable[[], None] | None = None) -> None:
+    """The life of a Type=notify service in an asyncio loop, shared by both daemons:
+    ``ready`` (e.g. "READY=1") is sent now; WATCHDOG=1 every half WatchdogSec, from the
+    event loop itself, so a stuck loop is noticed; ``housekeeping()`` at least every
+    2 s; returns after SIGTERM or SIGINT, once STOPPING=1 is sent."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    interval = watchdog_interval()
+
+    async def pings() -> None:
+        if interval is None and housekeeping is None:
+            return
+        period = min(interval or 2.0, 2.0) if housekeeping else interval
+        while True:
+            if housekeeping is not None:
+                housekeeping()
+            if interval is not None:
+                notify("WATCHDOG=1")
+            await asyncio.sleep(period)
+
+    notify(ready)
+    task = asyncio.create_task(pings())
+    try:
+        await stop.wait()
+    finally:
+        task.cancel()
+        notify("STOPPING=1")

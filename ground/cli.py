@@ -230,6 +230,20 @@ def _source_files(checkout: Path) -> list[str] | None:
     return [f for f in p.stdout.decode().split("\0") if f]
 
 
+def copy_source(checkout: Path, dest: Path) -> bool:
+    """Copy the files git knows of ``checkout`` into ``dest``; False (and nothing
+    copied) when it is not a git work tree."""
+    files = _source_files(checkout)
+    if files is None:
+        return False
+    for rel in files:
+        f = checkout / rel
+        if f.is_file():                      # not sockets, fifos, or deleted-but-tracked
+            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(f, dest / rel)
+    return True
+
+
 def build_wheel(checkout: Path, out: Path) -> Path:
     """A wheel of ``checkout`` in ``out``: with this environment's setuptools if it
     can build wheels (no network), else in pip's isolated build environment.
@@ -239,15 +253,9 @@ def build_wheel(checkout: Path, out: Path) -> Path:
     would otherwise still fly."""
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="flightsw-src-") as tmp:
-        files = _source_files(checkout)
-        src = checkout
-        if files is not None:
-            src = Path(tmp) / "src"
-            for rel in files:
-                f = checkout / rel
-                if f.is_file():
-                    (src / rel).parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copy2(f, src / rel)
+        src = Path(tmp) / "src"
+        if not copy_source(checkout, src):
+            src = checkout
         base = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out)]
         p = subprocess.run(base + ["--no-build-isolation", str(src)], capture_output=True,
                            text=True)

@@ -36,7 +36,6 @@ import json
 import logging
 import os
 import secrets
-import signal
 import socket
 import struct
 import time
@@ -44,7 +43,7 @@ from pathlib import Path
 
 from flightsw.config import ConfigError, dumps, load_config, load_config_text, with_overrides
 from flightsw.link import LinkError, client_handshake, read_key
-from flightsw.sdnotify import notify, watchdog_interval
+from flightsw.sdnotify import until_stopped
 from flightsw.wire import decode_live
 
 from .config import GroundConfig, PlatformEntry, load_ground_config
@@ -213,7 +212,6 @@ class GroundDaemon:
         self.links = {p.name: PlatformLink(p) for p in cfg.platform}
         self.runs: dict[str, RunRecord] = {}
         self.runs_by_token: dict[int, RunRecord] = {}
-        self._stopping = asyncio.Event()
         self._collectors: dict[str, asyncio.Task] = {}
 
     # -- life -----------------------------------------------------------------------
@@ -246,32 +244,21 @@ class GroundDaemon:
             if (folder / "run.json").is_file():
                 rec = RunRecord.load(folder)
                 self._adopt(rec)
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, self._stopping.set)
         log.info("serving %s; telemetry on UDP %d; %d platforms; %d runs on record",
                  path, self.cfg.ground.telemetry_port, len(self.links), len(self.runs))
-        notify("READY=1")
-        dog = asyncio.create_task(self._watchdog())
         try:
-            await self._stopping.wait()
+            await until_stopped("READY=1", housekeeping=self._save_running)
         finally:
-            dog.cancel()
-            notify("STOPPING=1")
             self._server.close()
             self._udp.close()
             for rec in self.runs.values():
                 rec.close_live()
                 rec.save()
 
-    async def _watchdog(self) -> None:
-        interval = watchdog_interval()
-        while True:
-            for rec in self.runs.values():
-                if rec.meta["state"] in ("started", "running"):
-                    rec.save()                # the live counts, now and then
-            if interval is not None:
-                notify("WATCHDOG=1")
-            await asyncio.sleep(min(interval or 2.0, 2.0))
+    def _save_running(self) -> None:
+        for rec in self.runs.values():
+            if rec.meta["state"] in ("started", "running"):
+                rec.save()                    # the live counts, now and then
 
     def _adopt(self, rec: RunRecord) -> None:
         self.runs[rec.name] = rec

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import array
 import socket
 import struct
 import time

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from flightsw.config import default_config
-from ground.cli import _source_files
+from ground.cli import _source_files, copy_source
 from flightsw.telemetry import read_log
 from hil.runner import run_scenario
 from hil.scenario import builtin_scenarios
@@ -32,10 +32,7 @@ def wheels(tmp_path_factory):
     good = checkout_wheel(out / "good")
     src = Path(__file__).resolve().parents[2]
     broken = out / "broken-src"
-    for rel in _source_files(src):            # what git knows: no sockets, no build/
-        if (src / rel).is_file():
-            (broken / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src / rel, broken / rel)
+    assert copy_source(src, broken)           # what git knows: no sockets, no build/
     st = broken / "flightsw" / "selftest.py"
     st.write_text(st.read_text().replace('    check("imports", imports)',
                                          '    check("imports", imports)\n'

@@ -167,3 +167,34 @@ def test_a_platform_that_is_down(station):
         p.start()
         wait_for(lambda: json.loads(ground(station.config, "--json", "platforms")[1])[0]
                  ["connected"], timeout=30, what="the link back")
+
+
+def test_the_ground_daemon_notifies_systemd(tmp_path):
+    """Type=notify: READY once serving, WATCHDOG from its event loop, STOPPING at SIGTERM."""
+    import signal
+    import socket
+
+    from hil.station import free_port
+
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(tmp_path / "notify"))
+    sock.settimeout(10)
+    cfg = tmp_path / "ground.toml"
+    cfg.write_text(f'[ground]\nsocket = "{tmp_path}/g.sock"\nruns_dir = "{tmp_path}/runs"\n'
+                   f"telemetry_port = {free_port()}\n")
+    env = dict(os.environ, NOTIFY_SOCKET=str(tmp_path / "notify"), WATCHDOG_USEC="200000")
+    p = subprocess.Popen([sys.executable, "-m", "ground", "--config", str(cfg), "daemon"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    try:
+        got = [sock.recv(4096).decode()]
+        assert got[0] == "READY=1" and (tmp_path / "g.sock").is_socket()
+        while got.count("WATCHDOG=1") < 3:
+            got.append(sock.recv(4096).decode())
+        p.send_signal(signal.SIGTERM)
+        while "STOPPING=1" not in got:
+            got.append(sock.recv(4096).decode())
+        assert p.wait(10) == 0
+    finally:
+        if p.poll() is None:
+            p.kill()
+        sock.close()
