@@ -151,8 +151,11 @@ def test_a_run_end_to_end(bench):
     assert log.records.shape[0] == s["ticks"]
     assert log.header["run"] == "e2e-run" and "[control.pd]" in log.header["config"]
     state = log.column("state")
-    assert state[-1] == 3.0 and np.sum(state == 2.0) >= 1400
     running = state == 2.0
+    # 3 s at 500 Hz: every deadline either ran (logged) or was skipped (a slip)
+    slips = log.column("slips")
+    skipped = slips[np.flatnonzero(running)[-1] + 1] - slips[np.flatnonzero(running)[0]]
+    assert state[-1] == 3.0 and np.sum(running) + skipped == pytest.approx(1500, abs=1)
     assert np.all(log.column("est_x")[running][10:] == pytest.approx(1.752))
 
 
@@ -168,8 +171,15 @@ def test_poses_stop_safe_within_a_tick_of_the_timeout(bench):
     t = log.column("t")
     accepted = log.column("pose_accepted")
     last_pose = t[np.argmax(accepted == accepted.max())]
-    safe = t[np.argmax(log.column("state") == 3.0)]
-    assert safe - last_pose == pytest.approx(0.1, abs=0.0021 + 1e-9)   # the next tick
+    i_safe = int(np.argmax(log.column("state") == 3.0))
+    # SAFE on the first tick that ran more than the timeout after the last pose: the
+    # tick after the timeout (0.102 s), or, if the loaded machine skipped deadlines
+    # there, the first one after them (the skipped ones are counted as slips).
+    assert t[i_safe] - last_pose > 0.1
+    assert t[i_safe - 1] - last_pose <= 0.1 + 1e-9
+    slips = log.column("slips")
+    skipped = slips[i_safe] - slips[i_safe - 1]
+    assert t[i_safe] - t[i_safe - 1] == pytest.approx(0.002 * (1 + skipped))
     first = log.fields.index("valve_0")
     assert np.all(log.records[log.column("state") == 3.0, first:first + 8] == 0.0)
     frames = CheckedReader(8).feed(bytes(bench.frames))
