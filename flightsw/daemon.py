@@ -86,6 +86,12 @@ class DaemonConfig:
     daemon: DaemonSection = section()
 
 
+class NoLog(ValueError):
+    """The run has no onboard log (it never flew, or never reached the platform)."""
+
+    code = "no_log"
+
+
 def load_daemon_config(path: str | Path) -> DaemonConfig:
     return build(DaemonConfig, read_toml(path), source=Path(path).name)
 
@@ -179,6 +185,8 @@ class PlatformDaemon:
                     resp = await self._handle(req)
                 except (ConfigError, ReleaseError, ValueError, OSError) as exc:
                     resp = {"ok": False, "error": str(exc)}
+                    if getattr(exc, "code", None):
+                        resp["code"] = exc.code
                 resp.setdefault("ok", True)
                 if "id" in req:
                     resp["id"] = req["id"]
@@ -196,7 +204,7 @@ class PlatformDaemon:
         cmd = req.get("cmd")
         fn = getattr(self, f"cmd_{cmd}", None) if isinstance(cmd, str) else None
         if fn is None:
-            return {"ok": False, "error": f"unknown command {cmd!r}"}
+            return {"ok": False, "error": f"unknown command {cmd!r}", "code": "unknown_command"}
         return await fn(req)
 
     # -- commands ----------------------------------------------------------------------
@@ -393,7 +401,7 @@ class PlatformDaemon:
         if path.is_symlink():
             raise ValueError(f"expected a run in {self.runs_dir}, got {name!r}")
         if not path.is_file():
-            raise ValueError(f"no log for run {name}")   # the ground's collector reads this
+            raise NoLog(f"no log for run {name}")
         return path
 
     async def cmd_logs(self, req) -> dict:

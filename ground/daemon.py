@@ -54,6 +54,17 @@ log = logging.getLogger("ground.daemon")
 CHUNK = 256 * 1024
 
 
+def refused_for(resp: dict, code: str, legacy_prefix: str) -> bool:
+    """Whether the platform refused a request for the reason ``code`` (its answer's
+    ``code``). A platform daemon older than the codes is recognised by the start of its
+    error text, ``legacy_prefix``: deploys replace the release, not the daemon."""
+    if resp.get("ok", True):
+        return False
+    if "code" in resp:
+        return resp["code"] == code
+    return str(resp.get("error", "")).startswith(legacy_prefix)
+
+
 class PlatformLink:
     """One platform: connect, authenticate, one request at a time."""
 
@@ -339,7 +350,7 @@ class GroundDaemon:
         while True:
             try:
                 ri = await link.call({"cmd": "run_info", "run": rec.name})
-                if str(ri.get("error", "")).startswith("unknown command"):
+                if refused_for(ri, "unknown_command", "unknown command"):
                     ri = await self._run_info_from_status(link, rec.name)   # older daemon
                 if ri.get("ok") and ri.get("running"):
                     await asyncio.sleep(0.5)
@@ -353,7 +364,7 @@ class GroundDaemon:
                     rec.account_live()
                     rec.save()
                 info = await link.call({"cmd": "log_info", "run": rec.name})
-                if not info.get("ok") and str(info.get("error", "")).startswith("no log for"):
+                if refused_for(info, "no_log", "no log for"):
                     # the run never flew (or never reached the platform): nothing to fetch
                     rec.meta["state"] = "failed"
                     rec.meta["error"] = info["error"]

@@ -342,7 +342,10 @@ def test_requests_that_are_refused_change_nothing(daemon):
     c = daemon.client()
     before = snapshot(daemon.root)
     r = c.request({"cmd": "reboot"})
-    assert r == {"ok": False, "error": "unknown command 'reboot'"}
+    assert r == {"ok": False, "error": "unknown command 'reboot'", "code": "unknown_command"}
+    for cmd in ("log_info", "log_read"):          # a run that never flew: its code
+        r = c.request({"cmd": cmd, "run": "never-flew", "offset": 0, "length": 10})
+        assert r == {"ok": False, "error": "no log for run never-flew", "code": "no_log"}
     from flightsw.config import default_config_text
 
     bad = default_config_text().replace("rate_hz = 500.0 ", "rate_hz = -5.0 ", 1)

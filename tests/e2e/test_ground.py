@@ -16,6 +16,7 @@ import pytest
 
 from flightsw.config import default_config
 from ground.cli import _source_files, copy_source
+from ground.daemon import RunRecord, refused_for
 from flightsw.telemetry import read_log
 from hil.runner import run_scenario
 from hil.scenario import builtin_scenarios
@@ -125,9 +126,47 @@ def test_the_ground_daemon_killed_mid_run(station, wheels):
     assert live["missing"] == live["sent"] - (live["frames"] - live["repeated"]) > 0
 
 
-def _collected(station, run):
+def test_a_run_that_never_reached_the_platform_ends_failed(station):
+    """The link dropped during run_start, before the platform got it: on its next
+    start the ground daemon asks the platform, which has no log (code no_log)."""
+    station.ground_proc.kill()
+    station.ground_proc.wait()
+    name = "red-20261213T000000Z-pd"
+    (station.runs / name).mkdir(parents=True)
+    RunRecord(station.runs / name, {
+        "run": name, "platform": "red", "controller": "pd", "scenario": "nominal",
+        "duration": 10.0, "token": 12345, "state": "started",
+        "requested_utc": "2026-12-13T00:00:00+00:00", "error": "connection lost"}).save()
+    station.start_ground()
+    meta = wait_for(lambda: _in_state(station, name, "failed"), timeout=60,
+                    what="the run marked failed")
+    assert meta["error"] == f"no log for run {name}"
+    assert not (station.runs / name / "flight.fswlog").exists()
+    runs = {m["run"]: m for m in json.loads(station.ground("--json", "runs")[1])}
+    assert runs[name]["state"] == "failed"
+
+
+@pytest.mark.parametrize("answer, code, legacy, refused", [
+    ({"ok": False, "error": "no log for run x", "code": "no_log"}, "no_log", "no log", True),
+    ({"ok": False, "error": "no log for run x"}, "no_log", "no log", True),   # older daemon
+    ({"ok": False, "error": "no log for run x", "code": "other"}, "no_log", "no log", False),
+    ({"ok": False, "error": "a run is in progress"}, "no_log", "no log", False),
+    ({"ok": True, "size": 3, "code": "no_log"}, "no_log", "no log", False),
+    ({"ok": False, "error": "unknown command 'run_info'"}, "unknown_command",
+     "unknown command", True),
+])
+def test_refusals_are_recognised_by_code_or_an_older_daemons_text(answer, code, legacy,
+                                                                  refused):
+    assert refused_for(answer, code, legacy) is refused
+
+
+def _in_state(station, run, state):
     meta = json.loads((station.runs / run / "run.json").read_text())
-    return meta if meta["state"] == "collected" else None
+    return meta if meta["state"] == state else None
+
+
+def _collected(station, run):
+    return _in_state(station, run, "collected")
 
 
 def test_abort_closes_the_valves_within_50_ms(station, wheels):
