@@ -5,7 +5,9 @@ The summary of one run is a flat JSON object whose keys scripts rely on:
 ``steady_mean_mm``, ``transient_max_mm``, ``transient_rms_mm``, ``transient_mean_mm``
 (tracking error, eq. 4.4; transient [0, 15) s, steady state [30 s, end]), ``thesis``
 (what the thesis reports for it, as text), ``duration_s``, ``ticks``, ``wall_s``,
-``force_saturated_ticks``, ``torque_saturated_ticks``, ``kie_trace_final``.
+``force_saturated_ticks``, ``torque_saturated_ticks``, ``kie_trace_final``,
+``attitude_max_mrad`` (the largest attitude error over the run, guidance against the
+true attitude), ``impulse_ns`` (the nozzles' total impulse, N s: the air it cost).
 New keys may be added; these keep their names and meaning.
 """
 
@@ -57,7 +59,16 @@ def summary(res: RunResult) -> dict:
         "force_saturated_ticks": int(res.last("sat_force")),
         "torque_saturated_ticks": int(res.last("sat_torque")),
         "kie_trace_final": float(res.last("sac_kie_trace")),
+        "attitude_max_mrad": _r(attitude_max_mrad(res)),
+        "impulse_ns": _r(res.info.get("impulse_ns", float("nan")), 4),
     }
+
+
+def attitude_max_mrad(res: RunResult) -> float:
+    """The largest attitude error over the run, mrad: the guidance's theta against the
+    plant's true theta, wrapped into [-pi, pi)."""
+    err = np.remainder(res.column("des_theta") - res.true[:, 2] + np.pi, 2 * np.pi) - np.pi
+    return float(np.abs(err).max() * 1000.0) if err.size else float("nan")
 
 
 def csv_columns(res: RunResult) -> list[str]:

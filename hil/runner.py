@@ -164,6 +164,12 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
 
     c = cfg.guidance.center_m
     err = tracking_error(true[:, 0], true[:, 1], c, cfg.guidance.radius_m)
+    # The nozzles' total impulse (N s): what the valve model was commanded, at the
+    # true thrust; the air a run costs.
+    first = pipe.layout.index["duty_0"]
+    impulse = float((record[:, first:first + len(max_thrust)] @ np.asarray(max_thrust))
+                    .sum() * dt / 100.0)
     return RunResult(scenario=scenario, controller=pipe.controller, dt=dt, t=t_arr,
                      true=true, force=force, record=record, names=pipe.layout.names,
-                     error_m=err, metrics=tracking_metrics(t_arr, err), wall_s=wall)
+                     error_m=err, metrics=tracking_metrics(t_arr, err), wall_s=wall,
+                     info={"impulse_ns": impulse})

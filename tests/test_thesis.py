@@ -92,3 +92,30 @@ def test_outputs_written(thesis):
     for name in ("nominal", "unknown-mass", "perturbation", "off-nominal", "nominal-transient"):
         png = (out / f"{name}.png").read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+# The closed loop pinned (measured on the shipped configuration when this test was
+# written): steady-state max and RMS tracking error (mm), the largest attitude error
+# (mrad) and the nozzles' total impulse (N s) of each run. The thesis bands above
+# are wide enough that halving a gain, dropping the slope or turning the perturbation
+# pass them; these do not. A change that moves one on purpose updates it here, and
+# says why in its commit.
+GOLDEN = {
+    ("nominal", "pd"): (1.42, 0.923, 12.577, 8.6016),
+    ("nominal", "sac"): (4.416, 4.143, 12.577, 7.8233),
+    ("unknown-mass", "pd"): (2.218, 1.452, 14.715, 12.7726),
+    ("unknown-mass", "sac"): (4.409, 3.996, 14.715, 12.5719),
+    ("perturbation", "pd"): (9.546, 4.425, 12.577, 35.0838),
+    ("perturbation", "sac"): (6.687, 3.974, 12.577, 35.0051),
+    ("off-nominal", "pd"): (10.359, 4.83, 14.715, 38.9284),
+    ("off-nominal", "sac"): (6.747, 3.881, 14.715, 41.1857),
+}
+GOLDEN_KEYS = ("steady_max_mm", "steady_rms_mm", "attitude_max_mrad", "impulse_ns")
+
+
+@pytest.mark.parametrize("run", sorted(GOLDEN))
+def test_the_closed_loop_is_pinned_to_2_percent(thesis, run):
+    _, res, _, _ = thesis
+    got = tuple(res[run][k] for k in GOLDEN_KEYS)
+    for key, value, want in zip(GOLDEN_KEYS, got, GOLDEN[run]):
+        assert value == pytest.approx(want, rel=0.02), (run, key, got)
