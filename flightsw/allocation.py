@@ -38,6 +38,7 @@ layout that cannot push in every direction is rejected.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -242,6 +243,7 @@ class ThrusterAllocator:
         self._ft = [0.0] * n  # torque part
         self._ff = [0.0] * n  # force part
         self._f = [0.0] * n
+        self._isfinite = math.isfinite
 
     def reset(self) -> None:
         """Zero outputs and counters (a new run)."""
@@ -259,9 +261,18 @@ class ThrusterAllocator:
             i += 1
 
     def update(self, t: float) -> None:
-        """One tick: allocate the wrench in ``wrench_in``."""
+        """One tick: allocate the wrench in ``wrench_in``. A non-finite wrench
+        allocates nothing (every thrust 0; the safety monitor ends the run on it)."""
         w = self._win
-        self.allocate(w[0], w[1], w[2])
+        fx = w[0]
+        fy = w[1]
+        tau = w[2]
+        isfinite = self._isfinite
+        if not (isfinite(fx) and isfinite(fy) and isfinite(tau)):
+            fx = 0.0
+            fy = 0.0
+            tau = 0.0
+        self.allocate(fx, fy, tau)
 
     def _balance(self, f: list) -> None:
         """Make ``f`` non-negative along null directions of B (wrench unchanged)."""
@@ -377,10 +388,11 @@ class ThrusterAllocator:
         i = 0
         while i < n:
             fi = f[i]
-            if fi < 0.0:
+            if fi > 0.0:                # written so that NaN (an overflow) gives 0
+                if fi > cap[i]:
+                    fi = cap[i]
+            else:
                 fi = 0.0
-            elif fi > cap[i]:
-                fi = cap[i]
             thrust[i] = fi
             d = fi * per_n[i]
             duty[i] = d if d < dmax[i] else dmax[i]

@@ -49,6 +49,8 @@ __all__ = [
     "ControlConfig",
     "RunConfig",
     "PoseConfig",
+    "PoseLimits",
+    "CAPTURE_TIME_MAX_S",
     "GpioConfig",
     "SerialConfig",
     "UdpActuatorConfig",
@@ -240,6 +242,9 @@ class LoopConfig:
     priority: int = integer(ge=0, le=99, doc="SCHED_FIFO priority, 0: do not ask")
     cpu: int = integer(ge=-1, le=1023, doc="CPU to pin the loop to, -1: any")
     lock_memory: bool = flag()
+    # A tick still running after this long is stuck: a watchdog thread closes every
+    # valve and the run ends in SAFE with the "watchdog" fault (flightsw.watchdog).
+    watchdog_s: float = number("s", ge=0.002, le=10.0, default=0.02)
 
 
 @dataclass(frozen=True)
@@ -327,6 +332,21 @@ class PoseConfig:
     timeout_s: float = number("s", gt=0)
     # No accepted pose for this long after arming: SAFE.
     start_timeout_s: float = number("s", gt=0)
+    # Plausibility, checked on every packet before it is used (flightsw.posein): a
+    # position further than this outside the table's extent is rejected ...
+    table_margin_m: float = number("m", ge=0, le=100, default=0.5)
+    # ... so is an attitude beyond +-this (relays send (-pi, pi]; unwrapped ones
+    # count turns) ...
+    max_abs_theta_rad: float = number("rad", gt=0, le=1e4, default=100.0)
+    # ... a capture time less than min_time_step_s after the last accepted one (a
+    # rate no motion capture has; a step of 1e-300 s would make any rate "infinite")
+    # or more than max_time_step_s after it ...
+    min_time_step_s: float = number("s", gt=0, le=0.1, default=1e-4)
+    max_time_step_s: float = number("s", gt=0, le=3600, default=1.0)
+    # ... and a sequence number this far past the last accepted one. A sender that
+    # restarts (or a clock that steps) is followed again after a few consistent
+    # packets, so one implausible packet never locks the real sender out.
+    max_sequence_gap: int = integer(ge=1, le=1 << 31, default=1000)
 
 
 @dataclass(frozen=True)
@@ -407,6 +427,45 @@ class FlightConfig:
     @property
     def period_s(self) -> float:
         return 1.0 / self.loop.rate_hz
+
+    @property
+    def pose_limits(self) -> "PoseLimits":
+        return PoseLimits.of(self.pose, self.table.size_m)
+
+
+# Capture times are seconds on the relay's clock (CLOCK_REALTIME: about 1.8e9 today)
+# or the simulator's (from 0): anything outside [0, 1e10] s (year 2286) is no clock.
+CAPTURE_TIME_MAX_S = 1e10
+
+
+@dataclass(frozen=True)
+class PoseLimits:
+    """What a plausible pose is: position (m, table frame) within the table's extent
+    and ``pose.table_margin_m``, ``|theta| <= theta_max`` (rad), a capture time (s) in
+    ``[0, time_max]`` and from ``time_step_min`` to ``time_step_max`` after the last
+    accepted one, a sequence number at most ``sequence_gap_max`` past it. Without a table size the
+    position is not bounded (a pose source tested on its own)."""
+
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+    theta_max: float
+    time_max: float
+    time_step_min: float
+    time_step_max: float
+    sequence_gap_max: float
+
+    @classmethod
+    def of(cls, pose: PoseConfig, table_size_m=None) -> "PoseLimits":
+        if table_size_m is None:
+            inf = float("inf")
+            x0, x1, y0, y1 = -inf, inf, -inf, inf
+        else:
+            m = pose.table_margin_m
+            x0, x1, y0, y1 = -m, table_size_m[0] + m, -m, table_size_m[1] + m
+        return cls(x0, x1, y0, y1, pose.max_abs_theta_rad, CAPTURE_TIME_MAX_S,
+                   pose.min_time_step_s, pose.max_time_step_s, float(pose.max_sequence_gap))
 
 
 # ----------------------------------------------------------------------------------

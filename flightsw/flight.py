@@ -77,7 +77,8 @@ class Flight:
             self.run_id = run_id or new_run_id(self.controller)
             self.lockstep = clock == "lockstep"
             if self.lockstep:
-                self.poses = poses if poses is not None else UdpPoseSource(cfg.pose, None)
+                self.poses = poses if poses is not None else UdpPoseSource(
+                    cfg.pose, None, limits=cfg.pose_limits)
                 self.clock = LockstepClock(self.poses.sock, cfg.period_s, lockstep_timeout_s,
                                            jump_s=cfg.pose.timeout_s + cfg.period_s,
                                            source=self.poses)
@@ -85,7 +86,7 @@ class Flight:
             else:
                 self.clock = clock if clock is not None else MonotonicClock()
                 self.poses = poses if poses is not None else UdpPoseSource(
-                    cfg.pose, self.clock.capture_time)
+                    cfg.pose, self.clock.capture_time, limits=cfg.pose_limits)
             layout = RecordLayout(len(cfg.thrusters.nozzle))
             live_stream = (LiveStream(layout, cfg.telemetry.host, cfg.telemetry.port,
                                       cfg.telemetry.rate_hz, cfg.loop.rate_hz,

@@ -63,9 +63,12 @@ class TableToBody:
         self._body = body
         self._cos = math.cos
         self._sin = math.sin
+        self._isfinite = math.isfinite
 
     def update(self, t: float) -> None:
         th = self._est[2]
+        if not self._isfinite(th):      # cos raises on inf; the monitor ends the run
+            th = 0.0
         c = self._cos(th)
         s = self._sin(th)
         cmd = self._cmd
@@ -121,7 +124,7 @@ class Pipeline:
 
         unit = cfg.control.gain_length_unit_m
         which = controller or cfg.control.position
-        self.estimator = Estimator(cfg.estimator, self._pose, est_group)
+        self.estimator = Estimator(cfg.estimator, self._pose, est_group, cfg.pose_limits)
         self.guidance = CircleGuidance(cfg.guidance, des_group, est)
         if which == "pd":
             self.position = PositionPD(cfg.control.pd, unit, est, des, cmd[0:2])

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GROUPS", "FIELDS", "RecordLayout", "Field"]
+__all__ = ["GROUPS", "FIELDS", "RecordLayout", "Field", "offsets"]
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,8 @@ GROUPS: dict[str, tuple[Field, ...]] = {
         _f("pose_repeated", "count", "poses rejected: sequence not newer than the last"),
         _f("pose_missing", "count", "ticks without a new pose (estimate extrapolated)"),
         _f("pose_invalid", "count",
-           "poses rejected: non-finite value or capture time not increasing"),
+           "poses rejected: non-finite or implausible value, or capture time not "
+           "increasing"),
     ),
     "des": (  # guidance
         _f("des_x", "m", "desired position, table frame"),
@@ -136,6 +137,16 @@ GROUPS: dict[str, tuple[Field, ...]] = {
         _f("rx_stale", "count", "rejected: capture time older (or newer) than pose.max_age_s"),
         _f("rx_low_quality", "count", "rejected: quality below pose.min_quality"),
         _f("rx_not_allowed", "count", "rejected: sender not in pose.allow"),
+        _f("rx_off_table", "count",
+           "rejected: position further than pose.table_margin_m outside the table"),
+        _f("rx_theta_range", "count", "rejected: theta beyond +-pose.max_abs_theta_rad"),
+        _f("rx_time_step", "count", "rejected: capture time less than pose.min_time_step_s "
+           "or more than pose.max_time_step_s after the last accepted, or outside "
+           "[0, 1e10] s"),
+        _f("rx_sequence_jump", "count",
+           "rejected: sequence more than pose.max_sequence_gap past the last accepted"),
+        _f("rx_resynced", "count", "times a new stream (sender restarted, clock stepped) "
+           "was followed after consistent packets"),
     ),
     "loop": (  # the real-time loop and the safety monitor
         _f("state", "1", "0 idle, 1 armed, 2 running, 3 safe"),
@@ -148,6 +159,19 @@ GROUPS: dict[str, tuple[Field, ...]] = {
 }
 
 FIELDS: tuple[Field, ...] = tuple(f for group in GROUPS.values() for f in group)
+
+
+def offsets(group: str, *names: str) -> tuple[int, ...]:
+    """The offsets of ``names`` within group ``group``: a stage binds them at import
+    (``_X, _Y = offsets("est", "est_x", "est_y")``), so that its code reads
+    ``o[_X]``, not ``o[1]``, and a layout change that drops a field it uses fails at
+    import, not in flight."""
+    fields = [f.name for f in GROUPS[group]]
+    missing = [n for n in names if n not in fields]
+    if missing:
+        raise KeyError(f"offsets: {', '.join(missing)}: not in the record's {group!r} group "
+                       f"({', '.join(fields)})")
+    return tuple(fields.index(n) for n in names)
 
 
 class RecordLayout:

@@ -13,6 +13,10 @@ valves stage, so the command of that very tick is already zero. Ways out:
 - no pose within ``pose.start_timeout_s`` of arming (``Fault.NO_POSE``);
 - geofence: the estimate closer than ``safety.geofence_margin_m`` to a table edge;
 - ``safety.max_consecutive_slips`` missed deadlines in a row (``Fault.SLIPS``);
+- a commanded force or torque, or the estimate, NaN or infinite
+  (``Fault.NON_FINITE``: an adaptive gain that diverged, a value no check caught);
+- a tick stuck for longer than ``loop.watchdog_s`` (``Fault.WATCHDOG``, requested by
+  the watchdog thread of flightsw.watchdog, which has closed the valves itself);
 - a stop requested from outside the tick: SIGTERM/SIGINT (``Fault.SIGNAL``), an abort
   (``Fault.ABORT``), an exception in the tick (``Fault.EXCEPTION``, set by the loop
   before it closes the valves itself).
@@ -28,6 +32,7 @@ has no fault; SAFE-3 nothing leaves SAFE but rearm.
 from __future__ import annotations
 
 import enum
+import math
 
 __all__ = ["State", "Fault", "SafetyMonitor"]
 
@@ -49,6 +54,8 @@ class Fault(enum.IntFlag):
     SIGNAL = 32
     ABORT = 64
     LINK_LOST = 128
+    WATCHDOG = 256          # a tick ran past loop.watchdog_s (flightsw.watchdog)
+    NON_FINITE = 512        # a command or the estimate was NaN or infinite
 
     @classmethod
     def names(cls, bits: int) -> list[str]:
@@ -76,6 +83,10 @@ class SafetyMonitor:
         self._i_state = idx["state"]
         self._i_faults = idx["faults"]
         self._i_err = idx["track_err"]
+        self._i_fx = idx["cmd_fx"]
+        self._i_fy = idx["cmd_fy"]
+        self._i_tau = idx["cmd_tau"]
+        self._isfinite = math.isfinite
         self._valves = pipeline.valve_command
         self._air_in_safe = cfg.safety.air_bearing_in_safe
         sx, sy = cfg.table.size_m
@@ -161,7 +172,12 @@ class SafetyMonitor:
             return
         x = r[self._i_x]
         y = r[self._i_y]
-        if x < self._xmin or x > self._xmax or y < self._ymin or y > self._ymax:
+        isfinite = self._isfinite
+        if not (isfinite(x) and isfinite(y) and isfinite(r[self._i_fx])
+                and isfinite(r[self._i_fy]) and isfinite(r[self._i_tau])):
+            self._safe(t, Fault.NON_FINITE)
+            return
+        if not (self._xmin <= x <= self._xmax and self._ymin <= y <= self._ymax):
             self._safe(t, Fault.GEOFENCE)
             return
         if self.consecutive_slips >= self._max_slips:

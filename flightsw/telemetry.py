@@ -33,6 +33,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from .posein import REJECT_FIELDS
 from .record import RecordLayout
 from .wire import BLOCK_HEADER, BLOCK_MAGIC, LIVE_FIELDS, LOG_MAGIC, LOG_VERSION, LiveFrame
 
@@ -50,9 +51,9 @@ _LIVE_SOURCE = {
     "rx_rejected": (None, 1.0), "pose_missing": ("pose_missing", 1.0),
     "sat_force": ("sat_force", 1.0),
 }
-_REJECT_FIELDS = ("rx_bad_size", "rx_bad_magic", "rx_bad_version", "rx_other_body",
-                  "rx_untracked", "rx_non_finite", "rx_old_sequence", "rx_stale",
-                  "rx_low_quality", "rx_not_allowed")
+_REJECT_FIELDS = REJECT_FIELDS
+_F32_MAX = 3.4028234663852886e38
+_INF = float("inf")
 
 
 class LiveStream:
@@ -95,10 +96,17 @@ class LiveStream:
         idx = self._idx
         scale = self._scale
         i = 0
+        big = _F32_MAX
         while i < self._n:
             j = idx[i]
             if j >= 0:
-                v[i] = record[j] * scale[i]
+                x = record[j] * scale[i]
+                # float32 cannot hold it: packing would raise, so send +-inf
+                if x > big:
+                    x = _INF
+                elif x < -big:
+                    x = -_INF
+                v[i] = x
             else:
                 rej = 0.0
                 rj = self._rej

@@ -78,8 +78,16 @@ class ValveCommand:
             self._fresh = False
         if t < self._next - 1e-9:
             return                      # inside a period: hold
-        while self._next <= t + 1e-9:   # the period(s) that started by now
-            self._next = self._next + period
+        # The start of the next period after t: one step; a jump in time (periods
+        # skipped) by arithmetic, never by a loop.
+        nxt = self._next
+        late = t + 1e-9 - nxt           # >= 0 here
+        if late >= period:
+            nxt = nxt + (late // period) * period
+        nxt = nxt + period
+        if nxt <= t + 1e-9:             # rounding of the jump
+            nxt = nxt + period
+        self._next = nxt
         d_in = self._in
         carry = self._carry
         min_on = self._min_on
@@ -88,7 +96,7 @@ class ValveCommand:
         i = 0
         while i < n:
             d = d_in[i]
-            if d < 0.0:
+            if not d > 0.0:             # negative, or NaN: nothing
                 d = 0.0
             on = d * scale + carry[i]
             if on < min_on:

@@ -29,6 +29,8 @@ class AttitudePD:
         self._est = est
         self._des = des
         self._out = torque_out
+        self._isfinite = math.isfinite
+        self._remainder = math.remainder
 
     def reset(self) -> None:
         self._out[0] = 0.0
@@ -38,9 +40,11 @@ class AttitudePD:
         d = self._des
         err = d[2] - e[2]
         # Wrap into (-pi, pi]. Rarely taken: the unwrapped estimate and guidance
-        # turn together, so their difference stays within a turn.
-        if err > math.pi or err <= -math.pi:
-            err = err - _TWO_PI * math.floor((err + math.pi) / _TWO_PI)
+        # turn together, so their difference stays within a turn. Arithmetic, one
+        # step for any finite error (remainder raises on inf: a non-finite error
+        # goes through, and the safety monitor ends the run on the command).
+        if (err > math.pi or err <= -math.pi) and self._isfinite(err):
+            err = self._remainder(err, _TWO_PI)
             if err <= -math.pi:
                 err = err + _TWO_PI
         self._out[0] = self._kp * err + self._kd * (d[5] - e[5])
