@@ -522,6 +522,11 @@ class UdpPoseSource:
                     have = self._flush(have)
             else:
                 self._quiet = 0
+        self._deliver(have, out)
+
+    def _deliver(self, have: bool, out) -> None:
+        """The end of a poll: the best pose of it into ``out``, or nothing new."""
+        c = self.counters
         if not have:
             out[0] = 0.0
             return

@@ -1,9 +1,11 @@
-"""POSE-1..3: the UDP pose source (flightsw.posein), over real sockets on loopback.
+"""POSE-1..5: the UDP pose source (flightsw.posein), over real sockets on loopback.
 
 POSE-1 every rejection reason is counted (exactly one counter, exactly once) and none
 raises; POSE-2 arbitrary datagrams never raise and never pass an invalid pose
-(hypothesis); POSE-3 polling allocates nothing (tracemalloc, against an empty
-function measured the same way).
+(hypothesis here; the exact rules against a plain model in tests/fuzz); POSE-3
+polling allocates nothing (tracemalloc, against an empty function measured the same
+way); POSE-4 zero-length and junk datagrams do not starve valid ones; POSE-5 no
+single packet locks the sender out, and a restarted sender is followed.
 
 Senders on 127.0.0.1 / .2 / .3 stand for the relay and for other hosts. Loopback
 delivery is immediate in practice; the tests still poll until ``rx_datagrams``
@@ -11,8 +13,12 @@ reaches the count sent (with a timeout) before asserting. Time is never asserted
 
 The allow-list filtering modes: "kernel" (reuseport BPF steering, the default),
 "python" (``kernel_filter=False``: ``recvfrom_into`` and a check in Python) and
-"none" (empty allow-list). Unless a test says otherwise, "kernel" and "python" run
-with ``allow = ["127.0.0.1"]`` so the 127.0.0.1 senders are allowed.
+"none" (empty allow-list; the kernel still steers sizes). Unless a test says
+otherwise, "kernel" and "python" run with ``allow = ["127.0.0.1"]`` so the 127.0.0.1
+senders are allowed.
+
+Packets made by ``P(seq)`` are stamped ``T(seq) = 10 + 0.002 seq`` unless told
+otherwise, so that a stream of them has the capture-time steps of 500 Hz.
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import flightsw.posein as posein
-from flightsw.config import default_config, with_overrides
+from flightsw.config import PoseLimits, default_config, with_overrides
 from flightsw.pipeline import Pipeline
 from flightsw.posein import RX_FIELDS, UdpPoseSource
 from flightsw.record import GROUPS
@@ -79,9 +85,14 @@ def new_out() -> memoryview:
     return memoryview(array.array("d", bytes(56)))
 
 
-def P(seq=1, time=10.0, x=1.25, y=0.75, theta=-0.5, quality=0.9, body=BODY, **kw) -> bytes:
+def T(seq) -> float:
+    """The default capture time of packet ``seq``: 500 Hz from 10 s."""
+    return 10.0 + 0.002 * seq
+
+
+def P(seq=1, time=None, x=1.25, y=0.75, theta=-0.5, quality=0.9, body=BODY, **kw) -> bytes:
     """A pose packet, valid unless told otherwise."""
-    return pack_pose(body, seq, time, x, y, theta, quality, **kw)
+    return pack_pose(body, seq, T(seq) if time is None else time, x, y, theta, quality, **kw)
 
 
 def with_byte(packet: bytes, offset: int, value: int) -> bytes:
@@ -90,9 +101,10 @@ def with_byte(packet: bytes, offset: int, value: int) -> bytes:
     return bytes(b)
 
 
-def values(seq=1, time=10.0, x=1.25, y=0.75, theta=-0.5, quality=0.9):
-    """What ``out`` holds after the pose ``P(...)`` with these values was delivered."""
-    return (1.0, float(seq), time, x, y, theta, quality)
+def values(seq=1, time=None, x=1.25, y=0.75, theta=-0.5, quality=0.9, fresh=1.0):
+    """What ``out`` holds after the pose ``P(...)`` with these values was delivered
+    (``fresh`` 2.0: the first of a new stream)."""
+    return (fresh, float(seq), T(seq) if time is None else time, x, y, theta, quality)
 
 
 def udp(host: str) -> socket.socket:
@@ -122,6 +134,14 @@ def wait_queued(sock, pause=0.003):
     time.sleep(pause)
 
 
+TABLE = (3.7, 2.4)
+
+
+def table_limits(**kw):
+    """The plausibility limits of the shipped [pose] section on the shipped table."""
+    return PoseLimits.of(pose_cfg(**kw), TABLE)
+
+
 def counts(src) -> dict:
     """The non-zero counters, by name."""
     return {k: v for k, v in zip(RX_FIELDS, src.counters) if v}
@@ -143,14 +163,15 @@ def make():
     filtering mode, closed after the test."""
     made = []
 
-    def _make(mode, allow=None, clock=None, **kw):
+    def _make(mode, allow=None, clock=None, table=None, **kw):
         if mode == "none":
             allow = []
         elif allow is None:
             allow = ["127.0.0.1"]
-        src = UdpPoseSource(pose_cfg(allow=allow, **kw),
-                            capture_time=clock if clock is not None else Clock(),
-                            kernel_filter=(mode != "python"))
+        cfg = pose_cfg(allow=allow, **kw)
+        src = UdpPoseSource(cfg, capture_time=clock if clock is not None else Clock(),
+                            kernel_filter=(mode != "python"),
+                            limits=PoseLimits.of(cfg, table) if table else None)
         made.append(src)
         assert src.filtering == mode
         return src
@@ -166,15 +187,21 @@ def make():
 
 def test_rx_fields_are_the_records_rx_group_in_the_sources_order():
     assert RX_FIELDS == tuple(f.name for f in GROUPS["rx"])
-    assert len(RX_FIELDS) == 13
+    assert len(RX_FIELDS) == 18
     order = (posein._DATAGRAMS, posein._ACCEPTED, posein._SUPERSEDED, posein._BAD_SIZE,
              posein._BAD_MAGIC, posein._BAD_VERSION, posein._OTHER_BODY, posein._UNTRACKED,
              posein._NON_FINITE, posein._OLD_SEQUENCE, posein._STALE,
-             posein._LOW_QUALITY, posein._NOT_ALLOWED)
+             posein._LOW_QUALITY, posein._NOT_ALLOWED, posein._OFF_TABLE,
+             posein._THETA_RANGE, posein._TIME_STEP, posein._SEQUENCE_JUMP,
+             posein._RESYNCED)
     names = ("rx_datagrams", "rx_accepted", "rx_superseded", "rx_bad_size", "rx_bad_magic",
              "rx_bad_version", "rx_other_body", "rx_untracked", "rx_non_finite",
-             "rx_old_sequence", "rx_stale", "rx_low_quality", "rx_not_allowed")
+             "rx_old_sequence", "rx_stale", "rx_low_quality", "rx_not_allowed",
+             "rx_off_table", "rx_theta_range", "rx_time_step", "rx_sequence_jump",
+             "rx_resynced")
     assert [RX[n] for n in names] == list(order)
+    assert posein.REJECT_FIELDS == tuple(n for n in names if n not in (
+        "rx_datagrams", "rx_accepted", "rx_superseded", "rx_resynced"))
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -210,7 +237,6 @@ REJECTIONS = [
     ("size-2048-buffer", "rx_bad_size", _resized(2048), {}, None),
     ("size-2049", "rx_bad_size", _resized(2049), {}, None),
     ("size-3000", "rx_bad_size", _resized(3000), {}, None),
-    ("size-0", "rx_bad_size", b"", {}, None),
     ("magic-FSWQ", "rx_bad_magic", b"FSWQ" + P()[4:], {}, None),
     ("magic-lowercase", "rx_bad_magic", b"fswp" + P()[4:], {}, None),
     ("magic-zero", "rx_bad_magic", bytes(4) + P()[4:], {}, None),
@@ -231,12 +257,26 @@ REJECTIONS = [
     ("quality-zero", "rx_low_quality", P(quality=0.0), {"min_quality": 0.5}, None),
     ("quality-negative", "rx_low_quality", P(quality=-1.0), {"min_quality": 0.5}, None),
     ("quality-negative-min-0", "rx_low_quality", P(quality=-0.1), {"min_quality": 0.0}, None),
-    ("sequence-duplicate", "rx_old_sequence", P(seq=10, x=9.0), {}, 10),
+    ("sequence-duplicate", "rx_old_sequence", P(seq=10, x=0.9), {}, 10),
     ("sequence-older", "rx_old_sequence", P(seq=9), {}, 10),
     ("sequence-zero", "rx_old_sequence", P(seq=0), {}, 10),
+    ("sequence-jump", "rx_sequence_jump", P(seq=10 + 1001), {}, 10),
+    ("sequence-2^32-1", "rx_sequence_jump", P(seq=2**32 - 1, time=T(11)), {}, 10),
+    ("sequence-jump-smaller-gap", "rx_sequence_jump", P(seq=10 + 6),
+     {"max_sequence_gap": 5}, 10),
     ("stale-too-old", "rx_stale", P(time=9.4), {"max_age_s": 0.5}, None),
     ("stale-ancient", "rx_stale", P(time=0.0), {"max_age_s": 0.5}, None),
     ("stale-future", "rx_stale", P(time=10.6), {"max_age_s": 0.5}, None),
+    ("theta-above", "rx_theta_range", P(theta=100.0000001), {}, None),
+    ("theta-below", "rx_theta_range", P(theta=-1e17), {}, None),
+    ("theta-smaller-bound", "rx_theta_range", P(theta=3.2), {"max_abs_theta_rad": 3.15},
+     None),
+    ("time-negative", "rx_time_step", P(time=-1e-9), {}, None),
+    ("time-1e12", "rx_time_step", P(time=1e12), {}, None),
+    ("time-not-after", "rx_time_step", P(seq=11, time=T(10)), {}, 10),
+    ("time-before", "rx_time_step", P(seq=11, time=T(9)), {}, 10),
+    ("time-step-below-min", "rx_time_step", P(seq=11, time=T(10) + 5e-5), {}, 10),
+    ("time-step-above-max", "rx_time_step", P(seq=11, time=T(10) + 1.0001), {}, 10),
 ]
 
 
@@ -270,9 +310,28 @@ def test_each_rejection_is_counted_once_and_a_valid_pose_still_passes(make, send
         a.sendto(P(seq=prior), src.address)
         assert drain(src, out, 1) == [values(seq=prior)]
     nxt = (prior or 0) + 1
+    t = T(nxt) if prior is not None else 10.0
     _check_rejected_then_valid(
         src, out, lambda: a.sendto(datagram, src.address), field,
-        lambda: a.sendto(P(seq=nxt, x=2.5), src.address), values(seq=nxt, x=2.5))
+        lambda: a.sendto(P(seq=nxt, time=t, x=2.5), src.address),
+        values(seq=nxt, time=t, x=2.5))
+
+
+OFF_TABLE = [(-0.5000001, 1.0), (3.7 + 0.5000001, 1.0), (1.0, -0.5000001),
+             (1.0, 2.4 + 0.5000001), (-1e300, 1.0), (1.0, 1e17)]
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("xy", OFF_TABLE, ids=[f"{x:g},{y:g}" for x, y in OFF_TABLE])
+def test_a_position_off_the_table_and_its_margin_is_refused(make, senders, mode, xy):
+    src = make(mode, table=TABLE)
+    out = new_out()
+    a = senders["a"]
+    x, y = xy
+    _check_rejected_then_valid(
+        src, out, lambda: a.sendto(P(seq=1, x=x, y=y), src.address), "rx_off_table",
+        lambda: a.sendto(P(seq=2, x=-0.5, y=2.9), src.address),      # the corner: inside
+        values(seq=2, x=-0.5, y=2.9))
 
 
 @pytest.mark.parametrize("mode", FILTERED)
@@ -320,7 +379,7 @@ def test_age_and_quality_limits_are_inclusive(make, senders, mode):
     """"Further than max_age_s" is rejected; exactly max_age_s either way is not.
     A quality equal to min_quality passes."""
     clock = Clock(10.0)
-    src = make(mode, clock=clock, max_age_s=0.5, min_quality=0.25)
+    src = make(mode, clock=clock, max_age_s=0.5, min_quality=0.25, max_time_step_s=20.0)
     out = new_out()
     sent = [P(seq=1, time=9.5, quality=0.25), P(seq=2, time=10.5, quality=0.25)]
     for k, p in enumerate(sent):
@@ -337,17 +396,18 @@ def test_age_and_quality_limits_are_inclusive(make, senders, mode):
 
 
 @pytest.mark.parametrize("mode", MODES)
-def test_without_max_age_any_capture_time_passes(make, senders, mode):
+def test_without_max_age_any_plausible_capture_time_passes(make, senders, mode):
     def clock():
         raise AssertionError("capture_time called with max_age_s = 0")
 
     src = make(mode, clock=clock, max_age_s=0.0)
     out = new_out()
-    senders["a"].sendto(P(seq=1, time=-1e300), src.address)
-    senders["a"].sendto(P(seq=2, time=1e300), src.address)
-    got = drain(src, out, 2)
-    assert got[-1] == values(seq=2, time=1e300)
-    assert src.counters[ACC] == len(got) and src.counters[D] == 2
+    a = senders["a"]
+    a.sendto(P(seq=1, time=0.0), src.address)                 # a simulator's first
+    assert drain(src, out, 1) == [values(seq=1, time=0.0)]
+    src.reset()
+    a.sendto(P(seq=1, time=1e10), src.address)                # the last plausible second
+    assert drain(src, out, 1) == [values(seq=1, time=1e10)]
 
 
 # ----------------------------------------------------------------------------------
@@ -360,10 +420,10 @@ def test_the_newest_of_one_poll_wins_and_older_ones_later_are_old(make, senders,
     out = new_out()
     a = senders["a"]
     for seq in (5, 7, 6):
-        a.sendto(P(seq=seq, time=float(seq), x=seq / 10), src.address)
+        a.sendto(P(seq=seq, x=seq / 10), src.address)
     wait_queued(src.sock)
     src.poll(out)
-    assert tuple(out) == values(seq=7, time=7.0, x=0.7)
+    assert tuple(out) == values(seq=7, x=0.7)
     assert counts(src) == {"rx_datagrams": 3.0, "rx_accepted": 1.0, "rx_superseded": 2.0}
     # later polls: lower and equal sequences are old, a higher one passes
     for seq, k in ((6, 4), (7, 5)):
@@ -452,11 +512,10 @@ def test_kernel_and_python_filtering_count_the_same(make, senders):
     assert results["kernel"] == results["python"]
     got, c = results["kernel"]
     assert got == [values(seq=4, x=0.4), values(seq=6, x=0.6)]
-    assert dict(zip(RX_FIELDS, c)) == {
+    assert {k: v for k, v in zip(RX_FIELDS, c) if v} == {
         "rx_datagrams": 13.0, "rx_accepted": 2.0, "rx_superseded": 2.0, "rx_bad_size": 1.0,
-        "rx_bad_magic": 1.0, "rx_bad_version": 0.0, "rx_other_body": 0.0,
-        "rx_untracked": 0.0, "rx_non_finite": 1.0, "rx_old_sequence": 1.0, "rx_stale": 0.0,
-        "rx_low_quality": 0.0, "rx_not_allowed": 5.0}
+        "rx_bad_magic": 1.0, "rx_non_finite": 1.0, "rx_old_sequence": 1.0,
+        "rx_not_allowed": 5.0}
 
 
 def test_without_an_allow_list_every_sender_passes(make, senders):
@@ -470,12 +529,10 @@ def test_without_an_allow_list_every_sender_passes(make, senders):
             src.close()
         # first round: newest of 1, 2, 3, 4, 99 (seq 4 twice: the second superseded)
         assert got == [values(seq=99)]
-        assert dict(zip(RX_FIELDS, c)) == {
+        assert {k: v for k, v in zip(RX_FIELDS, c) if v} == {
             "rx_datagrams": 13.0, "rx_accepted": 1.0, "rx_superseded": 5.0,
-            "rx_bad_size": 2.0, "rx_bad_magic": 1.0, "rx_bad_version": 0.0,
-            "rx_other_body": 0.0, "rx_untracked": 0.0, "rx_non_finite": 1.0,
-            "rx_old_sequence": 3.0, "rx_stale": 0.0, "rx_low_quality": 0.0,
-            "rx_not_allowed": 0.0}
+            "rx_bad_size": 2.0, "rx_bad_magic": 1.0, "rx_non_finite": 1.0,
+            "rx_old_sequence": 3.0}
 
 
 def test_the_default_allow_list_is_kernel_filtering(make, senders):
@@ -487,28 +544,92 @@ def test_the_default_allow_list_is_kernel_filtering(make, senders):
         src.close()
 
 
-@pytest.mark.parametrize("mode", FILTERED)
-def test_an_empty_datagram_from_a_sender_not_allowed_is_counted_as_not_allowed(
-        make, senders, mode):
-    src = make(mode, allow=["127.0.0.1"])
-    out = new_out()
-    senders["c"].sendto(b"", src.address)
-    senders["c"].sendto(P(seq=1), src.address)
-    senders["a"].sendto(P(seq=2), src.address)
-    got = drain(src, out, 3, timeout=0.3)
-    for _ in range(2 * posein._FLUSH_AFTER):   # time for any flush
-        src.poll(out)
-    assert got == [values(seq=2)]
-    assert counts(src) == {"rx_datagrams": 3.0, "rx_accepted": 1.0, "rx_not_allowed": 2.0}
-
-
 # ----------------------------------------------------------------------------------
-# the zero-length datagram flush
+# POSE-4: zero-length datagrams never reach a queue that is read
 
 
 @pytest.mark.parametrize("mode", MODES)
-def test_an_empty_datagram_holds_the_queue_for_flush_after_polls_only(make, senders, mode):
+def test_empty_datagrams_are_dropped_by_the_kernel_and_counted_there(make, senders, mode):
     src = make(mode)
+    out = new_out()
+    a, c = senders["a"], senders["c"]
+    for k in range(1, 6):
+        a.sendto(b"", src.address)
+        c.sendto(b"", src.address)          # allowed only without an allow-list
+        a.sendto(P(seq=k), src.address)
+        assert drain(src, out, k) == [values(seq=k)]   # every pose at its first poll
+    assert counts(src) == {"rx_datagrams": 5.0, "rx_accepted": 5.0}
+    drops = src.kernel_drops()
+    if src.steering:
+        assert drops == {"empty": 10, "overflow": 0}
+    else:
+        assert drops == {"empty_or_overflow": 10}
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_empty_datagrams_do_not_starve_the_poses_behind_them(make, senders, mode):
+    """The review's case: with a zero-length datagram before every pose, the old
+    source (FIONREAD sees 0 bytes: "nothing waiting") delivered a third of them. Here
+    every pose is delivered at the poll that follows it."""
+    src = make(mode)
+    out = new_out()
+    a = senders["a"]
+    n = 300
+    got = 0
+    for k in range(1, n + 1):
+        for _ in range(3):
+            a.sendto(b"", src.address)
+        a.sendto(P(seq=k), src.address)
+        deadline = time.monotonic() + 1.0
+        while True:                  # poll until it is there (loopback: at once)
+            src.poll(out)
+            if out[0] == 1.0 or time.monotonic() > deadline:
+                break
+        got += out[0] == 1.0 and out[1] == k
+    assert got == n
+    assert src.counters[ACC] == n and src.counters[D] == n
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_a_flood_of_junk_does_not_starve_the_poses(make, senders, mode):
+    """Ten junk datagrams of every kind per pose: bad magic (56 bytes), too long,
+    empty, from a sender not allowed. Every pose is still delivered."""
+    src = make(mode)
+    out = new_out()
+    a, c = senders["a"], senders["c"]
+    n = 200
+    junk = [(a, b"FSWX" + P()[4:]), (a, _resized(300)), (a, b""),
+            (c, P(seq=10**6, body=BODY + 1)), (a, b"x")] * 2
+    for k in range(1, n + 1):
+        for s_, d in junk:
+            s_.sendto(d, src.address)
+        a.sendto(P(seq=k), src.address)
+        deadline = time.monotonic() + 1.0
+        while True:
+            src.poll(out)
+            if (out[0] == 1.0 and out[1] == k) or time.monotonic() > deadline:
+                break
+    assert src.counters[ACC] == n
+    for _ in range(2 * posein._REJECT_EVERY):       # the rejecting queues, counted
+        src.poll(out)
+    c_ = counts(src)
+    assert c_["rx_bad_magic"] == 2 * n
+    if mode == "none":               # 127.0.0.2 is allowed: its packets are judged
+        assert c_["rx_bad_size"] == 4 * n and c_["rx_other_body"] == 2 * n
+    else:
+        assert c_["rx_bad_size"] == 4 * n and c_["rx_not_allowed"] == 2 * n
+
+
+def test_without_the_kernels_filters_a_guarded_read_flushes_an_empty_datagram(
+        make, senders, monkeypatch):
+    """Where no socket filter attaches (not Linux), the old way: after five quiet
+    polls one guarded read takes whatever is at the head of the queue."""
+    def refuse(*args):
+        raise OSError("no filters here")
+
+    monkeypatch.setattr(posein, "_attach", refuse)
+    src = make("python")
+    assert not src.steering and not src._empty_filtered
     out = new_out()
     a = senders["a"]
     a.sendto(b"", src.address)
@@ -526,22 +647,63 @@ def test_an_empty_datagram_holds_the_queue_for_flush_after_polls_only(make, send
     assert counts(src) == {"rx_datagrams": 2.0, "rx_accepted": 1.0, "rx_bad_size": 1.0}
 
 
+# ----------------------------------------------------------------------------------
+# POSE-5: one implausible packet cannot lock the sender out; a restart is followed
+
+
+def _step(src, out, sender, packets):
+    """Send ``packets``, poll once they are queued: what the poll delivered."""
+    for p in packets:
+        sender.sendto(p, src.address)
+    wait_queued(src.sock, pause=0.001)
+    src.poll(out)
+    return tuple(out) if out[0] else None
+
+
 @pytest.mark.parametrize("mode", MODES)
-def test_a_pose_arriving_just_before_the_flush_is_not_lost(make, senders, mode):
+def test_a_spoofed_sequence_or_time_does_not_lock_out_the_sender(make, senders, mode):
     src = make(mode)
     out = new_out()
-    for _ in range(posein._FLUSH_AFTER - 1):
-        src.poll(out)
-    senders["a"].sendto(P(seq=1), src.address)
-    wait_queued(src.sock)
-    # the race, made deterministic: FIONREAD ran just before the datagram arrived
-    src._waiting = lambda fd: 0
-    src.poll(out)
-    del src._waiting
-    got = ([tuple(out)] if out[0] == 1.0 else []) + drain(src, out, 1, timeout=0.2)
-    src.poll(out)
-    assert got == [values(seq=1)]
-    assert counts(src) == {"rx_datagrams": 1.0, "rx_accepted": 1.0}
+    a = senders["a"]
+    got = [_step(src, out, a, [P(seq=k)]) for k in range(1, 4)]
+    got.append(_step(src, out, a, [P(seq=2**32 - 1, time=T(4)), P(seq=4)]))
+    got.append(_step(src, out, a, [P(seq=5, time=1e9)]))        # a capture time far off
+    got += [_step(src, out, a, [P(seq=k)]) for k in range(6, 10)]
+    assert got == [values(seq=k) for k in range(1, 5)] + [None] + [
+        values(seq=k) for k in range(6, 10)]
+    assert counts(src) == {"rx_datagrams": 10.0, "rx_accepted": 8.0,
+                           "rx_sequence_jump": 1.0, "rx_time_step": 1.0}
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_a_restarted_sender_is_followed_after_resync_after_packets(make, senders, mode):
+    src = make(mode)
+    out = new_out()
+    a = senders["a"]
+    for k in range(100, 105):
+        assert _step(src, out, a, [P(seq=k)]) == values(seq=k)
+    # the relay restarts: sequence from 1, its clock from 0
+    n = posein.RESYNC_AFTER
+    got = [_step(src, out, a, [P(seq=k, time=0.5 + 0.002 * k, x=2.0)]) for k in range(1, n + 3)]
+    assert got[:n - 1] == [None] * (n - 1)
+    assert got[n - 1] == values(seq=n, time=0.5 + 0.002 * n, x=2.0, fresh=2.0)
+    assert got[n:] == [values(seq=k, time=0.5 + 0.002 * k, x=2.0) for k in (n + 1, n + 2)]
+    assert counts(src) == {"rx_datagrams": 5.0 + n + 2, "rx_accepted": 5.0 + 3,
+                           "rx_old_sequence": n - 1.0, "rx_resynced": 1.0}
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_a_second_stream_is_not_followed_while_the_first_is_alive(make, senders, mode):
+    src = make(mode)
+    out = new_out()
+    a = senders["a"]
+    assert _step(src, out, a, [P(seq=500)]) == values(seq=500)
+    # a consistent stream of its own, interleaved with the live one: never followed
+    for k in range(1, 4 * posein.RESYNC_AFTER):
+        got = _step(src, out, a, [P(seq=k, time=100.0 + 0.002 * k), P(seq=500 + k)])
+        assert got == values(seq=500 + k)
+    assert src.counters[RX["rx_resynced"]] == 0.0
+    assert src.counters[RX["rx_old_sequence"]] == 4 * posein.RESYNC_AFTER - 1
 
 
 # ----------------------------------------------------------------------------------
@@ -557,34 +719,35 @@ def test_attach_continues_the_counts_into_the_records_rx_group(make, senders):
     drain(src, out, 2)
     old = src.counters
     assert counts(src) == {"rx_datagrams": 2.0, "rx_accepted": 1.0, "rx_bad_magic": 1.0}
-    # a 13-double window of a larger buffer, as the record's "rx" group is
-    record = array.array("d", [7.0] * 20)
-    rx = memoryview(record)[3:16]
+    # a window of a larger buffer, as the record's "rx" group is
+    n = len(RX_FIELDS)
+    record = array.array("d", [7.0] * (n + 7))
+    rx = memoryview(record)[3:3 + n]
     src.attach(rx)
     assert src.counters is rx
     assert list(rx) == list(old)
     assert record[:3] == array.array("d", [7.0] * 3)
-    assert record[16:] == array.array("d", [7.0] * 4)
+    assert record[3 + n:] == array.array("d", [7.0] * 4)
     a.sendto(P(seq=2, x=2.0), src.address)
     assert drain(src, out, 3) == [values(seq=2, x=2.0)]
     assert rx[D] == 3.0 and rx[ACC] == 2.0 and rx[RX["rx_bad_magic"]] == 1.0
     assert old[D] == 2.0 and old[ACC] == 1.0          # the old array is left alone
     assert record[:3] == array.array("d", [7.0] * 3)
-    assert record[16:] == array.array("d", [7.0] * 4)
+    assert record[3 + n:] == array.array("d", [7.0] * 4)
 
 
 def test_counters_of_the_wrong_length_are_refused(senders):
     src = UdpPoseSource(pose_cfg(), capture_time=Clock())
     try:
-        with pytest.raises(ValueError, match="13"):
-            src.attach(array.array("d", bytes(8 * 12)))
-        with pytest.raises(ValueError, match="13"):
-            src.attach(array.array("d", bytes(8 * 14)))
+        with pytest.raises(ValueError, match="expected 18 values, got 17"):
+            src.attach(array.array("d", bytes(8 * 17)))
+        with pytest.raises(ValueError, match="expected 18 values, got 19"):
+            src.attach(array.array("d", bytes(8 * 19)))
     finally:
         src.close()
-    with pytest.raises(ValueError, match="13"):
+    with pytest.raises(ValueError, match="expected 18 values, got 1"):
         UdpPoseSource(pose_cfg(), capture_time=Clock(), counters=array.array("d", [0.0]))
-    given_ = array.array("d", bytes(8 * 13))
+    given_ = array.array("d", bytes(8 * 18))
     src = UdpPoseSource(pose_cfg(), capture_time=Clock(), counters=given_)
     try:
         assert src.counters is given_
@@ -603,7 +766,7 @@ def test_reset_zeroes_the_counts_and_forgets_the_last_sequence(make, senders, mo
     assert drain(src, out, 2) == []
     assert counts(src) == {"rx_datagrams": 2.0, "rx_accepted": 1.0, "rx_old_sequence": 1.0}
     src.reset()
-    assert list(src.counters) == [0.0] * 13
+    assert list(src.counters) == [0.0] * len(RX_FIELDS)
     a.sendto(P(seq=1, x=0.125), src.address)
     assert drain(src, out, 1) == [values(seq=1, x=0.125)]
     assert counts(src) == {"rx_datagrams": 1.0, "rx_accepted": 1.0}
@@ -662,8 +825,11 @@ BATCHES = st.lists(st.lists(st.tuples(st.sampled_from("aaddbc"), DATAGRAMS),
 
 
 def _classify(ok_sender: bool, d: bytes):
-    """The state-independent verdict on one datagram: its counter, "stale" or None
-    (well formed and fresh: old sequence, superseded or accepted, by the state)."""
+    """The state-independent verdict on one datagram: its counter, "empty" (dropped
+    by the kernel, never counted), "stale", or None (well formed, plausible and
+    fresh: accepted, superseded, or refused for continuity, by the state)."""
+    if not d:
+        return "empty"
     if not ok_sender:
         return "rx_not_allowed"
     if len(d) != POSE_SIZE:
@@ -681,6 +847,10 @@ def _classify(ok_sender: bool, d: bytes):
         return "rx_non_finite"
     if vals[4] < MIN_Q:
         return "rx_low_quality"
+    if not abs(vals[3]) <= 100.0:
+        return "rx_theta_range"
+    if not 0.0 <= vals[0] <= 1e10:
+        return "rx_time_step"
     if abs(NOW - vals[0]) > MAX_AGE:
         return "stale"
     return None
@@ -688,6 +858,12 @@ def _classify(ok_sender: bool, d: bytes):
 
 def _f64(v: float) -> bytes:
     return struct.pack("<d", v)
+
+
+STATE_FREE = ("rx_not_allowed", "rx_bad_size", "rx_bad_magic", "rx_bad_version",
+              "rx_other_body", "rx_untracked", "rx_non_finite", "rx_low_quality",
+              "rx_theta_range")
+CONTINUITY = ("rx_old_sequence", "rx_sequence_jump", "rx_time_step")
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -705,11 +881,10 @@ def test_arbitrary_datagrams_never_raise_and_never_pass_an_invalid_pose(senders,
         try:
             assert src.filtering == mode
             out = new_out()
-            last = -1
+            last = None            # (seq, time) of the last pose delivered
             sent = 0
             for batch in batches:
                 before = list(src.counters)
-                prev_last = last
                 expected = dict.fromkeys(RX_FIELDS, 0.0)
                 fresh, stale = [], 0
                 for who, d in batch:
@@ -720,18 +895,22 @@ def test_arbitrary_datagrams_never_raise_and_never_pass_an_invalid_pose(senders,
                         fresh.append(d)
                     elif verdict == "stale":
                         stale += 1
-                    else:
+                    elif verdict != "empty":
                         expected[verdict] += 1.0
-                sent += len(batch)
+                sent += sum(1 for _, d in batch if d)
                 got = drain(src, out, sent)
+                for _ in range(posein._REJECT_EVERY):      # the rejecting queues too
+                    src.poll(out)
+                    if out[0]:
+                        got.append(tuple(out))
                 assert src.counters[D] == sent
                 delta = {k: src.counters[i] - before[i] for i, k in enumerate(RX_FIELDS)}
-                for k in ("rx_not_allowed", "rx_bad_size", "rx_bad_magic", "rx_bad_version",
-                          "rx_other_body", "rx_untracked", "rx_non_finite",
-                          "rx_low_quality"):
+                for k in STATE_FREE:
                     assert delta[k] == expected[k], k
-                assert (delta["rx_old_sequence"] + delta["rx_stale"] + delta["rx_superseded"]
-                        + delta["rx_accepted"]) == len(fresh) + stale
+                assert delta["rx_time_step"] >= expected["rx_time_step"]
+                continuity = sum(delta[k] for k in CONTINUITY) - expected["rx_time_step"]
+                assert (continuity + delta["rx_stale"] + delta["rx_superseded"]
+                        + delta["rx_accepted"]) == len(fresh) + stale + delta["rx_resynced"]
                 assert delta["rx_stale"] <= stale
                 assert delta["rx_accepted"] == len(got)
                 event(f"batch: {len(got)} delivered")
@@ -746,13 +925,14 @@ def test_arbitrary_datagrams_never_raise_and_never_pass_an_invalid_pose(senders,
                     assert f.version == POSE_VERSION and f.body == BODY and f.flags & 1
                     assert all(math.isfinite(v) for v in (f.time, f.x, f.y, f.theta,
                                                           f.quality))
-                    assert f.quality >= MIN_Q
+                    assert f.quality >= MIN_Q and abs(f.theta) <= 100.0
                     assert abs(NOW - f.time) <= MAX_AGE
-                    assert f.seq > last
-                    last = f.seq
-                # whatever the split into polls, the newest fresh pose is delivered last
-                top = max((struct.unpack_from("<I", d, 8)[0] for d in fresh), default=-1)
-                assert last == max(prev_last, top), (last, prev_last, top)
+                    # it continues the stream delivered so far, or starts a new one
+                    assert pose[0] in (1.0, 2.0)
+                    if last is not None and pose[0] == 1.0:
+                        assert 0 < f.seq - last[0] <= 1000
+                        assert 1e-4 <= f.time - last[1] <= 1.0
+                    last = (f.seq, f.time)
         finally:
             src.close()
 
@@ -792,9 +972,8 @@ def _alloc_run(src, senders, packets_, rejects=None, warm=100):
     a = senders["a"]
     c = senders["c"]
     addr = src.address
-    sock = src.sock
     sel = select.select
-    rlist = [sock]
+    rlist = src._socks[:3] if src.steering else [src.sock]   # not the dropping one
 
     def send(p):
         if p is None:
@@ -818,7 +997,7 @@ def _alloc_run(src, senders, packets_, rejects=None, warm=100):
 def test_polling_a_valid_pose_allocates_nothing(make, senders, mode):
     src = make(mode, clock=Clock(10.0), max_age_s=1.0)
     n = 400
-    packets_ = [P(seq=k, x=k * 1e-3, time=10.0) for k in range(1, n + 1)]
+    packets_ = [P(seq=k, x=k * 1e-3) for k in range(1, n + 1)]
     peak, base = _alloc_run(src, senders, packets_)
     assert peak <= base, (peak, base)
     assert src.counters[ACC] == n and src.counters[D] == n
@@ -858,36 +1037,46 @@ def test_rejecting_packets_of_the_right_size_allocates_nothing(make, senders, mo
     assert src.counters[ACC] == 1 and src.counters[D] == len(packets_)
 
 
-@pytest.mark.parametrize("mode", ["none", "kernel"])
-def test_polling_an_empty_socket_allocates_only_on_the_flush_poll(make, senders, mode):
-    """With no datagram at all, four polls in five allocate nothing; the fifth makes
-    its guarded read (for a zero-length datagram FIONREAD cannot see), which raises
-    BlockingIOError on an empty socket: documented in flightsw.posein."""
+def _per_poll_peaks(fn, out, n=100):
     import tracemalloc
 
+    peaks = []
+    tracemalloc.start()
+    try:
+        for _ in range(10):
+            fn(out)
+        for _ in range(n):
+            tracemalloc.reset_peak()
+            before = tracemalloc.get_traced_memory()[0]
+            fn(out)
+            peaks.append(tracemalloc.get_traced_memory()[1] - before)
+    finally:
+        tracemalloc.stop()
+    return peaks
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_polling_an_empty_socket_allocates_nothing(make, senders, mode):
+    """The kernel drops zero-length datagrams, so no guarded read is ever needed:
+    no poll of an empty socket raises, and none allocates."""
     src = make(mode)
     out = new_out()
+    base = max(_per_poll_peaks(_empty, out))
+    peaks = _per_poll_peaks(src.poll, out)
+    assert max(peaks) <= base, peaks
+    assert counts(src) == {}
 
-    def empty(o):
-        pass
 
-    def per_poll(fn, n=100):
-        peaks = []
-        tracemalloc.start()
-        try:
-            for _ in range(10):
-                fn(out)
-            for _ in range(n):
-                tracemalloc.reset_peak()
-                before = tracemalloc.get_traced_memory()[0]
-                fn(out)
-                peaks.append(tracemalloc.get_traced_memory()[1] - before)
-        finally:
-            tracemalloc.stop()
-        return peaks
-
-    base = max(per_poll(empty))
-    peaks = per_poll(src.poll)
+def test_without_the_kernels_filters_the_flush_poll_allocates_as_documented(
+        make, senders, monkeypatch):
+    """The fallback where no filter attaches: four polls in five allocate nothing;
+    the fifth makes its guarded read, which raises BlockingIOError on an empty
+    socket (documented in flightsw.posein)."""
+    monkeypatch.setattr(posein, "_attach", lambda *a: (_ for _ in ()).throw(OSError()))
+    src = make("python")
+    out = new_out()
+    base = max(_per_poll_peaks(_empty, out))
+    peaks = _per_poll_peaks(src.poll, out)
     allocating = [i for i, p in enumerate(peaks) if p > base]
     assert allocating, "the flush poll raises on an empty socket"
     assert all(b - a == 5 for a, b in zip(allocating, allocating[1:]))
@@ -900,6 +1089,8 @@ def test_rejecting_a_long_datagram_allocates_nothing(make, senders, mode):
     src = make(mode)
     packets_ = [_resized(300)] * 400
     peak, base = _alloc_run(src, senders, packets_)
+    for _ in range(posein._REJECT_EVERY):       # what waits in the rejecting queue
+        src.poll(new_out())
     assert src.counters[RX["rx_bad_size"]] == 400
     assert peak <= base, (peak, base)
 
@@ -961,7 +1152,7 @@ def test_a_pipeline_fed_over_udp(senders):
 
         # a new run: the record's counts are zero and sequence 1 passes again
         p.reset()
-        assert [v[i[f]] for f in RX_FIELDS] == [0.0] * 13
+        assert [v[i[f]] for f in RX_FIELDS] == [0.0] * len(RX_FIELDS)
         a.sendto(P(seq=1, time=50.2, x=1.25, y=0.5), src.address)
         tick_until(0.0, 1)
         assert (v[i["est_x"]], v[i["est_y"]]) == (1.25, 0.5)
