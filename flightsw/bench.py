@@ -227,3 +227,102 @@ def format_loop_bench(r: dict) -> str:
         f"real-time set-up in effect: {', '.join(on) or 'none'}; "
         f"not: {', '.join(off) or 'none'}",
     ])
+
+
+# ----------------------------------------------------------------------------------
+# flightsw bench --watchdog: how long a stuck tick keeps the valves open
+
+
+class _StuckPoses:
+    """A pose source that hovers at the start point and gets stuck in its ``stuck_at``-th
+    poll: in pure Python ("loop", as the old estimator was in an unwrap loop) or in a
+    blocking system call ("syscall")."""
+
+    def __init__(self, cfg: FlightConfig, stuck_at: int, how: str):
+        g = cfg.guidance
+        self._x = g.center_m[0]
+        self._y = g.center_m[1] - g.radius_m
+        self._stuck_at = stuck_at
+        self._how = how
+        self.k = 0
+        self.stuck_since = None
+
+    def poll(self, out) -> None:
+        self.k += 1
+        if self.k == self._stuck_at:
+            self.stuck_since = time.monotonic()
+            if self._how == "loop":
+                x = 1e17
+                while x > math.pi:           # never ends: 1e17 - 2 pi == 1e17
+                    x = x - 2.0 * math.pi
+            else:
+                time.sleep(3600.0)
+        out[0] = 1.0
+        out[1] = float(self.k)
+        out[2] = self.k * 0.002
+        out[3] = self._x
+        out[4] = self._y
+        out[5] = math.pi / 2
+        out[6] = 1.0
+
+
+class _TimedValves:
+    """An actuator that notes when it was closed (the first time)."""
+
+    def __init__(self):
+        self.closed_at = None
+        self.counters = array.array("d", bytes(24))
+
+    def write(self, command) -> None:
+        pass
+
+    def close(self) -> None:
+        if self.closed_at is None:
+            self.closed_at = time.monotonic()
+
+
+def run_watchdog_bench(cfg: FlightConfig, trips: int = 20) -> dict:
+    """``trips`` runs of each kind of stuck tick, each a new Flight on the monotonic
+    clock (no real-time set-up, no log, no live stream); per kind, the time from the
+    moment the tick got stuck to the valves closed (by the watchdog thread) and to
+    the run's end (the loop unwound, SAFE). Must run in the main thread."""
+    from .flight import Flight
+
+    out = {"watchdog_s": cfg.loop.watchdog_s, "trips": trips, "kinds": {},
+           "python": platform.python_version(), "machine": platform.machine()}
+    for how in ("loop", "syscall"):
+        closed, ended, ok = [], [], 0
+        for k in range(trips):
+            poses = _StuckPoses(cfg, 50 + k, how)
+            valves = _TimedValves()
+            f = Flight(cfg, duration_s=60.0, actuator=valves, poses=poses, log_dir=False,
+                       live=False, realtime=False)
+            s = f.run()
+            end = time.monotonic()
+            if s["faults"] == ["watchdog"] and valves.closed_at is not None:
+                ok += 1
+                closed.append((valves.closed_at - poses.stuck_since) * 1000.0)
+                ended.append((end - poses.stuck_since) * 1000.0)
+        c = np.array(closed or [math.nan])
+        e = np.array(ended or [math.nan])
+        out["kinds"][how] = {
+            "tripped": ok,
+            "closed_ms_p50": round(float(np.median(c)), 3),
+            "closed_ms_max": round(float(c.max()), 3),
+            "ended_ms_p50": round(float(np.median(e)), 3),
+            "ended_ms_max": round(float(e.max()), 3)}
+    return out
+
+
+def format_watchdog_bench(r: dict) -> str:
+    lines = [f"flightsw bench --watchdog: loop.watchdog_s = {r['watchdog_s'] * 1000:g} ms, "
+             f"{r['trips']} stuck ticks of each kind (Python {r['python']}, {r['machine']})",
+             "",
+             f"{'stuck in':<14}{'tripped':>8}{'valves closed after (p50 / max)':>36}"
+             f"{'run ended after (p50 / max)':>32}"]
+    for how, k in r["kinds"].items():
+        label = {"loop": "a Python loop", "syscall": "a system call"}[how]
+        lines.append(f"{label:<14}{k['tripped']:>5}/{r['trips']:<2}"
+                     f"{k['closed_ms_p50']:>20.1f} / {k['closed_ms_max']:.1f} ms"
+                     f"{k['ended_ms_p50']:>17.1f} / {k['ended_ms_max']:.1f} ms")
+    return "\n".join(lines)

@@ -11,7 +11,7 @@
     flightsw config check FILE      validate a configuration file
 
 Exit status: 0 on success; 1 when a run ended in SAFE by a fault; 2 on a usage or
-configuration error (one line on stderr).
+configuration error (one line on stderr; ``config check``: one line per problem).
 """
 
 from __future__ import annotations
@@ -51,6 +51,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="with --clock lockstep: seconds without a pose before SAFE (default 5)")
     r.add_argument("--telemetry-token", type=int, default=0, metavar="N",
                    help="the run's token in every live frame (the ground's, 0..2^32-1)")
+    r.add_argument("--status-fd", type=int, default=-1, metavar="FD",
+                   help="report readiness, heartbeats and the end on this inherited pipe "
+                        "(the platform daemon's)")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
 
     b = sub.add_parser("bench", help="time the tick stage by stage, or the loop's lateness")
@@ -61,6 +64,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="measure the scheduler alone at loop.rate_hz: wake-up lateness")
     b.add_argument("--seconds", type=float, default=10.0, help="with --loop: how long (default 10)")
     b.add_argument("--no-realtime", action="store_true", help="with --loop: skip the real-time set-up")
+    b.add_argument("--watchdog", action="store_true",
+                   help="measure the tick watchdog: stuck ticks injected, time to valves closed")
+    b.add_argument("--trips", type=int, default=20,
+                   help="with --watchdog: stuck ticks of each kind (default 20)")
     b.add_argument("--json", action="store_true", help="print one JSON object")
 
     d = sub.add_parser("daemon", help="the platform service: the ground's command link")
@@ -88,11 +95,11 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cmd_run(args) -> int:
-    from .config import with_overrides
+    from .config import check_duration, with_overrides
     from .flight import Flight, format_summary
 
-    if args.duration is not None and not args.duration > 0:
-        raise ConfigError(f"--duration: expected a number > 0, got {args.duration!r}")
+    if args.duration is not None:     # the bound of run.duration_s
+        args.duration = check_duration(args.duration, "--duration")
     cfg = load_config(args.config)
     if args.actuator:
         cfg = with_overrides(cfg, **{"actuator.kind": args.actuator})
@@ -103,7 +110,7 @@ def cmd_run(args) -> int:
                     realtime=not args.no_realtime and not lockstep, config_text=text,
                     clock="lockstep" if lockstep else None,
                     lockstep_timeout_s=args.lockstep_timeout,
-                    telemetry_token=args.telemetry_token)
+                    telemetry_token=args.telemetry_token, status_fd=args.status_fd)
     summary = flight.run()
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
     if flight.error is not None:
@@ -114,6 +121,14 @@ def cmd_run(args) -> int:
 def cmd_bench(args) -> int:
     from .bench import format_bench, run_bench
 
+    if args.watchdog:
+        from .bench import format_watchdog_bench, run_watchdog_bench
+
+        if not 1 <= args.trips <= 1000:
+            raise ConfigError(f"--trips: expected an integer in [1, 1000], got {args.trips}")
+        result = run_watchdog_bench(load_config(args.config), args.trips)
+        print(json.dumps(result, indent=2) if args.json else format_watchdog_bench(result))
+        return 0
     if args.loop:
         from .bench import format_loop_bench, run_loop_bench
 
@@ -154,21 +169,31 @@ def cmd_valves_off(args) -> int:
 
 
 def cmd_log(args) -> int:
+    """``log show`` / ``log csv``. A file that cannot be read or is not a log: one line
+    on stderr (the file and the reason) and exit status 2, through ConfigError."""
     from .telemetry import LogFormatError, read_log
 
     try:
         log = read_log(args.file)
-    except (OSError, LogFormatError) as exc:
-        raise ConfigError(f"{args.file}: expected an onboard log, got: {exc}") from None
+    except LogFormatError as exc:       # its message starts with the file's name
+        raise ConfigError(str(exc).replace("\n", " ")) from None
+    except OSError as exc:
+        raise ConfigError(f"{args.file}: expected a readable onboard log, got "
+                          f"{type(exc).__name__}: {exc.strerror or exc}") from None
     if args.action == "show":
+        # the reader let through JSON-like header values only: json.dumps cannot fail
         h = {k: v for k, v in log.header.items() if k not in ("fields", "units", "config")}
         print(json.dumps({**h, "records": int(log.records.shape[0]), "blocks": log.blocks,
-                          "complete": log.complete, "trailing_bytes": log.trailing_bytes},
-                         indent=2))
+                          "complete": log.complete, "trailing_bytes": log.trailing_bytes,
+                          "dropped_records": log.dropped_records}, indent=2))
         return 0
     import numpy as np
 
-    out = open(args.out, "w", encoding="utf-8") if args.out else sys.stdout
+    try:
+        out = open(args.out, "w", encoding="utf-8") if args.out else sys.stdout
+    except OSError as exc:
+        raise ConfigError(f"{args.out}: expected a file to write the CSV to, got "
+                          f"{type(exc).__name__}: {exc.strerror or exc}") from None
     try:
         np.savetxt(out, log.records, delimiter=",", fmt="%.10g", header=",".join(log.fields),
                    comments="")
@@ -182,7 +207,12 @@ def cmd_config(args) -> int:
     if args.action == "show":
         sys.stdout.write(default_config_text())
         return 0
-    cfg = load_config(args.file)
+    try:
+        cfg = load_config(args.file)
+    except ConfigError as exc:
+        for line in exc.errors:       # every problem of the file, one a line
+            print(f"flightsw: {line}", file=sys.stderr)
+        return 2
     print(f"{args.file}: ok ({len(cfg.thrusters.nozzle)} nozzles, {cfg.loop.rate_hz:g} Hz, "
           f"{cfg.control.position} position control)")
     return 0

@@ -7,18 +7,28 @@ Order matters and is fixed here:
 1. the actuator is made first: every valve driven closed before anything else;
 2. the pose socket, the telemetry, the pipeline and its monitor;
 3. signal handlers (SIGTERM, SIGINT: a SAFE request acted on at the next tick;
-   SIGUSR1: an abort, the same with the abort fault), the real-time set-up, the GC
+   SIGUSR1: an abort, the same with the abort fault; SIGALRM: the tick watchdog's
+   interrupt), the tick watchdog (flightsw.watchdog), the real-time set-up, the GC
    paused;
 4. the loop runs ARMED -> RUNNING -> SAFE (flightsw.safety);
-5. whatever ended it (normal end, a fault, a signal, an exception in the tick), the
-   valves are closed, the log is flushed and fsynced, and a summary is returned.
+5. whatever ended it (normal end, a fault, a signal, an exception in the tick, a tick
+   the watchdog gave up on), the valves are closed, the log is flushed and fsynced,
+   and a summary is returned. Each step of the way out runs whatever the one before
+   it raised, and what went wrong is in the summary (``cleanup_errors``): a full disk
+   or a failing socket never costs the summary.
 
-Past a SIGKILL, systemd's ExecStopPost (``flightsw valves-off``) and the PWM board's
-own 2 s watchdog close the valves.
+With ``status_fd`` (the platform daemon's pipe) the run reports on it, one byte each:
+``R`` once its signal handlers are in place (an abort can be delivered), ``h`` every
+0.1 s from the watchdog thread while no tick is stuck (the daemon's heartbeat), ``E``
+when the loop has ended and the valves are closed (the log is being closed).
+
+Past a SIGKILL, the daemon (and systemd's ExecStopPost) run ``flightsw valves-off``,
+and the PWM board's own 2 s watchdog closes the valves.
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 from pathlib import Path
@@ -35,6 +45,7 @@ from .rtsetup import restore, setup_realtime, summary as rt_summary
 from .safety import Fault, SafetyMonitor, State
 from .scheduler import RateLoop
 from .telemetry import LiveStream, LogWriter, Telemetry
+from .watchdog import TickOverrun, TickWatchdog
 
 __all__ = ["Flight", "new_run_id"]
 
@@ -61,6 +72,7 @@ class Flight:
         live: False: no live stream.
         realtime: apply the real-time set-up (SCHED_FIFO, mlockall, affinity).
         config_text: the configuration file's text, stored in the log header.
+        status_fd: a pipe to report on (see the module docstring), or -1.
     """
 
     def __init__(self, cfg: FlightConfig, *, controller: str | None = None,
@@ -68,7 +80,7 @@ class Flight:
                  clock=None, actuator=None, poses=None, log_dir=None, live: bool = True,
                  realtime: bool = True, run_id: str | None = None,
                  config_text: str | None = None, lockstep_timeout_s: float = 5.0,
-                 telemetry_token: int = 0):
+                 telemetry_token: int = 0, status_fd: int = -1):
         self.cfg = cfg
         # 1. Valves closed before anything else happens.
         self.actuator = actuator if actuator is not None else make_actuator(cfg)
@@ -120,6 +132,13 @@ class Flight:
             self.actuator.close()
             raise
         self.realtime = realtime
+        self.status_fd = status_fd
+        if status_fd >= 0:
+            os.set_blocking(status_fd, False)     # a report never stops the loop
+        self.watchdog = TickWatchdog(cfg.loop.watchdog_s, self.actuator.close,
+                                     self._on_watchdog, heartbeat_fd=status_fd)
+        self._wd_begin = self.watchdog.begin
+        self._wd_end = self.watchdog.end
         idx = self.pipeline.layout.index
         self._mv = self.pipeline._mv
         self._i_late = idx["late"]
@@ -129,59 +148,106 @@ class Flight:
         self._tick_pipeline = self.pipeline.tick
         self.rt_steps = []
         self.error: BaseException | None = None
+        self.cleanup_errors: list[str] = []
+        self.pose_kernel_drops: dict | None = None
 
     def abort(self) -> None:
         """Ask for SAFE (an abort command); acted on at the next tick."""
         self.monitor.request(Fault.ABORT)
 
+    def _on_watchdog(self) -> None:
+        # From the watchdog thread, after it closed the valves: SAFE at the next tick
+        # the loop reaches (or at once, when the interrupt unwinds the stuck one).
+        self.monitor.request(Fault.WATCHDOG)
+
     def _tick(self, t: float, late: float) -> bool:
-        mv = self._mv
-        loop = self.loop
-        mv[self._i_late] = late
-        mv[self._i_cprev] = loop.last_compute
-        mv[self._i_cmax] = loop.longest
-        mv[self._i_slips] = loop.slips
-        self.monitor.consecutive_slips = loop.consecutive_slips
-        self._tick_pipeline(t)
-        return self.monitor.state != State.SAFE
+        self._wd_begin()
+        try:
+            mv = self._mv
+            loop = self.loop
+            mv[self._i_late] = late
+            mv[self._i_cprev] = loop.last_compute
+            mv[self._i_cmax] = loop.longest
+            mv[self._i_slips] = loop.slips
+            self.monitor.consecutive_slips = loop.consecutive_slips
+            self._tick_pipeline(t)
+            return self.monitor.state != State.SAFE
+        finally:
+            self._wd_end()
+
+    def _report(self, byte: bytes) -> None:
+        if self.status_fd >= 0:
+            try:
+                os.write(self.status_fd, byte)
+            except OSError:
+                pass                # the daemon is gone or behind: never the loop's problem
+
+    def _step(self, what: str, fn, *args) -> None:
+        """One step of the way out: whatever it raises is noted, and the next runs."""
+        try:
+            fn(*args)
+        except BaseException as exc:     # noqa: BLE001 - every way out must go on
+            self.cleanup_errors.append(f"{what}: {type(exc).__name__}: {exc}")
 
     def run(self) -> dict:
         """Fly; returns the summary (also when the run ends in SAFE by a fault)."""
         old = {}
+        wd = self.watchdog
 
         def on_signal(signum, frame):
             # SIGUSR1 is the daemon's abort; SIGTERM and SIGINT are a stop from outside
             self.monitor.request(Fault.ABORT if signum == signal.SIGUSR1 else Fault.SIGNAL)
 
-        for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1):
+        def on_alarm(signum, frame):
+            # The watchdog's interrupt: unwind the tick it gave up on (valves already
+            # closed by its thread). Outside a stuck tick it means nothing.
+            if wd.tripped and wd.in_tick:
+                raise TickOverrun(f"tick stuck for more than {wd.timeout:g} s")
+
+        for sig, handler in ((signal.SIGTERM, on_signal), (signal.SIGINT, on_signal),
+                             (signal.SIGUSR1, on_signal), (signal.SIGALRM, on_alarm)):
             try:
-                old[sig] = signal.signal(sig, on_signal)
+                old[sig] = signal.signal(sig, handler)
             except ValueError:      # not the main thread: the owner handles signals
                 pass
+        # Without our SIGALRM handler an interrupt would kill the process: the
+        # watchdog then only closes the valves and asks for SAFE.
+        wd.interrupt = signal.SIGALRM in old
+        self._report(b"R")
         try:
+            wd.start()
             if self.realtime:
                 self.rt_steps = setup_realtime(self.cfg.loop)
             with gc_paused():
                 self.loop.run(self._tick)
+        except TickOverrun:                 # the watchdog's: its fault is requested
+            self.monitor.update(float(self.pipeline.values[0]))
         except BaseException as exc:        # an exception in the tick
             self.error = exc
             self.monitor.request(Fault.EXCEPTION)
             self.monitor.update(float(self.pipeline.values[0]))
         finally:
-            self.actuator.close()           # every way out: valves closed
-            try:
-                self.telemetry.close()
-            finally:
-                close = getattr(self.poses, "close", None)
-                if close is not None:
-                    close()
-                if self.lockstep:
-                    self.clock.close()
-                if self.realtime:
-                    restore()
-                for sig, handler in old.items():
-                    signal.signal(sig, handler)
+            # every way out: valves closed first, then each step whatever the last did
+            self._step("watchdog", wd.stop)
+            self._step("actuator", self.actuator.close)
+            self._report(b"E")
+            self._step("telemetry", self.telemetry.close)
+            kernel_drops = getattr(self.poses, "kernel_drops", None)
+            if kernel_drops is not None:
+                self._step("pose source", self._read_kernel_drops, kernel_drops)
+            close = getattr(self.poses, "close", None)
+            if close is not None:
+                self._step("pose source", close)
+            if self.lockstep:
+                self._step("clock", self.clock.close)
+            if self.realtime:
+                self._step("real-time set-up", restore)
+            for sig, handler in old.items():
+                self._step("signals", signal.signal, sig, handler)
         return self.summary()
+
+    def _read_kernel_drops(self, fn) -> None:
+        self.pose_kernel_drops = fn()
 
     def summary(self) -> dict:
         m = self.monitor
@@ -215,7 +281,10 @@ class Flight:
             if hasattr(self.actuator, "counters") else None,
             "realtime": rt_summary(self.rt_steps),
             "pose_filtering": getattr(self.poses, "filtering", None),
+            "pose_kernel_drops": self.pose_kernel_drops,
             "clock": "lockstep" if self.lockstep else type(self.clock).__name__,
+            "watchdog": self.watchdog.summary(),
+            "cleanup_errors": list(self.cleanup_errors),
         }
         return out
 
@@ -249,7 +318,14 @@ def format_summary(s: dict) -> str:
     rt = [f"{k} {'on' if v['ok'] else 'off'}" for k, v in s["realtime"].items()]
     if rt:
         lines.append("  real-time: " + ", ".join(rt))
+    wd = s.get("watchdog") or {}
+    if wd.get("tripped"):
+        lines.append(f"  watchdog: a tick stuck for {wd['stuck_s'] * 1000:.1f} ms"
+                     + (f" in {wd['where']}" if wd.get("where") else "")
+                     + f"; valves closed by the watchdog in {wd['close_s'] * 1000:.2f} ms")
     if s["error"]:
         lines.append(f"  error: {s['error']}")
+    for e in s.get("cleanup_errors") or ():
+        lines.append(f"  on the way out: {e}")
     return "\n".join(lines)
 

@@ -22,6 +22,7 @@ make them floating inputs.
 from __future__ import annotations
 
 import array
+import threading
 
 __all__ = ["GpioValves"]
 
@@ -50,13 +51,27 @@ class GpioValves:
         self._last = [0.0] * n
         self._air = False
         self._output = GPIO.output
+        # close() may come from the tick watchdog's thread while the loop writes:
+        # _closed stops new writes, _busy lets one in flight finish first.
         self._closed = False
+        self._busy = threading.Lock()
+        self._closing = threading.Lock()
         # sent (duty changes), dropped (none: lgpio does not refuse), errors
         self.counters = array.array("d", bytes(24))
 
     def write(self, command) -> None:
         if self._closed:
             return
+        busy = self._busy
+        if not busy.acquire(False):       # being closed: nothing more goes out
+            return
+        try:
+            if not self._closed:
+                self._write(command)
+        finally:
+            busy.release()
+
+    def _write(self, command) -> None:
         last = self._last
         change = self._change
         i = 0
@@ -80,7 +95,20 @@ class GpioValves:
                 self.counters[2] = self.counters[2] + 1.0
 
     def close(self) -> None:
-        """Every valve and the air bearing low. Safe to call more than once."""
+        """Every valve and the air bearing low. Idempotent and thread-safe: from any
+        thread, while the loop writes; a second call waits for the first, then drives
+        every pin low once more."""
+        self._closed = True
+        with self._closing:
+            # (done again on a second call: driving a pin low twice costs nothing)
+            got = self._busy.acquire(timeout=0.05)    # a write in flight: bounded wait
+            try:
+                self._shut_down()
+            finally:
+                if got:
+                    self._busy.release()
+
+    def _shut_down(self) -> None:
         GPIO = self.GPIO
         for p in self._pwm:
             try:
@@ -94,6 +122,5 @@ class GpioValves:
                 pass
         self._last = [0.0] * self.n
         self._air = False
-        self._closed = True
         # The PWM objects are kept (their __del__ would stop them once more): rpi-lgpio
         # allows one per pin per process, and a process drives one set of valves.

@@ -115,11 +115,8 @@ class SerialValves(FramedValves):
                 return False
         return True
 
-    def close(self) -> None:
-        """Stale commands discarded, closed frames out and drained, port closed.
-        Safe to call more than once."""
-        if self._closed:
-            return
+    def _shut_down(self) -> None:
+        """Stale commands discarded, closed frames out and drained, port closed."""
         try:
             termios.tcflush(self._fd, termios.TCOFLUSH)
         except (termios.error, OSError):
@@ -144,4 +141,3 @@ class SerialValves(FramedValves):
             self.port.close()
         except Exception:
             pass
-        self._closed = True

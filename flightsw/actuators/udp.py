@@ -35,10 +35,7 @@ class UdpValves(FramedValves):
             return
         self.counters[0] = self.counters[0] + 1.0
 
-    def close(self) -> None:
-        if self._closed:
-            return
+    def _shut_down(self) -> None:
         for _ in range(3):
             self._send(self._closed_cmd)
         self.sock.close()
-        self._closed = True
