@@ -1,24 +1,58 @@
 """``flightsw daemon``: the platform's service (systemd, Type=notify).
 
 It listens for the ground on TCP (flightsw.link: HMAC-authenticated, replay-protected
-frames) and answers commands, one connection at a time per client:
+frames, the platform's name bound into the hand-shake) and answers commands:
 
-    status                  release, state, the run, the last run, health
+    status | ping           release, state, the run, the last run, health
     releases | rollback     the installed builds; back to the previous good one
     deploy_begin/_chunk/_commit   a wheel in chunks, sha256-checked, installed,
-                            selftested, switched to, or rolled back (flightsw.releases)
+                            selftested and qualified, switched to, or rolled back
+                            (flightsw.releases, flightsw.qualify)
     run_start               a run: its configuration travels with the command and is
                             validated before anything moves
-    abort                   the running run goes SAFE (SIGUSR1 to its process)
+    abort                   the running run goes SAFE, whatever state it is in
     run_info                how a run ended (exit code, summary), or that it runs
     logs | log_info | log_read | log_delete    onboard logs, by run id
 
-A run is a child process (``flightsw run`` of the current release, with the real-time
-set-up), so a crash of the loop never takes the daemon down; whatever way it ends,
-the daemon then closes every valve itself (``flightsw valves-off`` with the run's
-configuration). Input that is unauthenticated, malformed or oversized closes the
-connection, is logged, and changes nothing. Run names are checked: nothing outside
-the runs directory can be read or deleted.
+**Runs.** A run is a child process (``flightsw run`` of the current release, with the
+real-time set-up), so a crash of the loop never takes the daemon down. The daemon
+supervises it through a status pipe (the child's ``--status-fd``): the child says
+when its signal handlers are in place (an abort before that waits for it, so that an
+early abort never kills the child by SIGUSR1's default action: the daemon ignores
+SIGUSR1, and children inherit that), its tick watchdog beats every 0.1 s, and it
+says when its loop has ended. The daemon kills the child (SIGKILL) when it is not
+ready within ``ready_timeout_s``, when its heartbeat stops for
+``heartbeat_timeout_s`` (a loop stuck where even its watchdog thread cannot run), or
+when it has not finished ``end_timeout_s`` after its loop ended. **Abort** is
+SIGUSR1, then SIGTERM after ``abort_escalation_s``, then SIGKILL after as much again,
+unless the child has said its loop ended (valves closed) meanwhile.
+
+However a run ends, the daemon then closes every valve with its own code
+(``python -P -m flightsw valves-off`` from the daemon's installation, never the
+release's: a hostile build cannot replace it), retrying, with file descriptors held
+in reserve so that a full descriptor table cannot stop it; writes how it ended into
+``exit.json`` atomically (a temporary file, fsync, rename); and clears the run, in a
+``finally`` that nothing skips. A summary the disk could not take is kept in memory,
+served by ``run_info``, and written again every few seconds until it fits.
+
+**Resources.** At most ``max_pending_connections`` connections may be
+unauthenticated at a time (more are closed at once, counted), each must finish the
+hand-shake within ``handshake_timeout_s`` and may send at most 1 KiB before it; at
+most ``max_connections`` authenticated ones, each closed after ``idle_timeout_s``
+without a request (the ground pings). Every request is checked field by field before
+anything is done (:data:`REQUESTS`): a malformed one is refused with the code
+``bad_request`` and counted; a bug in a command answers ``internal`` and the link
+stays up: nothing a peer sends raises out of a connection.
+
+**Files.** Run names are checked by ``fullmatch`` of :data:`RUN_NAME`. Logs are opened
+relative to a descriptor of the runs directory, one path component at a time with
+``O_NOFOLLOW``, and must be regular files with one link: a symbolic link swapped in
+between a check and the open, a hard link to a file elsewhere, a FIFO, serve nothing.
+A run folder is made under a temporary name and renamed into place whole, so a
+refused or failed ``run_start`` leaves nothing behind. An ``exit.json`` that cannot
+be read (a full disk left it empty) is reported in ``status`` and never stops the
+daemon starting; a run folder without one (the daemon was killed mid-run) gets one at
+start-up, its child killed if still alive.
 
 Layout under ``daemon.root``::
 
@@ -27,45 +61,62 @@ Layout under ``daemon.root``::
     runs/<run>/request.json the command that started it
     runs/<run>/<run>.fswlog the onboard log
     runs/<run>/summary.json the run's summary (flightsw run --json)
+    runs/<run>/stderr.log   what the child wrote on stderr (the last 64 KiB)
     runs/<run>/exit.json    how the process ended
+    runs/<run>/pid          the child's pid while it runs
     uploads/                wheels being received
 
-Requirements (tests/e2e/test_daemon.py, tests/e2e/test_ground.py): DAEMON-1 a
-protocol violation closes the connection, is logged and counted, and changes nothing
-under the root; DAEMON-2 no run name reads or deletes outside ``runs/``, links
-included; DAEMON-3 a refused command changes nothing; DAEMON-4 a run killed mid-flight
-leaves the daemon serving and every valve closed; DAEMON-5 READY, WATCHDOG and
-STOPPING reach $NOTIFY_SOCKET; DAEMON-6 abort closes the valves within 50 ms.
+Requirements (tests/e2e/test_daemon.py, tests/e2e/test_daemon_faults.py,
+tests/e2e/test_ground.py, tests/fuzz): DAEMON-1 a protocol violation closes the
+connection, is logged and counted, and changes nothing under the root; DAEMON-2 no
+run name reads or deletes outside ``runs/``, links and races included; DAEMON-3 a
+refused command changes nothing; DAEMON-4 a run killed mid-flight leaves the daemon
+serving and every valve closed; DAEMON-5 READY, WATCHDOG and STOPPING reach
+$NOTIFY_SOCKET; DAEMON-6 abort closes the valves within 50 ms; DAEMON-7 an abort of
+a wedged child ends the run with the valves closed by the daemon's own code and the
+next run accepted; DAEMON-8 a full disk or a full descriptor table leaves the daemon
+consistent and restartable; DAEMON-9 no request raises out of a connection (fuzzed).
 """
 
 from __future__ import annotations
 
 import asyncio
+import errno
 import hashlib
 import json
 import logging
+import math
 import os
 import re
+import secrets
 import shutil
 import signal
+import stat
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from . import __version__
-from .config import (ConfigError, build, choice, flag, integer, load_config_text, read_toml,
-                     section, text)
+from .config import (ConfigError, build, choice, flag, integer, load_config_text, number,
+                     read_toml, section, text)
 from .link import MAX_FRAME, LinkError, read_key, server_handshake
 from .releases import ReleaseError, Releases
 from .sdnotify import until_stopped
 
-__all__ = ["DaemonConfig", "PlatformDaemon", "load_daemon_config", "RUN_NAME"]
+__all__ = ["DaemonConfig", "PlatformDaemon", "load_daemon_config", "RUN_NAME", "REQUESTS",
+           "MAX_DURATION_S"]
 
 log = logging.getLogger("flightsw.daemon")
 
-RUN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,95}$")
+RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,95}")
 CHUNK = 256 * 1024
+MAX_DURATION_S = 86400.0          # a run's duration, s (as run.duration_s)
+MAX_CONFIG_BYTES = 1 << 20
+MAX_UPLOADS = 2                   # wheels being received at once
+SUMMARY_MAX = 1 << 20             # bytes of a child's stdout kept (its JSON summary)
+STDERR_TAIL = 64 * 1024           # bytes of a child's stderr kept
+_RESERVE_FDS = 8                  # descriptors held back for valves-off and a run
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -79,6 +130,23 @@ class DaemonSection:
     # "lockstep" for a HIL bench: runs take their time from the simulator's poses
     clock: str = choice("monotonic", "lockstep", default="monotonic")
     realtime: bool = flag(default=True)
+    # Connections: unauthenticated and authenticated at once, and their timeouts.
+    max_pending_connections: int = integer(ge=1, le=256, default=8)
+    max_connections: int = integer(ge=1, le=256, default=8)
+    handshake_timeout_s: float = number("s", ge=0.1, le=60, default=5.0)
+    idle_timeout_s: float = number("s", ge=1, le=86400, default=120.0)
+    # A run's supervision (the child's status pipe) and the abort's escalation.
+    ready_timeout_s: float = number("s", ge=1, le=600, default=60.0)
+    heartbeat_timeout_s: float = number("s", ge=0.2, le=60, default=1.0)
+    end_timeout_s: float = number("s", ge=1, le=600, default=60.0)
+    abort_escalation_s: float = number("s", ge=0.01, le=10, default=0.2)
+    # Releases: what a wheel may unpack to, and how many are kept.
+    release_max_bytes: int = integer(ge=1 << 20, le=1 << 32, default=64 << 20)
+    release_max_files: int = integer(ge=16, le=1 << 16, default=4096)
+    keep_failed_releases: int = integer(ge=0, le=100, default=2)
+    keep_good_releases: int = integer(ge=1, le=100, default=5)
+    # The daemon's own flight of each new release (flightsw.qualify).
+    qualify: bool = flag(default=True)
 
 
 @dataclass(frozen=True)
@@ -92,6 +160,16 @@ class NoLog(ValueError):
     code = "no_log"
 
 
+class BadRequest(ValueError):
+    """A request whose fields are not what its command takes."""
+
+    code = "bad_request"
+
+
+class Busy(ValueError):
+    code = "busy"
+
+
 def load_daemon_config(path: str | Path) -> DaemonConfig:
     return build(DaemonConfig, read_toml(path), source=Path(path).name)
 
@@ -102,19 +180,190 @@ def health(root: Path) -> dict:
         out["cpu_temp_c"] = int(Path("/sys/class/thermal/thermal_zone0/temp").read_text()) / 1000
     except (OSError, ValueError):
         out["cpu_temp_c"] = None
-    du = shutil.disk_usage(root)
-    out["disk_free_bytes"] = du.free
-    out["disk_total_bytes"] = du.total
+    try:
+        du = shutil.disk_usage(root)
+        out["disk_free_bytes"] = du.free
+        out["disk_total_bytes"] = du.total
+    except OSError:
+        out["disk_free_bytes"] = out["disk_total_bytes"] = None
     return out
 
 
+# ----------------------------------------------------------------------------------
+# Requests: every field of every command, checked before the command runs.
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _run_name(v) -> bool:
+    return isinstance(v, str) and RUN_NAME.fullmatch(v) is not None
+
+
+def _short_text(limit: int):
+    def ok(v) -> bool:
+        return isinstance(v, str) and len(v) <= limit and v.isprintable()
+    return ok
+
+
+_ANY_ID = (lambda v: (_is_int(v) and -2**63 <= v < 2**63)
+           or (isinstance(v, str) and len(v) <= 64))
+_WHEEL_NAME = re.compile(r"[A-Za-z0-9_.+!-]{1,200}\.whl")
+# command -> {field: (required, check, what it must be)}
+REQUESTS: dict[str, dict[str, tuple]] = {
+    "status": {}, "ping": {}, "releases": {}, "rollback": {}, "abort": {}, "logs": {},
+    "deploy_begin": {
+        "name": (True, lambda v: isinstance(v, str) and _WHEEL_NAME.fullmatch(v) is not None,
+                 "a wheel file name"),
+        "size": (True, lambda v: _is_int(v) and 0 < v <= 256 << 20,
+                 "a size in bytes, at most 256 MiB"),
+        "sha256": (True, lambda v: isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v)
+                   is not None, "64 hex digits")},
+    "deploy_chunk": {
+        "upload": (True, lambda v: isinstance(v, str) and re.fullmatch(r"[0-9a-f]{16}", v)
+                   is not None, "an upload id"),
+        "offset": (True, lambda v: _is_int(v) and 0 <= v <= 256 << 20, "an offset >= 0"),
+        "data": (True, lambda v: isinstance(v, bytes) and len(v) <= CHUNK,
+                 f"bytes, at most {CHUNK}")},
+    "deploy_commit": {
+        "upload": (True, lambda v: isinstance(v, str) and re.fullmatch(r"[0-9a-f]{16}", v)
+                   is not None, "an upload id")},
+    "run_start": {
+        "run": (True, _run_name, "a run name of letters, digits, '.', '_' and '-'"),
+        "config": (True, lambda v: isinstance(v, str) and len(v) <= MAX_CONFIG_BYTES,
+                   "the run's configuration text"),
+        "controller": (False, lambda v: v in ("pd", "sac"), "'pd' or 'sac'"),
+        "duration": (False, lambda v: (_is_int(v) or isinstance(v, float))
+                     and math.isfinite(v) and 0 < v <= MAX_DURATION_S,
+                     f"seconds in (0, {MAX_DURATION_S:g}]"),
+        "scenario": (False, _short_text(128), "a line of text"),
+        "token": (False, lambda v: _is_int(v) and 0 <= v < 2 ** 32,
+                  "an integer in [0, 2^32)")},
+    "run_info": {"run": (True, _run_name, "a run name")},
+    "log_info": {"run": (True, _run_name, "a run name")},
+    "log_delete": {"run": (True, _run_name, "a run name")},
+    "log_read": {
+        "run": (True, _run_name, "a run name"),
+        "offset": (False, lambda v: _is_int(v) and 0 <= v < 2 ** 63, "an offset >= 0"),
+        "length": (False, lambda v: _is_int(v) and 0 < v <= CHUNK,
+                   f"a length in (0, {CHUNK}]")}}
+
+
+def check_request(req: dict) -> tuple[str, dict]:
+    """The command and the fields it takes, or BadRequest naming the field, the
+    expected and the actual value (cut short). ``cmd`` and ``id`` are the envelope;
+    LookupError for an unknown command."""
+    cmd = req.get("cmd")
+    if not isinstance(cmd, str) or cmd not in REQUESTS:
+        raise LookupError(cmd)
+    spec = REQUESTS[cmd]
+    if "id" in req and not _ANY_ID(req["id"]):
+        raise BadRequest(f"{cmd}: id: expected an integer or a short string, "
+                         f"got {_shown(req['id'])}")
+    # Fields a command does not take are ignored (a newer ground may send more); the
+    # frame limit bounds them.
+    for key, (required, ok, what) in spec.items():
+        if key not in req:
+            if required:
+                raise BadRequest(f"{cmd}: {key}: expected {what}, got nothing")
+            continue
+        try:
+            good = ok(req[key])
+        except Exception:        # noqa: BLE001 - a check never raises out of here
+            good = False
+        if not good:
+            raise BadRequest(f"{cmd}: {key}: expected {what}, got {_shown(req[key])}")
+    return cmd, {k: v for k, v in req.items() if k in spec}
+
+
+def _shown(v) -> str:
+    r = repr(v)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+# ----------------------------------------------------------------------------------
+# Files.
+
+def atomic_write(dir_fd: int, name: str, data: bytes) -> None:
+    """``name`` in the directory ``dir_fd`` holds ``data``, or is untouched: a
+    temporary file, written, fsynced and renamed over it; the directory fsynced."""
+    tmp = f".{name}.{secrets.token_hex(4)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o640,
+                 dir_fd=dir_fd)
+    try:
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.rename(tmp, name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+    except BaseException:
+        try:
+            os.unlink(tmp, dir_fd=dir_fd)
+        except OSError:
+            pass
+        raise
+    os.fsync(dir_fd)
+
+
+class _FdReserve:
+    """A few descriptors held open, given back while something must be started (the
+    valves-off process, a run): a full descriptor table cannot stop it."""
+
+    def __init__(self, n: int = _RESERVE_FDS):
+        self.n = n
+        self._fds: list[int] = []
+        self.refill()
+
+    def refill(self) -> None:
+        while len(self._fds) < self.n:
+            try:
+                self._fds.append(os.open(os.devnull, os.O_RDONLY | os.O_CLOEXEC))
+            except OSError:
+                return
+
+    def release(self) -> None:
+        for fd in self._fds:
+            os.close(fd)
+        self._fds.clear()
+
+
+# ----------------------------------------------------------------------------------
+# A run and its supervision.
+
 class Run:
-    def __init__(self, name: str, folder: Path, proc, request: dict):
+    """A child process flying a run, and what its status pipe said."""
+
+    def __init__(self, name: str, folder: Path, proc, request: dict, status_fd: int):
         self.name = name
         self.folder = folder
         self.proc = proc
         self.request = request
         self.started = time.time()
+        self.t0 = time.monotonic()
+        self.status_fd = status_fd
+        self.ready_at: float | None = None
+        self.last_beat: float | None = None
+        self.ended_at: float | None = None     # the child said its loop ended
+        self.abort_at: float | None = None     # an abort was asked for
+        self.abort_sent: float | None = None   # SIGUSR1 went out
+        self.escalation: list[str] = []        # what the daemon did to end it
+        self.killed: str | None = None
+        self.stdout = bytearray()
+        self.stderr = bytearray()
+
+    def on_status(self, data: bytes) -> None:
+        now = time.monotonic()
+        for b in data:
+            if b == 0x52:               # "R": signal handlers in place
+                self.ready_at = self.ready_at or now
+                self.last_beat = now
+            elif b == 0x68:             # "h": a heartbeat
+                self.last_beat = now
+            elif b == 0x45:             # "E": the loop ended, the valves are closed
+                self.ended_at = self.ended_at or now
 
 
 class PlatformDaemon:
@@ -130,65 +379,198 @@ class PlatformDaemon:
         self.uploads = self.root / "uploads"
         for p in (self.runs_dir, self.uploads):
             p.mkdir(parents=True, exist_ok=True)
+        self._runs_fd = os.open(self.runs_dir, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
         self.releases = Releases(self.root)
         self.run: Run | None = None
-        self.last_run: dict | None = self._read_last_run()
+        self.damaged: list[dict] = []          # exit.json files that could not be read
+        self.unsaved: dict[str, dict] = {}     # exit records the disk did not take yet
+        self.last_run: dict | None = None
         self._uploads: dict[str, dict] = {}
         self._server = None
+        self._reserve = _FdReserve()
         self.rejected = 0            # connections closed for protocol violations
+        self.refused_busy = 0        # connections closed at once: too many
+        self.bad_requests = 0        # requests refused field by field
+        self.internal_errors = 0     # commands that raised (bugs): answered, logged
+        self._pending = 0
+        self._connected = 0
+        self._tasks: set[asyncio.Task] = set()
+        self._stopping = False
+        # children inherit SIG_IGN: an abort that comes before a child's handler is in
+        # place waits for it (see Run) instead of killing it by SIGUSR1's default
+        signal.signal(signal.SIGUSR1, signal.SIG_IGN)
+        self.last_run = self._read_last_run()
 
     # -- life -----------------------------------------------------------------------
 
     async def serve(self) -> None:
         self._server = await asyncio.start_server(self._client, self.cfg.listen, self.cfg.port)
         self.address = self._server.sockets[0].getsockname()
+        await self._recover_orphans()
         log.info("listening on %s:%s (release %s)", *self.address[:2],
                  self.releases.current() or f"installed {__version__}")
         try:
-            await until_stopped(f"READY=1\nSTATUS=listening on port {self.address[1]}")
+            await until_stopped(f"READY=1\nSTATUS=listening on port {self.address[1]}",
+                                housekeeping=self._housekeeping)
         finally:
+            self._stopping = True
             self._server.close()
+            run = self.run
+            if run is not None:
+                log.warning("stopping during run %s: ending it", run.name)
+                self._signal(run, signal.SIGTERM, "daemon stopping: SIGTERM")
+                try:
+                    await asyncio.wait_for(run.proc.wait(), 3.0)
+                except asyncio.TimeoutError:
+                    self._signal(run, signal.SIGKILL, "daemon stopping: SIGKILL after 3 s")
+                # the supervisor task finishes the run (valves off, exit.json)
+                for _ in range(300):
+                    if self.run is None:
+                        break
+                    await asyncio.sleep(0.05)
+            for t in list(self._tasks):
+                t.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
             await self._server.wait_closed()
-            if self.run is not None:
-                log.warning("stopping during run %s: ending it", self.run.name)
-                self.run.proc.send_signal(signal.SIGTERM)
-                await self.run.proc.wait()
-                await self._finish_run()
+
+    def _spawn(self, coro) -> asyncio.Task:
+        t = asyncio.create_task(coro)
+        self._tasks.add(t)
+        t.add_done_callback(self._tasks.discard)
+        return t
+
+    def _housekeeping(self) -> None:
+        """Every 2 s: records the disk did not take are written again."""
+        for name, info in list(self.unsaved.items()):
+            try:
+                self._write_exit(name, info)
+                del self.unsaved[name]
+                log.info("run %s: exit record written (the disk has room again)", name)
+            except OSError:
+                pass
 
     def _read_last_run(self) -> dict | None:
         best = None
-        for d in self.runs_dir.iterdir() if self.runs_dir.exists() else []:
-            ex = d / "exit.json"
-            if ex.is_file():
-                info = json.loads(ex.read_text())
-                if best is None or info.get("ended_unix", 0) > best.get("ended_unix", 0):
-                    best = info
-        return best
+        try:
+            entries = list(os.scandir(self._runs_fd))
+        except OSError:
+            return None
+        for e in entries:
+            if not _run_name(e.name) or not e.is_dir(follow_symlinks=False):
+                continue
+            try:
+                raw = self._read_run_file(e.name, "exit.json", 1 << 20)
+            except FileNotFoundError:
+                continue
+            except OSError as exc:
+                self._damaged(e.name, f"unreadable: {exc.strerror}")
+                continue
+            try:
+                info = json.loads(raw)
+                if not isinstance(info, dict):
+                    raise ValueError("not an object")
+            except ValueError as exc:
+                self._damaged(e.name, f"not JSON ({len(raw)} bytes): {exc}")
+                continue
+            ended = info.get("ended_unix")
+            if not isinstance(ended, (int, float)):
+                ended = 0
+            if best is None or ended > best[0]:
+                best = (ended, info)
+        return best[1] if best else None
+
+    def _damaged(self, run: str, why: str) -> None:
+        log.warning("run %s: exit.json %s; left as it is", run, why)
+        self.damaged.append({"run": run, "file": "exit.json", "problem": why})
+
+    async def _recover_orphans(self) -> None:
+        """Run folders without an exit record: the daemon was killed mid-run. Its child
+        may still fly (it has a session of its own): kill it, close the valves, and
+        write the record, so that the ground learns how it ended."""
+        try:
+            entries = list(os.scandir(self._runs_fd))
+        except OSError:
+            return
+        for e in entries:
+            if not _run_name(e.name) or not e.is_dir(follow_symlinks=False):
+                continue
+            try:
+                self._read_run_file(e.name, "exit.json", 1)
+                continue
+            except FileNotFoundError:
+                pass
+            except OSError:
+                continue
+            try:
+                self._read_run_file(e.name, "request.json", 1 << 16)
+            except OSError:
+                continue                    # not a run this daemon started
+            detail = "the daemon was not running when the run ended"
+            try:
+                pid = int(self._read_run_file(e.name, "pid", 64).split()[0])
+            except (OSError, ValueError, IndexError):
+                pid = None
+            if pid is not None and _is_our_run(pid, e.name):
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                    detail = f"the daemon restarted mid-run; its child {pid} was killed"
+                except OSError:
+                    pass
+            log.warning("run %s: no exit record (%s)", e.name, detail)
+            folder = self.runs_dir / e.name
+            off = await self._valves_off(folder / "config.toml")
+            info = {"run": e.name, "exit": None, "orphaned": True, "detail": detail,
+                    "started_unix": None, "ended_unix": time.time(),
+                    "summary": self._read_json_file(e.name, "summary.json"), **off}
+            self._keep_exit(e.name, info)
 
     # -- connections -----------------------------------------------------------------
 
     async def _client(self, reader, writer) -> None:
         peer = writer.get_extra_info("peername")
-        try:
-            link = await server_handshake(reader, writer, self.key, self.cfg.name,
-                                          self.cfg.max_frame_bytes)
-        except (LinkError, OSError, asyncio.IncompleteReadError) as exc:
-            self.rejected += 1
-            log.warning("refused %s: %s", peer, exc)
-            writer.close()
+        if self._pending >= self.cfg.max_pending_connections or self._stopping:
+            self.refused_busy += 1
+            if self.refused_busy & (self.refused_busy - 1) == 0:      # 1, 2, 4, ...
+                log.warning("refused %s: %d connections waiting to authenticate "
+                            "(%d refused so far)", peer, self._pending, self.refused_busy)
+            writer.transport.abort()
             return
+        self._pending += 1
+        try:
+            link = await asyncio.wait_for(
+                server_handshake(reader, writer, self.key, self.cfg.name,
+                                 self.cfg.max_frame_bytes),
+                self.cfg.handshake_timeout_s)
+        except asyncio.TimeoutError:
+            self.rejected += 1
+            log.warning("refused %s: no authentication within %g s", peer,
+                        self.cfg.handshake_timeout_s)
+            writer.transport.abort()
+            return
+        except Exception as exc:        # noqa: BLE001 - any input: a rejection
+            self.rejected += 1
+            log.warning("refused %s: %s", peer, exc if isinstance(exc, LinkError)
+                        else f"{type(exc).__name__}: {exc}")
+            writer.transport.abort()
+            return
+        finally:
+            self._pending -= 1
+        if self._connected >= self.cfg.max_connections:
+            self.refused_busy += 1
+            log.warning("refused %s: %d links already", peer, self._connected)
+            link.close()
+            return
+        self._connected += 1
         log.info("ground connected from %s", peer)
         try:
             while True:
-                req = await link.recv()
                 try:
-                    resp = await self._handle(req)
-                except (ConfigError, ReleaseError, ValueError, OSError) as exc:
-                    resp = {"ok": False, "error": str(exc)}
-                    if getattr(exc, "code", None):
-                        resp["code"] = exc.code
-                resp.setdefault("ok", True)
-                if "id" in req:
+                    req = await asyncio.wait_for(link.recv(), self.cfg.idle_timeout_s)
+                except asyncio.TimeoutError:
+                    log.info("closing %s: idle for %g s", peer, self.cfg.idle_timeout_s)
+                    return
+                resp = await self._answer(req)
+                if _ANY_ID(req.get("id")):
                     resp["id"] = req["id"]
                 await link.send(resp)
         except LinkError as exc:
@@ -198,55 +580,84 @@ class PlatformDaemon:
         except (ConnectionError, OSError) as exc:
             log.info("%s went away: %s", peer, exc)
         finally:
+            self._connected -= 1
             link.close()
 
-    async def _handle(self, req: dict) -> dict:
-        cmd = req.get("cmd")
-        fn = getattr(self, f"cmd_{cmd}", None) if isinstance(cmd, str) else None
-        if fn is None:
-            return {"ok": False, "error": f"unknown command {cmd!r}", "code": "unknown_command"}
-        return await fn(req)
+    async def _answer(self, req: dict) -> dict:
+        """The answer to one request; never raises."""
+        try:
+            cmd, fields = check_request(req)
+        except LookupError:
+            return {"ok": False, "error": f"unknown command {_shown(req.get('cmd'))}",
+                    "code": "unknown_command"}
+        except BadRequest as exc:
+            self.bad_requests += 1
+            return {"ok": False, "error": str(exc), "code": exc.code}
+        try:
+            resp = await getattr(self, f"cmd_{cmd}")(fields)
+        except (ConfigError, ReleaseError, ValueError, OSError) as exc:
+            resp = {"ok": False, "error": str(exc)}
+            if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+                resp["code"] = "disk_full"
+            if getattr(exc, "code", None) and isinstance(exc.code, str):
+                resp["code"] = exc.code
+        except Exception as exc:          # noqa: BLE001 - a bug: answered, logged
+            self.internal_errors += 1
+            log.exception("%s failed", cmd)
+            resp = {"ok": False, "error": f"internal error in {cmd}: {type(exc).__name__}",
+                    "code": "internal"}
+        resp.setdefault("ok", True)
+        return resp
 
     # -- commands ----------------------------------------------------------------------
+
+    async def cmd_ping(self, req) -> dict:
+        return {"platform": self.cfg.name}
 
     async def cmd_status(self, req) -> dict:
         run = None
         if self.run is not None:
-            run = {"run": self.run.name, "pid": self.run.proc.pid,
-                   "started_unix": self.run.started, "request": self.run.request}
+            r = self.run
+            run = {"run": r.name, "pid": r.proc.pid, "started_unix": r.started,
+                   "request": r.request, "ready": r.ready_at is not None,
+                   "loop_ended": r.ended_at is not None,
+                   "abort": r.abort_at is not None, "escalation": list(r.escalation)}
         return {"platform": self.cfg.name, "release": self.releases.current(),
                 "daemon_version": __version__, "state": "running" if run else "idle",
                 "run": run, "last_run": self.last_run, "health": health(self.root),
-                "rejected_connections": self.rejected}
+                "rejected_connections": self.rejected,
+                "refused_connections": self.refused_busy,
+                "bad_requests": self.bad_requests, "internal_errors": self.internal_errors,
+                "damaged_records": list(self.damaged),
+                "unsaved_records": sorted(self.unsaved)}
 
     async def cmd_releases(self, req) -> dict:
         return {"releases": self.releases.list(), "current": self.releases.current()}
 
     async def cmd_rollback(self, req) -> dict:
         if self.run is not None:
-            return {"ok": False, "error": "a run is in progress"}
+            return {"ok": False, "error": "a run is in progress", "code": "busy"}
         target = await asyncio.to_thread(self.releases.rollback)
         log.info("rolled back to %s", target)
         return {"current": target}
 
     async def cmd_deploy_begin(self, req) -> dict:
-        name, size, sha = req.get("name"), req.get("size"), req.get("sha256")
-        if not (isinstance(name, str) and re.fullmatch(r"[A-Za-z0-9_.+!-]+\.whl", name)
-                and isinstance(size, int) and 0 < size <= 256 << 20
-                and isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{64}", sha)):
-            return {"ok": False, "error": "deploy_begin: expected a wheel name, its size "
-                                          "(at most 256 MiB) and a sha256"}
-        upload = hashlib.sha256(os.urandom(16)).hexdigest()[:16]
+        while len(self._uploads) >= MAX_UPLOADS:     # the oldest unfinished one goes
+            old, up = next(iter(self._uploads.items()))
+            self._uploads.pop(old)
+            up["path"].unlink(missing_ok=True)
+        upload = secrets.token_hex(8)
         path = self.uploads / f"{upload}.part"
         path.write_bytes(b"")
-        self._uploads[upload] = {"name": name, "size": size, "sha256": sha, "path": path}
+        self._uploads[upload] = {"name": req["name"], "size": req["size"],
+                                 "sha256": req["sha256"], "path": path}
         return {"upload": upload, "chunk": CHUNK}
 
     async def cmd_deploy_chunk(self, req) -> dict:
-        up = self._uploads.get(req.get("upload"))
-        data, offset = req.get("data"), req.get("offset")
-        if up is None or not isinstance(data, bytes) or not isinstance(offset, int):
-            return {"ok": False, "error": "deploy_chunk: unknown upload or bad chunk"}
+        up = self._uploads.get(req["upload"])
+        data, offset = req["data"], req["offset"]
+        if up is None:
+            return {"ok": False, "error": "deploy_chunk: unknown upload"}
         path = up["path"]
         have = path.stat().st_size
         if offset != have:
@@ -259,11 +670,12 @@ class PlatformDaemon:
         return {"have": have + len(data)}
 
     async def cmd_deploy_commit(self, req) -> dict:
-        up = self._uploads.pop(req.get("upload"), None)
+        up = self._uploads.pop(req["upload"], None)
         if up is None:
             return {"ok": False, "error": "deploy_commit: unknown upload"}
         if self.run is not None:
-            return {"ok": False, "error": "a run is in progress"}
+            up["path"].unlink(missing_ok=True)
+            return {"ok": False, "error": "a run is in progress", "code": "busy"}
         path = up["path"]
         try:
             if path.stat().st_size != up["size"]:
@@ -285,162 +697,422 @@ class PlatformDaemon:
 
     async def cmd_run_start(self, req) -> dict:
         if self.run is not None:
-            return {"ok": False, "error": f"run {self.run.name} is in progress"}
-        name = req.get("run")
-        if not isinstance(name, str) or not RUN_NAME.match(name):
-            return {"ok": False, "error": f"run_start: expected a run name of letters, "
-                                          f"digits, '.', '_' and '-', got {name!r}"}
-        folder = self.runs_dir / name
-        if folder.exists():
+            return {"ok": False, "error": f"run {self.run.name} is in progress",
+                    "code": "busy"}
+        name = req["run"]
+        try:
+            os.stat(name, dir_fd=self._runs_fd, follow_symlinks=False)
             return {"ok": False, "error": f"run_start: run {name} exists"}
-        text_ = req.get("config")
-        if not isinstance(text_, str):
-            return {"ok": False, "error": "run_start: expected the run's configuration text"}
+        except FileNotFoundError:
+            pass
+        text_ = req["config"]
         cfg = load_config_text(text_, source=f"{name}.toml")     # ConfigError -> refused
         controller = req.get("controller", cfg.control.position)
-        if controller not in ("pd", "sac"):
-            return {"ok": False, "error": f"run_start: controller: expected 'pd' or 'sac', "
-                                          f"got {controller!r}"}
-        duration = req.get("duration", cfg.run.duration_s)
-        if not isinstance(duration, (int, float)) or isinstance(duration, bool) \
-                or not duration > 0:
-            return {"ok": False, "error": f"run_start: duration: expected seconds > 0, "
-                                          f"got {duration!r}"}
+        duration = float(req.get("duration", cfg.run.duration_s))
         token = req.get("token", 0)
-        if not isinstance(token, int) or not 0 <= token < 2 ** 32:
-            return {"ok": False, "error": "run_start: token: expected an integer in [0, 2^32)"}
-        folder.mkdir()
-        (folder / "config.toml").write_text(text_, encoding="utf-8")
         request = {k: req[k] for k in ("run", "controller", "duration", "scenario", "token")
                    if k in req}
         request["release"] = self.releases.current()
-        (folder / "request.json").write_text(json.dumps(request, indent=2))
+        # The folder, whole or not at all: made under a temporary name, then renamed.
+        folder = self.runs_dir / name
+        staging = self.runs_dir / f".new-{name}-{secrets.token_hex(4)}"
+        try:
+            staging.mkdir()
+            (staging / "config.toml").write_text(text_, encoding="utf-8")
+            (staging / "request.json").write_text(json.dumps(request, indent=2))
+            os.rename(staging, folder)
+        except OSError:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
         cmd = [sys.executable, "-m", "flightsw", "run", "--config", str(folder / "config.toml"),
-               "--controller", controller, "--duration", repr(float(duration)), "--run-id", name,
+               "--controller", controller, "--duration", repr(duration), "--run-id", name,
                "--log-dir", str(folder), "--json", "--telemetry-token", str(token)]
         if self.cfg.clock == "lockstep":
             cmd += ["--clock", "lockstep"]
         if not self.cfg.realtime:
             cmd.append("--no-realtime")
-        out = open(folder / "summary.json", "wb")
-        err = open(folder / "stderr.log", "wb")
-        proc = await asyncio.create_subprocess_exec(*cmd, stdout=out, stderr=err,
-                                                    env=self.releases.env(),
-                                                    start_new_session=True)
-        out.close()
-        err.close()
-        self.run = Run(name, folder, proc, request)
-        asyncio.create_task(self._wait_run(self.run))
+        r_fd, w_fd = os.pipe2(os.O_CLOEXEC | os.O_NONBLOCK)
+        cmd += ["--status-fd", str(w_fd)]
+        self._reserve.release()
+        try:
+            proc = await asyncio.create_subprocess_exec(
+                *cmd, stdin=asyncio.subprocess.DEVNULL, stdout=asyncio.subprocess.PIPE,
+                stderr=asyncio.subprocess.PIPE, env=self.releases.env(),
+                start_new_session=True, pass_fds=(w_fd,), cwd=folder)
+        except BaseException:
+            os.close(r_fd)
+            shutil.rmtree(folder, ignore_errors=True)
+            raise
+        finally:
+            os.close(w_fd)
+            self._reserve.refill()
+        run = Run(name, folder, proc, request, r_fd)
+        self.run = run
+        try:
+            dfd = self._run_dir_fd(name)
+            try:
+                atomic_write(dfd, "pid", f"{proc.pid}\n".encode())
+            finally:
+                os.close(dfd)
+        except OSError as exc:
+            log.warning("run %s: pid file not written: %s", name, exc)
+        loop = asyncio.get_running_loop()
+        loop.add_reader(r_fd, self._read_status, run)
+        self._spawn(self._supervise(run))
         log.info("run %s started (pid %d, %s, %g s)", name, proc.pid, controller, duration)
         return {"run": name, "pid": proc.pid, "release": request["release"]}
 
-    async def _wait_run(self, run: Run) -> None:
-        await run.proc.wait()
-        await self._finish_run()
-
-    async def _finish_run(self) -> None:
-        run = self.run
-        if run is None:
-            return
-        code = run.proc.returncode
-        # However it ended: every valve closed, by a process of our own.
-        off = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "flightsw", "valves-off", "--config",
-            str(run.folder / "config.toml"), env=self.releases.env(),
-            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
-        _, off_err = await off.communicate()
-        summary = None
+    def _read_status(self, run: Run) -> None:
         try:
-            summary = json.loads((run.folder / "summary.json").read_text())
-        except (OSError, json.JSONDecodeError):
-            pass
-        info = {"run": run.name, "exit": code, "started_unix": run.started,
-                "ended_unix": time.time(), "valves_off": off.returncode == 0,
-                "summary": summary, "release": run.request.get("release")}
-        if off.returncode != 0:
-            info["valves_off_error"] = off_err.decode(errors="replace")[-500:]
-        (run.folder / "exit.json").write_text(json.dumps(info, indent=2))
+            data = os.read(run.status_fd, 4096)
+        except BlockingIOError:
+            return
+        except OSError:
+            data = b""
+        if not data:                       # the child closed its end: it is gone
+            asyncio.get_running_loop().remove_reader(run.status_fd)
+            return
+        run.on_status(data)
+
+    def _signal(self, run: Run, sig: int, why: str) -> None:
+        if run.proc.returncode is not None:
+            return
+        try:
+            run.proc.send_signal(sig)
+        except ProcessLookupError:
+            return
+        run.escalation.append(why)
+        log.warning("run %s: %s", run.name, why)
+
+    async def _supervise(self, run: Run) -> None:
+        """Watch the child until it exits, kill it when its status says it must go;
+        then finish the run (valves, records), whatever happened on the way."""
+        try:
+            readers = [self._spawn(_drain(run.proc.stdout, run.stdout, SUMMARY_MAX, True)),
+                       self._spawn(_drain(run.proc.stderr, run.stderr, STDERR_TAIL, False))]
+            c = self.cfg
+            wait = asyncio.ensure_future(run.proc.wait())
+            while not wait.done():
+                await asyncio.wait([wait], timeout=0.05)
+                if wait.done():
+                    break
+                now = time.monotonic()
+                if run.killed:
+                    continue
+                if run.abort_at is not None and run.ended_at is None:
+                    if run.abort_sent is None and run.ready_at is not None:
+                        run.abort_sent = now
+                        self._signal(run, signal.SIGUSR1, "abort: SIGUSR1")
+                    since = now - (run.abort_sent or run.abort_at)
+                    if run.abort_sent is None and since > c.ready_timeout_s:
+                        self._kill(run, "abort: not ready to take it: SIGKILL")
+                    elif run.abort_sent is not None and since > 2 * c.abort_escalation_s:
+                        self._kill(run, f"abort: still running {since:.2f} s after "
+                                        f"SIGUSR1: SIGKILL")
+                    elif (run.abort_sent is not None and since > c.abort_escalation_s
+                          and not any("SIGTERM" in e for e in run.escalation)):
+                        self._signal(run, signal.SIGTERM,
+                                     f"abort: still running {since:.2f} s after SIGUSR1: "
+                                     f"SIGTERM")
+                if run.ready_at is None:
+                    if now - run.t0 > c.ready_timeout_s:
+                        self._kill(run, f"not ready within {c.ready_timeout_s:g} s: SIGKILL")
+                elif run.ended_at is None:
+                    if now - run.last_beat > c.heartbeat_timeout_s:
+                        self._kill(run, f"no heartbeat for {now - run.last_beat:.2f} s "
+                                        f"(its loop is stuck): SIGKILL")
+                elif now - run.ended_at > c.end_timeout_s:
+                    self._kill(run, f"not finished {c.end_timeout_s:g} s after its loop "
+                                    f"ended: SIGKILL")
+            await asyncio.wait(readers, timeout=5.0)
+        except asyncio.CancelledError:
+            if run.proc.returncode is None:
+                self._kill(run, "daemon stopping: SIGKILL")
+                try:
+                    await asyncio.wait_for(run.proc.wait(), 5.0)
+                except asyncio.TimeoutError:
+                    pass
+            raise
+        finally:
+            await asyncio.shield(self._finish_run(run))
+
+    def _kill(self, run: Run, why: str) -> None:
+        run.killed = why
+        self._signal(run, signal.SIGKILL, why)
+
+    async def _finish_run(self, run: Run) -> None:
+        """Valves off, the run's records written, the run cleared: each step whatever
+        the one before raised."""
+        try:
+            try:
+                asyncio.get_running_loop().remove_reader(run.status_fd)
+            except Exception:        # noqa: BLE001
+                pass
+            try:
+                os.close(run.status_fd)
+            except OSError:
+                pass
+            code = run.proc.returncode
+            off = await self._valves_off(run.folder / "config.toml")
+            summary = None
+            try:
+                summary = json.loads(run.stdout.decode(errors="replace"))
+                if not isinstance(summary, dict):
+                    summary = None
+            except ValueError:
+                pass
+            info = {"run": run.name, "exit": code, "started_unix": run.started,
+                    "ended_unix": time.time(), **off, "summary": summary,
+                    "release": run.request.get("release")}
+            if run.escalation:
+                info["escalation"] = list(run.escalation)
+            if run.killed:
+                info["killed"] = run.killed
+            dfd = None
+            try:
+                dfd = self._run_dir_fd(run.name)
+                if run.stdout:
+                    atomic_write(dfd, "summary.json", bytes(run.stdout))
+                if run.stderr:
+                    atomic_write(dfd, "stderr.log", bytes(run.stderr))
+            except OSError as exc:
+                info["files_error"] = f"{type(exc).__name__}: {exc}"
+            finally:
+                if dfd is not None:
+                    os.close(dfd)
+            self._keep_exit(run.name, info)
+            try:
+                dfd = self._run_dir_fd(run.name)
+                try:
+                    os.unlink("pid", dir_fd=dfd)
+                finally:
+                    os.close(dfd)
+            except OSError:
+                pass
+            log.info("run %s ended (exit %s); valves %s", run.name, code,
+                     "closed" if off["valves_off"] else "NOT CONFIRMED CLOSED")
+        except Exception:                # noqa: BLE001 - the run is cleared regardless
+            log.exception("run %s: finishing it failed", run.name)
+        finally:
+            if self.run is run:
+                self.run = None
+
+    def _keep_exit(self, name: str, info: dict) -> None:
+        """The record of how a run ended: on disk if it fits, in memory either way."""
         self.last_run = info
-        self.run = None
-        log.info("run %s ended (exit %s); valves closed", run.name, code)
+        try:
+            self._write_exit(name, info)
+            self.unsaved.pop(name, None)
+        except OSError as exc:
+            info["saved"] = False
+            self.unsaved[name] = info
+            log.error("run %s: exit record not written (%s); kept in memory, written "
+                      "again once there is room", name, exc)
+
+    def _write_exit(self, name: str, info: dict) -> None:
+        dfd = self._run_dir_fd(name)
+        try:
+            atomic_write(dfd, "exit.json", json.dumps(
+                {k: v for k, v in info.items() if k != "saved"}, indent=2).encode())
+        finally:
+            os.close(dfd)
+
+    async def _valves_off(self, config: Path) -> dict:
+        """Every valve closed by the daemon's own installation (``-P``: not the
+        working directory's packages; the daemon's environment: not the release's),
+        up to three tries."""
+        cmd = [sys.executable, "-P", "-m", "flightsw", "valves-off", "--config", str(config)]
+        env = dict(os.environ)
+        err = ""
+        for attempt in range(1, 4):
+            self._reserve.release()
+            try:
+                proc = await asyncio.create_subprocess_exec(
+                    *cmd, env=env, cwd="/", stdin=asyncio.subprocess.DEVNULL,
+                    stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
+            except OSError as exc:
+                err = f"could not start valves-off: {exc}"
+                proc = None
+            finally:
+                self._reserve.refill()
+            if proc is not None:
+                try:
+                    _, e = await asyncio.wait_for(proc.communicate(), 30.0)
+                    if proc.returncode == 0:
+                        return {"valves_off": True, "valves_off_attempts": attempt}
+                    err = e.decode(errors="replace")[-500:]
+                except asyncio.TimeoutError:
+                    proc.kill()
+                    await proc.wait()
+                    err = "valves-off did not finish in 30 s"
+            log.error("valves-off failed (try %d of 3): %s", attempt, err.strip())
+            await asyncio.sleep(0.2 * attempt)
+        return {"valves_off": False, "valves_off_attempts": 3, "valves_off_error": err}
 
     async def cmd_abort(self, req) -> dict:
-        if self.run is None:
+        run = self.run
+        if run is None:
             return {"ok": False, "error": "no run in progress"}
-        self.run.proc.send_signal(signal.SIGUSR1)       # flightsw run: SAFE, fault abort
-        log.info("abort of run %s", self.run.name)
-        return {"run": self.run.name}
+        if run.abort_at is None:
+            run.abort_at = time.monotonic()
+            log.info("abort of run %s%s", run.name,
+                     "" if run.ready_at else " (delivered once it is ready)")
+        return {"run": run.name, "delivered": run.ready_at is not None}
 
     async def cmd_run_info(self, req) -> dict:
         """How a run ended (its exit.json), or that it is still running."""
-        name = req.get("run")
-        folder = self._run_folder(name)
+        name = req["run"]
         if self.run is not None and self.run.name == name:
             return {"run": name, "running": True}
+        if name in self.unsaved:
+            return {"run": name, "running": False, "exit": self.unsaved[name]}
         try:
-            return {"run": name, "running": False,
-                    "exit": json.loads((folder / "exit.json").read_text())}
+            raw = self._read_run_file(name, "exit.json", 1 << 20)
         except FileNotFoundError:
             return {"ok": False, "error": f"no record of how run {name} ended"}
+        except (NotADirectoryError, OSError):
+            return {"ok": False, "error": f"no run {name}"}
+        try:
+            return {"run": name, "running": False, "exit": json.loads(raw)}
+        except ValueError:
+            return {"ok": False, "error": f"the record of run {name} is damaged",
+                    "code": "damaged"}
 
-    def _run_folder(self, name, must_exist: bool = True) -> Path:
-        """The folder of run ``name``: a checked name, and never a link out of the
-        runs directory."""
-        if not isinstance(name, str) or not RUN_NAME.match(name):
-            raise ValueError(f"expected a run name, got {name!r}")
-        folder = self.runs_dir / name
-        if folder.is_symlink() or folder.resolve().parent != self.runs_dir.resolve():
-            raise ValueError(f"expected a run in {self.runs_dir}, got {name!r}")
-        if must_exist and not folder.is_dir():
-            raise ValueError(f"no run {name}")
-        return folder
+    # -- files, relative to the runs directory's descriptor ----------------------------
 
-    def _run_log(self, name) -> Path:
-        """The onboard log of run ``name`` (a file, not a link)."""
-        path = self._run_folder(name, must_exist=False) / f"{name}.fswlog"
-        if path.is_symlink():
-            raise ValueError(f"expected a run in {self.runs_dir}, got {name!r}")
-        if not path.is_file():
-            raise NoLog(f"no log for run {name}")
-        return path
+    def _run_dir_fd(self, name: str) -> int:
+        """A descriptor of ``runs/<name>``: a directory, not a link (ELOOP, ENOTDIR)."""
+        if not _run_name(name):
+            raise ValueError(f"expected a run name, got {_shown(name)}")
+        return os.open(name, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC,
+                       dir_fd=self._runs_fd)
+
+    def _open_in_run(self, name: str, filename: str) -> int:
+        """``runs/<name>/<filename>`` opened for reading: each component with
+        O_NOFOLLOW, a regular file with one link, or OSError/ValueError."""
+        dfd = self._run_dir_fd(name)
+        try:
+            fd = os.open(filename, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC,
+                         dir_fd=dfd)
+        finally:
+            os.close(dfd)
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+            os.close(fd)
+            raise ValueError(f"expected a run in {self.runs_dir}, got {_shown(name)} "
+                             f"({filename} is not a plain file of its own)")
+        return fd
+
+    def _read_run_file(self, name: str, filename: str, limit: int) -> bytes:
+        try:
+            fd = self._open_in_run(name, filename)
+        except ValueError as exc:
+            raise OSError(errno.EINVAL, str(exc)) from None
+        try:
+            return os.read(fd, limit)
+        finally:
+            os.close(fd)
+
+    def _read_json_file(self, name: str, filename: str):
+        try:
+            return json.loads(self._read_run_file(name, filename, SUMMARY_MAX))
+        except (OSError, ValueError):
+            return None
+
+    def _open_log(self, name: str) -> int:
+        try:
+            return self._open_in_run(name, f"{name}.fswlog")
+        except FileNotFoundError:
+            raise NoLog(f"no log for run {name}") from None
+        except OSError as exc:
+            if exc.errno in (errno.ELOOP, errno.ENOTDIR, errno.EMLINK):
+                raise ValueError(f"expected a run in {self.runs_dir}, got {name!r}") from None
+            raise
 
     async def cmd_logs(self, req) -> dict:
         out = []
-        for d in sorted(self.runs_dir.iterdir()):
-            p = d / f"{d.name}.fswlog"
-            if (RUN_NAME.match(d.name) and not d.is_symlink() and not p.is_symlink()
-                    and p.is_file()):
-                st = p.stat()
-                out.append({"run": d.name, "size": st.st_size, "mtime": st.st_mtime,
-                            "running": self.run is not None and self.run.name == d.name})
+        for e in sorted(os.scandir(self._runs_fd), key=lambda e: e.name):
+            if not _run_name(e.name) or not e.is_dir(follow_symlinks=False):
+                continue
+            try:
+                fd = self._open_log(e.name)
+            except (ValueError, OSError):
+                continue
+            try:
+                st = os.fstat(fd)
+            finally:
+                os.close(fd)
+            out.append({"run": e.name, "size": st.st_size, "mtime": st.st_mtime,
+                        "running": self.run is not None and self.run.name == e.name})
         return {"logs": out}
 
     async def cmd_log_info(self, req) -> dict:
-        path = self._run_log(req.get("run"))
-        if self.run is not None and self.run.name == req.get("run"):
-            return {"ok": False, "error": "the run is in progress"}
-        data = await asyncio.to_thread(path.read_bytes)
-        return {"run": req["run"], "size": len(data),
-                "sha256": hashlib.sha256(data).hexdigest()}
+        name = req["run"]
+        if self.run is not None and self.run.name == name:
+            return {"ok": False, "error": "the run is in progress", "code": "busy"}
+        fd = self._open_log(name)
+        try:
+            size, digest = await asyncio.to_thread(_hash_fd, fd)
+        finally:
+            os.close(fd)
+        return {"run": name, "size": size, "sha256": digest}
 
     async def cmd_log_read(self, req) -> dict:
-        path = self._run_log(req.get("run"))
+        name = req["run"]
         offset, length = req.get("offset", 0), req.get("length", CHUNK)
-        if not (isinstance(offset, int) and isinstance(length, int) and offset >= 0
-                and 0 < length <= CHUNK):
-            return {"ok": False, "error": f"log_read: expected an offset >= 0 and a length "
-                                          f"in (0, {CHUNK}]"}
-        with open(path, "rb") as f:
-            f.seek(offset)
-            data = f.read(length)
-        return {"run": req["run"], "offset": offset, "data": data}
+        fd = self._open_log(name)
+        try:
+            data = os.pread(fd, length, offset)
+        finally:
+            os.close(fd)
+        return {"run": name, "offset": offset, "data": data}
 
     async def cmd_log_delete(self, req) -> dict:
-        path = self._run_log(req.get("run"))
-        if self.run is not None and self.run.name == req.get("run"):
-            return {"ok": False, "error": "the run is in progress"}
-        shutil.rmtree(path.parent)
-        return {"deleted": req["run"]}
+        name = req["run"]
+        if self.run is not None and self.run.name == name:
+            return {"ok": False, "error": "the run is in progress", "code": "busy"}
+        os.close(self._open_log(name))          # a run with a log of its own, here
+        shutil.rmtree(name, dir_fd=self._runs_fd)
+        self.unsaved.pop(name, None)
+        return {"deleted": name}
+
+
+async def _drain(stream, into: bytearray, limit: int, head: bool) -> None:
+    """Read ``stream`` to its end into ``into``: its first ``limit`` bytes (``head``)
+    or its last."""
+    while True:
+        chunk = await stream.read(65536)
+        if not chunk:
+            return
+        if head:
+            if len(into) < limit:
+                into += chunk[:limit - len(into)]
+        else:
+            into += chunk
+            if len(into) > limit:
+                del into[:len(into) - limit]
+
+
+def _hash_fd(fd: int) -> tuple[int, str]:
+    h = hashlib.sha256()
+    size = 0
+    off = 0
+    while True:
+        chunk = os.pread(fd, 1 << 20, off)
+        if not chunk:
+            return size, h.hexdigest()
+        h.update(chunk)
+        size += len(chunk)
+        off += len(chunk)
+
+
+def _is_our_run(pid: int, run: str) -> bool:
+    """Whether process ``pid`` is a ``flightsw run`` of run ``run`` (Linux /proc)."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return False
+    return b"flightsw" in b" ".join(argv) and run.encode() in argv
 
 
 def main(config: str) -> int:
@@ -450,4 +1122,3 @@ def main(config: str) -> int:
     daemon = PlatformDaemon(cfg)
     asyncio.run(daemon.serve())
     return 0
-

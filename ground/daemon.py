@@ -89,7 +89,10 @@ class PlatformLink:
         reader, writer = await asyncio.wait_for(
             asyncio.open_connection(self.entry.address, self.entry.port), 5.0)
         try:
-            self.link, self.hello = await client_handshake(reader, writer, self.key)
+            # the name it must answer under: a wrong address, or a key shared by two
+            # platforms, is refused at the hello (flightsw.link, LINK-5)
+            self.link, self.hello = await client_handshake(reader, writer, self.key,
+                                                           platform=self.entry.name)
         except BaseException:
             writer.close()
             raise
@@ -98,19 +101,31 @@ class PlatformLink:
         self.connected.set()
         log.info("%s: connected (%s)", self.entry.name, self.hello.get("platform"))
 
+    PING_S = 5.0        # an idle link is pinged: a platform gone is noticed, and the
+                        # platform's idle timeout (120 s by default) never closes it
+
     async def _keep_connected(self) -> None:
         backoff = 0.5
+        last = time.monotonic()
         while True:
             if self.link is None:
                 try:
                     await self._connect()
                     backoff = 0.5
+                    last = time.monotonic()
                 except (OSError, LinkError, asyncio.TimeoutError) as exc:
                     self.error = str(exc) or type(exc).__name__
                     await asyncio.sleep(backoff)
                     backoff = min(10.0, backoff * 2)
                     continue
             await asyncio.sleep(0.5)
+            if self.link is not None and not self._lock.locked() \
+                    and time.monotonic() - last > self.PING_S:
+                last = time.monotonic()
+                try:
+                    await self.call({"cmd": "ping"}, timeout=5.0)
+                except ConnectionError:
+                    pass                # dropped by call(): reconnect on the next turn
 
     def _drop(self, why: str) -> None:
         if self.link is not None:

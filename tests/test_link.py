@@ -11,8 +11,8 @@ import struct
 import msgpack
 import pytest
 
-from flightsw.link import (MAX_FRAME, TAG, LinkError, client_handshake, new_key, read_key,
-                           server_handshake)
+from flightsw.link import (AUTH_MAX_FRAME, MAX_FRAME, TAG, LinkError, client_handshake,
+                           new_key, read_key, server_handshake)
 
 KEY = bytes(range(32))
 
@@ -96,9 +96,9 @@ def test_a_client_with_the_wrong_key_never_gets_a_session():
             head = await p.reader.readexactly(4)
             await p.reader.readexactly(struct.unpack(">I", head)[0])
             wrong = bytes(32)
-            auth = msgpack.packb({"v": 1, "kind": "auth", "nonce": bytes(32),
-                                  "proof": bytes(32)})
-            frame = struct.pack(">Q", 0) + auth + mac(wrong, b"fsw1 auth", auth)
+            auth = msgpack.packb({"v": 2, "kind": "auth", "nonce": bytes(32),
+                                  "platform": "red", "proof": bytes(32)})
+            frame = struct.pack(">Q", 0) + auth + mac(wrong, b"fsw2 auth", auth)
             p.writer.write(struct.pack(">I", len(frame)) + frame)
             with pytest.raises(LinkError, match="bad tag"):
                 await p.server_side
@@ -119,6 +119,116 @@ def _raw(ground, seq, payload, tag=None, key=None):
     t = tag if tag is not None else mac(key or ground._key, b"G", s, body)
     frame = s + body + t
     return struct.pack(">I", len(frame)) + frame
+
+
+@pytest.mark.parametrize("where", [f"tag[{i}]" for i in range(TAG)]
+                         + [f"seq[{i}]" for i in range(8)])
+def test_any_single_byte_of_the_tag_or_the_sequence_changed_is_refused(where):
+    """Mutation testing found that only the tag's last byte was ever tried: every byte
+    of the tag and of the sequence number, each flipped alone, is refused, and the
+    link acts on nothing."""
+    async def main():
+        p, ground, platform = await _connected()
+        frame = bytearray(_raw(ground, 1, {"cmd": "log_delete", "run": "a"}))
+        i = int(where[4:-1])
+        at = len(frame) - TAG + i if where.startswith("tag") else 4 + i
+        frame[at] ^= 0x5A
+        p.writer.write(bytes(frame))
+        with pytest.raises(LinkError, match="bad tag"):
+            await platform.recv()
+        await p.__aexit__()
+    run(main())
+
+
+def test_the_ground_refuses_a_platform_answering_under_another_name():
+    """A key shared by two platforms: the ground that called "blue" and reached "red"
+    stops at the hello, before it authenticates."""
+    async def main():
+        async with Pair() as p:
+            with pytest.raises(LinkError, match="answered as 'red', expected 'blue'"):
+                await client_handshake(p.reader, p.writer, KEY, platform="blue")
+            ground = None
+        async with Pair() as p:
+            ground, hello = await client_handshake(p.reader, p.writer, KEY, platform="red")
+            assert hello["platform"] == "red" and ground is not None
+    run(main())
+
+
+def _auth_frame(ns, **fields):
+    """An auth frame, valid unless told otherwise (fields override the map; the proof
+    is computed for the map's platform)."""
+    nc = fields.pop("nc", bytes(range(32)))
+    platform = fields.get("platform", "red")
+    name = platform.encode() if isinstance(platform, str) else b""
+    auth = {"v": 2, "kind": "auth", "nonce": nc, "platform": platform,
+            "proof": mac(KEY, b"fsw2 client", ns, nc, name)}
+    auth.update(fields)
+    body = msgpack.packb(auth, use_bin_type=True)
+    frame = struct.pack(">Q", 0) + body + mac(KEY, b"fsw2 auth", body)
+    return struct.pack(">I", len(frame)) + frame
+
+
+MALFORMED_AUTH = {
+    "proof-a-string": ({"proof": "x" * 32}, "proof is not 32 bytes"),
+    "proof-31-bytes": ({"proof": bytes(31)}, "proof is not 32 bytes"),
+    "proof-missing": ({"proof": None}, "proof is not 32 bytes"),
+    "nonce-31-bytes": ({"nonce": bytes(31)}, "nonce is not 32 bytes"),
+    "nonce-an-int": ({"nonce": 7}, "nonce is not 32 bytes"),
+    "platform-an-int": ({"platform": 3}, "platform is not a name"),
+    "platform-empty": ({"platform": ""}, "platform is not a name"),
+    "platform-another": ({"platform": "blue"}, "meant for 'blue', this is 'red'"),
+    "kind-hello": ({"kind": "hello"}, "kind 'hello', expected 'auth'"),
+    "version-1": ({"v": 1}, "link version 1, expected 2"),
+    "version-a-list": ({"v": [2]}, "link version"),
+    "wrong-proof": ({"proof": bytes(32)}, "bad client proof"),
+}
+
+
+@pytest.mark.parametrize("case", MALFORMED_AUTH)
+def test_every_malformed_auth_field_is_a_link_error(case):
+    fields, why = MALFORMED_AUTH[case]
+
+    async def main():
+        async with Pair() as p:
+            head = await p.reader.readexactly(4)
+            f = await p.reader.readexactly(struct.unpack(">I", head)[0])
+            ns = msgpack.unpackb(f[8:-32])["nonce"]
+            p.writer.write(_auth_frame(ns, **fields))
+            with pytest.raises(LinkError, match=why):
+                await p.server_side
+    run(main())
+
+
+def test_more_than_a_kilobyte_before_authentication_is_refused_unread():
+    async def main():
+        async with Pair() as p:
+            head = await p.reader.readexactly(4)
+            await p.reader.readexactly(struct.unpack(">I", head)[0])
+            p.writer.write(struct.pack(">I", AUTH_MAX_FRAME + 1))
+            with pytest.raises(LinkError, match=f"frame of {AUTH_MAX_FRAME + 1} bytes "
+                                                f"announced, at most {AUTH_MAX_FRAME}"):
+                await p.server_side
+    run(main())
+
+
+def test_a_version_1_platform_is_named_as_such():
+    """A platform daemon older than the identity binding: the ground says what to do."""
+    async def main():
+        async def old_platform(reader, writer):
+            hello = msgpack.packb({"v": 1, "kind": "hello", "nonce": bytes(32),
+                                   "platform": "red"})
+            frame = struct.pack(">Q", 0) + hello + mac(KEY, b"fsw1 hello", hello)
+            writer.write(struct.pack(">I", len(frame)) + frame)
+            await writer.drain()
+
+        server = await asyncio.start_server(old_platform, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        with pytest.raises(LinkError, match="link version 1.*update the platform"):
+            await client_handshake(reader, writer, KEY)
+        writer.close()
+        server.close()
+    run(main())
 
 
 def test_a_forged_tag_is_refused():

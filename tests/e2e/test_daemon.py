@@ -65,15 +65,16 @@ class Client:
             out += got
         return out
 
-    def handshake(self, key: bytes) -> dict:
+    def handshake(self, key: bytes, platform: str = "red") -> dict:
         f = self.read_frame()
         hello = msgpack.unpackb(f[8:-32])
         self.ns = hello["nonce"]
         nc = os.urandom(32)
-        auth = msgpack.packb({"v": 1, "kind": "auth", "nonce": nc,
-                              "proof": mac(key, b"fsw1 client", self.ns, nc)})
-        self.sock.sendall(frame(0, auth, mac(key, b"fsw1 auth", auth)))
-        self.ks = mac(key, b"fsw1 session", self.ns, nc)
+        name = platform.encode()
+        auth = msgpack.packb({"v": 2, "kind": "auth", "nonce": nc, "platform": platform,
+                              "proof": mac(key, b"fsw2 client", self.ns, nc, name)})
+        self.sock.sendall(frame(0, auth, mac(key, b"fsw2 auth", auth)))
+        self.ks = mac(key, b"fsw2 session", self.ns, nc, name)
         ok = self.read_frame()
         assert ok[:8] == struct.pack(">Q", 1)
         assert hmac.compare_digest(ok[-32:], mac(self.ks, b"P", ok[:8], ok[8:-32]))
