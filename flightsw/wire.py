@@ -35,8 +35,9 @@ __all__ = [
     "PoseFields", "SPOT_SYNC", "SPOT_FRAME_SIZE", "pack_spot_frame", "SpotReader",
     "CHECKED_SYNC", "CHECKED_VERSION", "checked_frame_size", "pack_checked_frame",
     "CheckedReader", "decode_checked", "crc16", "Crc16", "FrameWriter", "ValveFrame",
-    "LIVE_VERSION", "LIVE_FIELDS", "LiveFrame", "decode_live",
-    "LOG_MAGIC", "LOG_VERSION", "BLOCK_MAGIC", "BLOCK_HEADER",
+    "LIVE_VERSION", "LIVE_FIELDS", "LIVE_MAX_VALVES", "F32_MAX", "LiveFrame", "decode_live",
+    "LOG_MAGIC", "LOG_VERSION", "BLOCK_MAGIC", "BLOCK_HEADER", "END_MAGIC", "END_RECORD",
+    "LOG_MAX_BLOCK_RECORDS",
 ]
 
 if sys.byteorder != "little":  # pragma: no cover - every Pi and PC we target is LE
@@ -385,10 +386,21 @@ class SpotReader(_Reader):
 #   "d": bin8                  (len(LIVE_FIELDS) + n) float32, little-endian:
 #                              LIVE_FIELDS in order, then the n valve duties (%)
 #
-# The layout is fixed by (v, n), so the ground decodes every frame on its own; a
-# frame of another version, a wrong length or that is not msgpack is counted and
-# dropped. A frame is 117 + 4n bytes; at most 256 (so that the size a send returns
-# is a cached small int): up to 34 valves.
+# The layout is fixed by (v, n), so the ground decodes every frame on its own. A
+# frame is 117 + 4n bytes; at most 256 (so that the size a send returns is a cached
+# small int): up to 34 valves (LIVE_MAX_VALVES).
+#
+# Every value in "d" is finite: float32 holds neither NaN nor what lies beyond its
+# range, so the sender (flightsw.telemetry.LiveStream) sends NaN as 0.0 and anything
+# beyond +-F32_MAX (3.4028234663852886e38, the largest float32), infinities included,
+# as +-F32_MAX. A NaN in the estimate or a command is not hidden by this: it is a
+# fault, and the frame's "faults" carries the NON_FINITE bit (flightsw.safety.Fault).
+#
+# A receiver (decode_live) accepts a datagram only if it is a msgpack fixmap (0x85) of
+# exactly the keys v, q, r, n, d (a duplicated or extra key is not a frame), v is 1,
+# q and r are integers in [0, 2^32), n an integer in [0, LIVE_MAX_VALVES], d a bin of
+# 4 * (len(LIVE_FIELDS) + n) bytes and every float32 in it finite; anything else is
+# counted and dropped.
 
 LIVE_VERSION = 1
 LIVE_FIELDS = (
@@ -408,6 +420,9 @@ LIVE_FIELDS = (
 )
 _LIVE_HEAD = 25     # bytes before the payload: map, "v", "q" (u32), "r" (u32), "n", "d" (bin 8)
 _LIVE_SEQ = 7       # offset of the sequence number's first (most significant) byte
+LIVE_MAX_VALVES = (256 - _LIVE_HEAD) // 4 - len(LIVE_FIELDS)     # 34: 256-byte frames
+F32_MAX = 3.4028234663852886e38     # the largest finite float32, (2 - 2^-23) 2^127
+_LIVE_KEYS = frozenset(("v", "q", "r", "n", "d"))
 
 
 class LiveFrame:
@@ -418,9 +433,9 @@ class LiveFrame:
     def __init__(self, n_valves: int, token: int = 0):
         count = len(LIVE_FIELDS) + n_valves
         payload = 4 * count
-        if _LIVE_HEAD + payload > 256:
-            raise ValueError(f"LiveFrame: n_valves: expected at most "
-                             f"{(256 - _LIVE_HEAD) // 4 - len(LIVE_FIELDS)}, got {n_valves}")
+        if not 0 <= n_valves <= LIVE_MAX_VALVES:
+            raise ValueError(f"LiveFrame: n_valves: expected 0 to {LIVE_MAX_VALVES}, "
+                             f"got {n_valves}")
         if not 0 <= token < 2 ** 32:
             raise ValueError(f"LiveFrame: token: expected an integer in [0, 2^32), got {token!r}")
         head = bytearray()
@@ -460,27 +475,32 @@ class LiveFrame:
 
 
 def decode_live(data: bytes) -> dict | None:
-    """Decode a live frame into {"v", "q", "r", "n", field: value..., "valves": [...]}, or None
-    if it is not a valid v1 frame (off the hot path)."""
+    """Decode a live frame into {"v", "q", "r", "n", field: value..., "valves": [...]}
+    (values: finite floats, in LIVE_FIELDS' units; "valves": n duties, %), or None if
+    it is not a valid v1 frame (see above). Never raises (off the hot path)."""
     import msgpack
 
     try:
+        if bytes(data[:1]) != b"\x85":   # a fixmap of 5: no duplicate or extra key
+            return None
         m = msgpack.unpackb(data, raw=False)
     except Exception:
         return None
-    if not isinstance(m, dict):
+    if type(m) is not dict or m.keys() != _LIVE_KEYS:
         return None
-    v, n, q, r, d = m.get("v"), m.get("n"), m.get("q"), m.get("r"), m.get("d")
-    if not all(isinstance(x, int) and not isinstance(x, bool) for x in (v, n, q, r)):
+    v, n, q, r, d = m["v"], m["n"], m["q"], m["r"], m["d"]
+    # type() and not isinstance(): True is an int to isinstance
+    if type(v) is not int or type(n) is not int or type(q) is not int or type(r) is not int:
         return None
-    if v != LIVE_VERSION or not 0 <= n <= 255 or not 0 <= q <= 0xFFFFFFFF \
+    if v != LIVE_VERSION or not 0 <= n <= LIVE_MAX_VALVES or not 0 <= q <= 0xFFFFFFFF \
             or not 0 <= r <= 0xFFFFFFFF:
         return None
-    if not isinstance(d, bytes):
+    count = len(LIVE_FIELDS) + n
+    if type(d) is not bytes or len(d) != 4 * count:
         return None
-    if len(d) != 4 * (len(LIVE_FIELDS) + n):
+    vals = struct.unpack(f"<{count}f", d)
+    if not all(map(math.isfinite, vals)):
         return None
-    vals = struct.unpack(f"<{len(LIVE_FIELDS) + n}f", d)
     out = {"v": LIVE_VERSION, "q": q, "r": r, "n": n}
     out.update(zip(LIVE_FIELDS, vals))
     out["valves"] = list(vals[len(LIVE_FIELDS):])
@@ -490,19 +510,47 @@ def decode_live(data: bytes) -> dict | None:
 # ----------------------------------------------------------------------------------
 # Onboard log v1. A file is:
 #
-#   header:  8 bytes magic b"FSWLOG1\n", u32 LE header length H, H bytes of msgpack:
-#            {"v": 1, "fields": [names], "units": [units], "record_bytes": 8 * len(fields),
-#             "run": str, "started_utc": str, "release": str, "config": TOML text, ...}
-#   blocks:  repeated until the end of the file:
-#            u32 magic 0x314B4C42 (b"BLK1"), u32 block number (from 0), u32 record count
-#            r, u32 CRC-32 (zlib) of the payload, then r records of record_bytes each:
-#            float64 little-endian, the fields of the tick record in order.
+#   header:  8 bytes magic b"FSWLOG1\n", u32 LE header length H, H bytes of msgpack: a
+#            map with string keys and JSON-like values (str, int, float, bool, nil,
+#            arrays and string-keyed maps of those, nested at most 16 deep):
+#              "v": 1                        int
+#              "fields": [names]             distinct non-empty strings, at least one
+#              "units": [units]              strings, one per field (optional)
+#              "record_bytes": 8 * len(fields)   int
+#              "n_nozzles": int              0 .. 255 (optional)
+#              "block_records": int          1 .. LOG_MAX_BLOCK_RECORDS (optional)
+#              "run", "started_utc", "release", "config" (TOML text), ...: anything JSON-like
+#   blocks:  repeated:
+#            off size type   field
+#            0   4    u8[4]  magic b"BLK1"
+#            4   4    u32    block number, from 0
+#            8   4    u32    record count r, 1 .. block_records
+#            12  4    u32    CRC-32 (zlib.crc32) of the payload
+#            16  r*record_bytes  the payload: r records, float64 little-endian, the
+#                        fields of the tick record in order
+#   end:     written once, by LogWriter.close(), after the last block (END_RECORD, 28 B):
+#            off size type   field
+#            0   4    u8[4]  magic b"END1"
+#            4   4    u32    blocks in the file (the number of the next block)
+#            8   8    u64    records in the file (sum of the blocks' r)
+#            16  8    u64    records the writer dropped (ring full, disk error)
+#            24  4    u32    CRC-32 (zlib.crc32) of bytes 0 .. 23
+#            and nothing after it.
 #
-# A reader takes blocks while they are whole and their CRC matches, and stops at the
-# first one that is not: after a crash the file is readable up to its last whole
-# block. flightsw.telemetry.read_log is the reader.
+# A reader takes blocks while they are whole, numbered in sequence and their CRC
+# matches, and stops at the first one that is not: after a crash the file is readable
+# up to its last whole block. The log is complete only if the end record follows the
+# last block, its CRC and its counts match the blocks read, and it ends the file: a
+# process killed (SIGKILL, power cut) before it closed the log leaves no end record. A
+# log written before the end record existed reads the same, as incomplete (that is
+# why the version stays 1: old readers stop at b"END1" as at any damaged tail).
+# flightsw.telemetry.read_log is the reader.
 
 LOG_MAGIC = b"FSWLOG1\n"
 LOG_VERSION = 1
 BLOCK_MAGIC = b"BLK1"
 BLOCK_HEADER = struct.Struct("<4sIII")
+END_MAGIC = b"END1"
+END_RECORD = struct.Struct("<4sIQQI")
+assert END_RECORD.size == 28
+LOG_MAX_BLOCK_RECORDS = 65536

@@ -643,8 +643,10 @@ def test_live_frame_upper_carries():
 def test_live_frame_valve_bounds():
     assert LiveFrame(1).size == 25 + 4 * (len(LIVE_FIELDS) + 1)
     assert LiveFrame(34).size <= 256
-    with pytest.raises(ValueError, match=r"^LiveFrame: n_valves: expected at most 34, got 35$"):
+    with pytest.raises(ValueError, match=r"^LiveFrame: n_valves: expected 0 to 34, got 35$"):
         LiveFrame(35)
+    with pytest.raises(ValueError, match=r"^LiveFrame: n_valves: expected 0 to 34, got -1$"):
+        LiveFrame(-1)
     with pytest.raises(ValueError, match="token"):
         LiveFrame(8, token=2 ** 32)
 
@@ -695,6 +697,73 @@ def test_decode_live_rejects_out_of_range_header(header):
     assert decode_live(data) is None
 
 
+def _live_frame(n: int = 8, values=None) -> bytes:
+    """A frame written out by hand: fixmap 5, v 1, q u32 7, r u32 0, n, d bin8."""
+    count = len(LIVE_FIELDS) + n
+    vals = [1.0] * count if values is None else values
+    return (b"\x85\xa1v\x01\xa1q\xce" + (7).to_bytes(4, "big") + b"\xa1r\xce" + bytes(4)
+            + b"\xa1n" + bytes([n]) + b"\xa1d\xc4" + bytes([4 * count])
+            + struct.pack(f"<{count}f", *vals))
+
+
+def test_decode_live_accepts_exactly_the_documented_frame():
+    d = decode_live(_live_frame(8))
+    assert d is not None and set(d) == {"v", "q", "r", "n", "valves", *LIVE_FIELDS}
+    assert (d["q"], d["n"], d["valves"]) == (7, 8, [1.0] * 8)
+    assert decode_live(_live_frame(0))["valves"] == []
+    assert len(_live_frame(34)) == 253 and decode_live(_live_frame(34))["n"] == 34
+    # another msgpack encoder's widths for the same five keys: still the frame
+    m = {"v": 1, "q": 7, "r": 0, "n": 8, "d": _live_payload(8)}
+    assert decode_live(msgpack.packb(m)) == d
+    assert decode_live(bytearray(_live_frame(8))) == d
+
+
+def test_decode_live_refuses_extra_missing_and_repeated_keys():
+    good = {"v": 1, "q": 1, "r": 0, "n": 8, "d": _live_payload(8)}
+    assert decode_live(msgpack.packb(good)) is not None
+    assert decode_live(msgpack.packb({**good, "x": 0})) is None
+    assert decode_live(msgpack.packb({**good, "valves": []})) is None
+    assert decode_live(msgpack.packb({**good, 1: 2})) is None
+    for k in good:
+        assert decode_live(msgpack.packb({x: y for x, y in good.items() if x != k})) is None, k
+    # six entries, "v" twice: a dict would keep five keys, the frame is still not one
+    body = b"".join(msgpack.packb(k) + msgpack.packb(v) for k, v in good.items())
+    assert decode_live(b"\x86" + msgpack.packb("v") + b"\x01" + body) is None
+    # the five keys as a map 16 (0xde): not the documented fixmap
+    assert decode_live(b"\xde\x00\x05" + body) is None
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_decode_live_refuses_non_finite_values_anywhere(bad):
+    count = len(LIVE_FIELDS) + 8
+    for i in range(count):
+        vals = [1.0] * count
+        vals[i] = bad
+        assert decode_live(_live_frame(8, vals)) is None, i
+    vals = [3.4028234663852886e38] * count        # the largest float32 is a value
+    assert decode_live(_live_frame(8, vals))["x"] == 3.4028234663852886e38
+
+
+def test_decode_live_bounds_the_valve_count():
+    """n = 35 would make a 257-byte frame, beyond what LiveFrame sends: not a frame even
+    when d has the matching length."""
+    assert wire.LIVE_MAX_VALVES == 34
+    m = {"v": 1, "q": 1, "r": 0, "n": 35, "d": _live_payload(35)}
+    assert decode_live(msgpack.packb(m)) is None
+    m = {"v": 1, "q": 1, "r": 0, "n": 255, "d": _live_payload(255)}
+    assert decode_live(msgpack.packb(m)) is None
+
+
+def test_end_record_layout():
+    """Onboard log end record: b"END1", u32 blocks, u64 records, u64 dropped, u32 CRC."""
+    assert wire.END_MAGIC == b"END1" and wire.END_RECORD.size == 28
+    raw = wire.END_RECORD.pack(b"END1", 3, 2 ** 40 + 1, 5, 0xDEADBEEF)
+    assert raw == (b"END1" + bytes([3, 0, 0, 0]) + bytes([1, 0, 0, 0, 0, 1, 0, 0])
+                   + bytes([5, 0, 0, 0, 0, 0, 0, 0]) + bytes([0xEF, 0xBE, 0xAD, 0xDE]))
+    assert wire.BLOCK_HEADER.pack(b"BLK1", 2, 250, 1) == (b"BLK1" + bytes([2, 0, 0, 0])
+                                                         + bytes([250, 0, 0, 0]) + bytes([1, 0, 0, 0]))
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=300))
 @example(b"\x84\xa1v\x01")
@@ -703,7 +772,7 @@ def test_decode_live_rejects_out_of_range_header(header):
 @example(b"\x91" * 200)
 def test_decode_live_never_raises_on_bytes(data):
     d = decode_live(data)
-    assert d is None or isinstance(d, dict)
+    assert d is None or all(math.isfinite(d[f]) for f in LIVE_FIELDS)
 
 
 @settings(max_examples=200, deadline=None)
@@ -713,4 +782,5 @@ def test_decode_live_never_raises_on_bytes(data):
                                  st.lists(st.integers(-2**63, 2**64 - 1), max_size=3))))
 def test_decode_live_never_raises_on_maps(m):
     d = decode_live(msgpack.packb(m))
-    assert d is None or isinstance(d, dict)
+    assert d is None or (set(m) == {"v", "q", "r", "n", "d"}
+                         and all(math.isfinite(x) for x in d["valves"]))
