@@ -105,12 +105,17 @@ def cmd_run(args) -> int:
         cfg = with_overrides(cfg, **{"actuator.kind": args.actuator})
     text = args.config.read_text(encoding="utf-8")
     lockstep = args.clock == "lockstep"
-    flight = Flight(cfg, controller=args.controller, duration_s=args.duration,
-                    log_dir=False if args.no_log else args.log_dir, run_id=args.run_id,
-                    realtime=not args.no_realtime and not lockstep, config_text=text,
-                    clock="lockstep" if lockstep else None,
-                    lockstep_timeout_s=args.lockstep_timeout,
-                    telemetry_token=args.telemetry_token, status_fd=args.status_fd)
+    from .telemetry import LogError
+
+    try:
+        flight = Flight(cfg, controller=args.controller, duration_s=args.duration,
+                        log_dir=False if args.no_log else args.log_dir, run_id=args.run_id,
+                        realtime=not args.no_realtime and not lockstep, config_text=text,
+                        clock="lockstep" if lockstep else None,
+                        lockstep_timeout_s=args.lockstep_timeout,
+                        telemetry_token=args.telemetry_token, status_fd=args.status_fd)
+    except LogError as exc:        # nothing moved: the valves were closed and stay so
+        raise ConfigError(f"telemetry.log_dir: {exc}") from None
     summary = flight.run()
     print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
     if flight.error is not None:

@@ -380,7 +380,13 @@ class PlatformDaemon:
         for p in (self.runs_dir, self.uploads):
             p.mkdir(parents=True, exist_ok=True)
         self._runs_fd = os.open(self.runs_dir, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
-        self.releases = Releases(self.root)
+        self.releases = Releases(
+            self.root, max_members=d.release_max_files, max_total_bytes=d.release_max_bytes,
+            keep_failed=d.keep_failed_releases, keep_good=d.keep_good_releases,
+            qualify=self._qualify if d.qualify else None)
+        self._deploying = False
+        for stale in self.uploads.glob("*.part"):        # an upload a crash cut short
+            stale.unlink(missing_ok=True)
         self.run: Run | None = None
         self.damaged: list[dict] = []          # exit.json files that could not be read
         self.unsaved: dict[str, dict] = {}     # exit records the disk did not take yet
@@ -634,14 +640,35 @@ class PlatformDaemon:
     async def cmd_releases(self, req) -> dict:
         return {"releases": self.releases.list(), "current": self.releases.current()}
 
+    def _qualify(self, site: Path) -> dict:
+        """The daemon's own flight of a release (flightsw.qualify), in the install's
+        thread; limited like the release's selftest."""
+        from .qualify import qualify_release
+
+        env = dict(os.environ)
+        try:
+            return qualify_release(site, env=env)
+        except Exception as exc:      # noqa: BLE001 - no verdict is a failed one
+            log.exception("qualification of %s could not run", site)
+            return {"ok": False, "checks": {}, "error": f"{type(exc).__name__}: {exc}"}
+
     async def cmd_rollback(self, req) -> dict:
         if self.run is not None:
             return {"ok": False, "error": "a run is in progress", "code": "busy"}
+        if self._deploying:
+            return {"ok": False, "error": "a deploy is in progress", "code": "busy"}
         target = await asyncio.to_thread(self.releases.rollback)
         log.info("rolled back to %s", target)
         return {"current": target}
 
     async def cmd_deploy_begin(self, req) -> dict:
+        free = shutil.disk_usage(self.uploads).free
+        # the wheel, and its release unpacked (the release's own limit) besides
+        if req["size"] + self.cfg.release_max_bytes > free:
+            return {"ok": False, "code": "disk_full",
+                    "error": f"deploy_begin: expected room for the wheel and its release "
+                             f"({(req['size'] + self.cfg.release_max_bytes) >> 20} MiB), "
+                             f"got {free >> 20} MiB free"}
         while len(self._uploads) >= MAX_UPLOADS:     # the oldest unfinished one goes
             old, up = next(iter(self._uploads.items()))
             self._uploads.pop(old)
@@ -673,10 +700,12 @@ class PlatformDaemon:
         up = self._uploads.pop(req["upload"], None)
         if up is None:
             return {"ok": False, "error": "deploy_commit: unknown upload"}
-        if self.run is not None:
+        if self.run is not None or self._deploying:
             up["path"].unlink(missing_ok=True)
-            return {"ok": False, "error": "a run is in progress", "code": "busy"}
+            what = "a run" if self.run is not None else "a deploy"
+            return {"ok": False, "error": f"{what} is in progress", "code": "busy"}
         path = up["path"]
+        self._deploying = True
         try:
             if path.stat().st_size != up["size"]:
                 return {"ok": False, "error": f"deploy_commit: {path.stat().st_size} of "
@@ -685,15 +714,17 @@ class PlatformDaemon:
             record = await asyncio.to_thread(self.releases.install, path, up["name"],
                                              up["sha256"])
         finally:
+            self._deploying = False
             path.unlink(missing_ok=True)
         if record["selftest"]["ok"]:
-            log.info("deployed %s (selftest passed)", record["id"])
+            log.info("deployed %s (selftest and qualification passed)", record["id"])
             return {"release": record["id"], "current": self.releases.current(),
-                    "selftest": record["selftest"]}
+                    "selftest": record["selftest"], "pruned": record.get("pruned", [])}
         log.warning("deploy of %s failed its selftest; still on %s", record["id"], before)
-        return {"ok": False, "error": "selftest failed; rolled back",
-                "release": record["id"], "current": self.releases.current(),
-                "rolled_back_to": before, "selftest": record["selftest"]}
+        return {"ok": False, "error": "selftest failed; current unchanged",
+                "code": "selftest_failed", "release": record["id"],
+                "current": self.releases.current(), "rolled_back_to": before,
+                "selftest": record["selftest"], "pruned": record.get("pruned", [])}
 
     async def cmd_run_start(self, req) -> dict:
         if self.run is not None:

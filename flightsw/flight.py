@@ -232,6 +232,8 @@ class Flight:
             self._step("actuator", self.actuator.close)
             self._report(b"E")
             self._step("telemetry", self.telemetry.close)
+            # (a full disk: the log kept what fitted and counted the rest; say so)
+            self.cleanup_errors.extend(f"telemetry: {e}" for e in self.telemetry.errors)
             kernel_drops = getattr(self.poses, "kernel_drops", None)
             if kernel_drops is not None:
                 self._step("pose source", self._read_kernel_drops, kernel_drops)
@@ -274,6 +276,7 @@ class Flight:
             "log": str(self.log_path) if self.log_path else None,
             "log_dropped_records": (int(self.telemetry.log.dropped_records)
                                     if self.telemetry.log else 0),
+            "log_error": self.telemetry.log.error if self.telemetry.log else None,
             "live_frames": int(self.telemetry.live.sent) if self.telemetry.live else 0,
             "actuator": {"sent": int(self.actuator.counters[0]),
                          "dropped": int(self.actuator.counters[1]),

@@ -200,7 +200,7 @@ class Releases:
     def __init__(self, root: Path, python: str | None = None, *,
                  max_members: int = 4096, max_total_bytes: int = 64 << 20,
                  max_member_bytes: int = 16 << 20, keep_failed: int = 2,
-                 keep_good: int = 5):
+                 keep_good: int = 5, qualify=None):
         for key, value, low in (("max_members", max_members, 1),
                                 ("max_total_bytes", max_total_bytes, 1),
                                 ("max_member_bytes", max_member_bytes, 1),
@@ -214,6 +214,9 @@ class Releases:
         self.max_member_bytes = max_member_bytes
         self.keep_failed = keep_failed
         self.keep_good = keep_good
+        # The installer's own verdict on a release, beside the release's selftest:
+        # ``qualify(site) -> {"ok", ...}`` (the daemon: flightsw.qualify), or None.
+        self.qualify = qualify
         self.root = Path(root)
         self.dir = self.root / "releases"
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -251,7 +254,16 @@ class Releases:
                 continue
             meta = d / "release.json"
             if meta.is_file():
-                info = json.loads(meta.read_text())
+                try:
+                    info = json.loads(meta.read_text())
+                    if not isinstance(info, dict) or not isinstance(info.get("selftest"),
+                                                                    dict):
+                        raise ValueError("not a release record")
+                except (OSError, ValueError) as exc:
+                    # a record a power loss left empty: listed as failed, never flown
+                    log.warning("releases: %s: damaged record (%s)", d.name, exc)
+                    info = {"id": d.name, "damaged": str(exc),
+                            "selftest": {"ok": False, "detail": "damaged release record"}}
                 info["current"] = d.name == cur
                 out.append(info)
         out.sort(key=lambda r: r.get("installed_utc", ""))
@@ -487,12 +499,23 @@ class Releases:
                 test = self.selftest(staging)
                 t2 = time.perf_counter()
                 test["seconds"] = round(t2 - t1, 3)
+                # The release's word is not enough: the installer flies it too.
+                test["release_ok"] = test["ok"]
+                if self.qualify is not None:
+                    q = self.qualify(site)
+                    test["qualification"] = q
+                    test["ok"] = bool(test["ok"] and q.get("ok"))
+                    if not q.get("ok"):
+                        failed = [k for k, c in q.get("checks", {}).items() if not c["ok"]]
+                        test["detail"] = (f"the installer's own flight of the release "
+                                          f"failed: {', '.join(failed) or q.get('error')}; "
+                                          + str(test.get("detail", "")))[:2000]
                 record = {"id": rid, "version": m["version"], "wheel": name,
                           "sha256": digest,
                           "installed_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(),
                           "selftest": test, "previous": self.current(),
                           "unpack_seconds": round(t1 - t0, 3)}
-                (staging / "release.json").write_text(json.dumps(record, indent=2))
+                _write_synced(staging / "release.json", json.dumps(record, indent=2))
                 target = self.dir / rid
                 if target.exists():           # the same build again: replace it whole
                     old = self._claim("old", rid)
@@ -624,3 +647,17 @@ class Releases:
                 raise ReleaseError("no earlier release that passed its selftest")
             self.switch(target)
             return target
+
+
+def _write_synced(path: Path, text: str) -> None:
+    """``path`` holds ``text`` on the disk, not only in the page cache (a power loss
+    right after a deploy must not leave an empty record)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        data = text.encode()
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+        os.fsync(fd)
+    finally:
+        os.close(fd)

@@ -3,8 +3,13 @@ becomes ``current`` (the daemon rolls back when it fails), and by hand.
 
 Checks, each reported: every module imports; the shipped configuration loads and
 equals itself written out and read back; a pipeline flies 2 s of a simulated
-nominal run (lockstep, in-process) and closes in on the circle; its ticks allocate
-nothing; every valve command stays in [0, 100] %. Exit 0 when all pass.
+nominal run (lockstep, in-process, the small plant of flightsw.qualify: a flight
+release never needs the simulator package) and closes in on the circle; its ticks
+allocate nothing; every valve command stays in [0, 100] %. Exit 0 when all pass.
+
+This is the release judging itself. The daemon does not take its word alone: it
+also flies the release through its real interfaces with its own code
+(flightsw.qualify) before the release may become current.
 """
 
 from __future__ import annotations
@@ -18,8 +23,8 @@ __all__ = ["selftest"]
 
 MODULES = ("flightsw.config", "flightsw.pipeline", "flightsw.wire", "flightsw.posein",
            "flightsw.flight", "flightsw.telemetry", "flightsw.scheduler", "flightsw.safety",
-           "flightsw.actuators.serial_board", "flightsw.actuators.udp", "flightsw.link",
-           "flightsw.daemon", "hil.runner", "ground.cli")
+           "flightsw.watchdog", "flightsw.actuators.serial_board", "flightsw.actuators.udp",
+           "flightsw.link", "flightsw.daemon", "flightsw.qualify")
 
 
 def selftest() -> dict:
@@ -47,20 +52,40 @@ def selftest() -> dict:
         return f"{len(cfg.thrusters.nozzle)} nozzles, {cfg.loop.rate_hz:g} Hz"
 
     def flight():
-        from flightsw.config import default_config
-        from hil.runner import run_scenario
-        from hil.scenario import builtin_scenarios
+        import math
 
-        r = run_scenario(default_config(), builtin_scenarios()["nominal"], "sac",
-                         duration_s=2.0)
-        first = float(r.error_m[0])
-        last = float(r.error_m[-1])
+        from flightsw.config import default_config
+        from flightsw.pipeline import Pipeline
+        from flightsw.ports import LockstepPoses
+        from flightsw.qualify import Plant
+
+        cfg = default_config()
+        g = cfg.guidance
+        poses = LockstepPoses()
+        pipe = Pipeline(cfg, poses, controller="sac")
+        # the thesis' nominal start: 0.35 m inside the circle, on -y of the centre
+        plant = Plant(cfg, g.center_m[0], g.center_m[1] - g.radius_m + 0.35, math.pi / 2)
+        n = pipe.thruster_layout.n
+        valves = pipe.valves
+        lo, hi = 0.0, 0.0
+        errors = []
+        dt = cfg.period_s
+        for k in range(int(2.0 / dt)):
+            s = plant.state
+            errors.append(abs(g.radius_m - math.hypot(s[0] - g.center_m[0],
+                                                      s[1] - g.center_m[1])))
+            poses.put(k + 1, k * dt, s[0], s[1], math.remainder(s[2], 2 * math.pi))
+            pipe.tick(k * dt)
+            duties = list(valves[:n])
+            lo, hi = min(lo, *duties), max(hi, *duties)
+            plant.step(duties, dt)
+        first, last = errors[0], errors[-1]
         if not last < first:
             raise AssertionError(f"no closer to the circle after 2 s ({first:.3f} -> {last:.3f} m)")
-        first_valve = r.names.index("valve_0")
-        valves = r.record[:, first_valve:first_valve + 8]
-        if valves.min() < 0.0 or valves.max() > 100.0:
-            raise AssertionError("a valve command outside [0, 100] %")
+        if lo < 0.0 or hi > 100.0:
+            raise AssertionError(f"a valve command outside [0, 100] % ({lo:g} .. {hi:g})")
+        if hi == 0.0:
+            raise AssertionError("no valve ever opened")
         return f"2 s simulated: {first * 1000:.0f} -> {last * 1000:.0f} mm from the circle"
 
     def allocation():

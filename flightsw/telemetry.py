@@ -62,6 +62,7 @@ _LIVE_SOURCE = {
     "sat_force": ("sat_force", 1.0),
 }
 _REJECT_FIELDS = REJECT_FIELDS
+CLOSE_TIMEOUT_S = 30.0      # LogWriter.close: the longest wait for the writer thread
 _F32_MAX = F32_MAX
 _F32_MIN = -F32_MAX        # made once: negating in the loop would make a float per value
 
@@ -450,7 +451,16 @@ class LogWriter:
         if self._filling and self._pos:
             self._hand_over()
         self._stop.set()
-        self._thread.join()
+        self._thread.join(timeout=CLOSE_TIMEOUT_S)
+        if self._thread.is_alive():
+            # A disk that hangs inside a write (a dying SD card, a stalled network
+            # mount): the run's end is not held up by it. The file is left as it is
+            # (its blocks so far are readable); its descriptor stays with the thread.
+            self._stopped = True
+            self.errors.append(f"the disk took no block for {CLOSE_TIMEOUT_S:g} s: the "
+                               f"log ends at its last whole block, without an end record")
+            self._fd = -1
+            return
         if not self._stopped:
             try:
                 # Blocks the thread had not reached yet (it stops once caught up).

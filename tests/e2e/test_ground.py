@@ -89,7 +89,7 @@ def test_a_failed_selftest_is_rolled_back(station, wheels):
     good, bad = wheels
     station.ground("deploy", "red", str(good))
     code, out, err = station.ground("deploy", "red", str(bad), check=False)
-    assert code == 1 and "selftest failed; rolled back" in err
+    assert code == 1 and "selftest failed; current unchanged" in err
     rel = json.loads(station.ground("--json", "releases", "red")[1])
     assert [r["version"] for r in rel["releases"]] == ["0.1.0", "0.1.0.post1"]
     assert [r["selftest"]["ok"] for r in rel["releases"]] == [True, False]
