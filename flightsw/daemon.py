@@ -401,6 +401,7 @@ class PlatformDaemon:
         self._pending = 0
         self._connected = 0
         self._tasks: set[asyncio.Task] = set()
+        self._clients: dict[asyncio.Task, asyncio.StreamWriter] = {}
         self._stopping = False
         # children inherit SIG_IGN: an abort that comes before a child's handler is in
         # place waits for it (see Run) instead of killing it by SIGUSR1's default
@@ -410,9 +411,9 @@ class PlatformDaemon:
     # -- life -----------------------------------------------------------------------
 
     async def serve(self) -> None:
+        await self._recover_orphans()          # before anyone can ask about them
         self._server = await asyncio.start_server(self._client, self.cfg.listen, self.cfg.port)
         self.address = self._server.sockets[0].getsockname()
-        await self._recover_orphans()
         log.info("listening on %s:%s (release %s)", *self.address[:2],
                  self.releases.current() or f"installed {__version__}")
         try:
@@ -434,6 +435,12 @@ class PlatformDaemon:
                     if self.run is None:
                         break
                     await asyncio.sleep(0.05)
+            # Connections end by being closed, not cancelled (no traceback at every
+            # stop): each handler sees its connection go and returns.
+            for writer in list(self._clients.values()):
+                writer.transport.abort()
+            if self._clients:
+                await asyncio.wait(list(self._clients), timeout=2.0)
             for t in list(self._tasks):
                 t.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
@@ -533,6 +540,14 @@ class PlatformDaemon:
     # -- connections -----------------------------------------------------------------
 
     async def _client(self, reader, writer) -> None:
+        task = asyncio.current_task()
+        self._clients[task] = writer
+        try:
+            await self._serve_client(reader, writer)
+        finally:
+            self._clients.pop(task, None)
+
+    async def _serve_client(self, reader, writer) -> None:
         peer = writer.get_extra_info("peername")
         if self._pending >= self.cfg.max_pending_connections or self._stopping:
             self.refused_busy += 1
@@ -554,9 +569,13 @@ class PlatformDaemon:
             writer.transport.abort()
             return
         except Exception as exc:        # noqa: BLE001 - any input: a rejection
-            self.rejected += 1
-            log.warning("refused %s: %s", peer, exc if isinstance(exc, LinkError)
-                        else f"{type(exc).__name__}: {exc}")
+            if isinstance(exc, LinkError) and str(exc) == "connection closed":
+                # gone before a word (a port probe, a monitor): not an attack
+                log.info("%s left before authenticating", peer)
+            else:
+                self.rejected += 1
+                log.warning("refused %s: %s", peer, exc if isinstance(exc, LinkError)
+                            else f"{type(exc).__name__}: {exc}")
             writer.transport.abort()
             return
         finally:
@@ -804,6 +823,14 @@ class PlatformDaemon:
             asyncio.get_running_loop().remove_reader(run.status_fd)
             return
         run.on_status(data)
+        self._deliver_abort(run)
+
+    def _deliver_abort(self, run: Run) -> None:
+        """SIGUSR1 the moment both an abort is asked for and the child can take it."""
+        if (run.abort_at is not None and run.abort_sent is None
+                and run.ready_at is not None and run.ended_at is None):
+            run.abort_sent = time.monotonic()
+            self._signal(run, signal.SIGUSR1, "abort: SIGUSR1")
 
     def _signal(self, run: Run, sig: int, why: str) -> None:
         if run.proc.returncode is not None:
@@ -831,9 +858,7 @@ class PlatformDaemon:
                 if run.killed:
                     continue
                 if run.abort_at is not None and run.ended_at is None:
-                    if run.abort_sent is None and run.ready_at is not None:
-                        run.abort_sent = now
-                        self._signal(run, signal.SIGUSR1, "abort: SIGUSR1")
+                    self._deliver_abort(run)
                     since = now - (run.abort_sent or run.abort_at)
                     if run.abort_sent is None and since > c.ready_timeout_s:
                         self._kill(run, "abort: not ready to take it: SIGKILL")
@@ -988,6 +1013,7 @@ class PlatformDaemon:
             run.abort_at = time.monotonic()
             log.info("abort of run %s%s", run.name,
                      "" if run.ready_at else " (delivered once it is ready)")
+            self._deliver_abort(run)
         return {"run": run.name, "delivered": run.ready_at is not None}
 
     async def cmd_run_info(self, req) -> dict:

@@ -37,6 +37,14 @@ def test_the_platform_unit():
     assert int(one(d, "Service.WatchdogSec")) > 0
     assert one(d, "Service.Restart") == "on-failure"
     assert one(d, "Service.LimitMEMLOCK") == "infinity"
+    # room for every connection the daemon admits, its reserve and a run, many times over
+    import dataclasses
+
+    from flightsw.daemon import DaemonSection, _RESERVE_FDS
+
+    caps = {f.name: f.default for f in dataclasses.fields(DaemonSection)}
+    admitted = caps["max_pending_connections"] + caps["max_connections"] + _RESERVE_FDS
+    assert int(one(d, "Service.LimitNOFILE")) >= 64 * admitted
     from flightsw.config import default_config
 
     assert int(one(d, "Service.LimitRTPRIO")) >= default_config().loop.priority

@@ -126,29 +126,38 @@ def snapshot(root: Path) -> dict:
 
 
 class Daemon:
+    """``flightsw daemon`` as a process. ``extra``: more daemon.toml lines; ``env``:
+    more environment; ``wrap``: a command the daemon's is prefixed with (a resource
+    limit, a mount namespace); ``root``: its root (default: tmp_path/root)."""
+
     def __init__(self, tmp_path: Path, notify: str | None = None, watchdog_usec=None,
-                 max_frame=None):
+                 max_frame=None, extra: str = "", env: dict | None = None,
+                 wrap: list | None = None, root: Path | None = None, wait: bool = True):
         self.dir = tmp_path
         self.key = new_key()
         kf = tmp_path / "key"
         kf.write_text(self.key.hex() + "\n")
         kf.chmod(0o600)
-        self.root = tmp_path / "root"
+        self.root = root or tmp_path / "root"
         self.port = free_port(socket.SOCK_STREAM)
-        cfg = tmp_path / "daemon.toml"
-        cfg.write_text(f'[daemon]\nname = "red"\nlisten = "127.0.0.1"\nport = {self.port}\n'
-                       f'key_file = "{kf}"\nroot = "{self.root}"\nrealtime = false\n'
-                       + (f"max_frame_bytes = {max_frame}\n" if max_frame else ""))
-        env = dict(os.environ)
+        self.config = tmp_path / "daemon.toml"
+        self.config.write_text(
+            f'[daemon]\nname = "red"\nlisten = "127.0.0.1"\nport = {self.port}\n'
+            f'key_file = "{kf}"\nroot = "{self.root}"\nrealtime = false\n'
+            + (f"max_frame_bytes = {max_frame}\n" if max_frame else "") + extra)
+        self.env = dict(os.environ)
         if notify:
-            env["NOTIFY_SOCKET"] = notify
+            self.env["NOTIFY_SOCKET"] = notify
         if watchdog_usec:
-            env["WATCHDOG_USEC"] = str(watchdog_usec)
+            self.env["WATCHDOG_USEC"] = str(watchdog_usec)
+        self.env.update(env or {})
         self.stderr = tmp_path / "daemon.log"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "flightsw", "daemon", "--config", str(cfg)],
-            stdout=subprocess.DEVNULL, stderr=open(self.stderr, "wb"), env=env)
-        wait_for(self._listening, what="the daemon to listen")
+        self.argv = (wrap or []) + [sys.executable, "-m", "flightsw", "daemon",
+                                    "--config", str(self.config)]
+        self.proc = subprocess.Popen(self.argv, stdout=subprocess.DEVNULL,
+                                     stderr=open(self.stderr, "ab"), env=self.env)
+        if wait:
+            wait_for(self._listening, what="the daemon to listen")
 
     def _listening(self):
         with socket.socket() as s:

@@ -1,0 +1,504 @@
+"""DAEMON-7..9: ``flightsw daemon`` against the faults the hostile review found, as
+processes on loopback: a wedged child, an early abort, a child holding the
+interpreter, idle connections at a low descriptor limit, a full disk (a 2 MiB tmpfs
+in a private mount namespace), a symbolic link swapped in while logs are read,
+malformed requests, a daemon killed mid-run.
+
+The valves are a UDP socket of the test (checked frames, flightsw.wire), so what the
+valves were told last is known whatever the processes did. The wedged children come
+from tests/e2e/wedge/sitecustomize.py, put on the daemon's PYTHONPATH: it changes
+only the run child of a run named ``wedge*``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from flightsw.wire import CheckedReader
+
+from hil.station import wait_for
+from test_daemon import Client, Daemon, frame, mac, snapshot
+from test_run_udp import Bench
+
+pytestmark = pytest.mark.slow
+WEDGE = Path(__file__).resolve().parent / "wedge"
+
+
+class Valves:
+    """The bench's relay, valves and ground in threads; ``frames()`` every valve frame
+    so far."""
+
+    def __init__(self, tmp_path, **edits):
+        self.bench = Bench(tmp_path, **{"start_timeout_s = 10.0": "start_timeout_s = 60.0",
+                                        **edits})
+        self.reader = CheckedReader(8)
+        self.seen = []
+        b = self.bench
+        self.threads = [threading.Thread(target=f, daemon=True)
+                        for f in (b._send_poses, b._read_valves, b._read_ground)]
+        for t in self.threads:
+            t.start()
+
+    @property
+    def config(self) -> str:
+        return self.bench.cfg.read_text()
+
+    def frames(self):
+        self.seen.extend(self.reader.feed(bytes(self.bench.frames)))
+        self.bench.frames.clear()
+        return self.seen
+
+    def opened(self) -> bool:
+        return any(max(f.duties) > 0 for f in self.frames()[-50:])
+
+    def closed_last(self) -> bool:
+        f = self.frames()
+        return bool(f) and f[-1].duties == (0.0,) * 8 and f[-1].air_bearing is False
+
+    def stop(self):
+        self.bench.stop.set()
+        for t in self.threads:
+            t.join(timeout=2)
+
+
+@pytest.fixture
+def valves(tmp_path):
+    v = Valves(tmp_path)
+    yield v
+    v.stop()
+
+
+def wedged_daemon(tmp_path, mode, extra=""):
+    env = {"PYTHONPATH": f"{WEDGE}" + (os.pathsep + os.environ["PYTHONPATH"]
+                                       if os.environ.get("PYTHONPATH") else ""),
+           "FSW_TEST_WEDGE": mode}
+    return Daemon(tmp_path, env=env, extra=extra)
+
+
+def idle(c: Client, timeout=30):
+    return wait_for(lambda: (s := c.request({"cmd": "status"}))["state"] == "idle" and s,
+                    timeout=timeout, what="the run to end")
+
+
+def start(c: Client, name: str, valves: Valves, duration=60.0, **kw) -> dict:
+    r = c.request({"cmd": "run_start", "run": name, "controller": "pd",
+                   "duration": duration, "config": valves.config, **kw})
+    assert r["ok"], r
+    return r
+
+
+# -- an abort ends a run, whatever state its child is in ------------------------------
+
+def test_abort_of_a_wedged_child_escalates_and_the_daemon_closes_the_valves(tmp_path, valves):
+    d = wedged_daemon(tmp_path, "ignore-signals")
+    try:
+        c = d.client()
+        start(c, "wedge-1", valves)
+        wait_for(valves.opened, what="the wedged child to open the valves")
+        sent = time.monotonic()
+        assert c.request({"cmd": "abort"}) == {"ok": True, "run": "wedge-1",
+                                               "delivered": True}
+        s = idle(c)
+        print(f"abort of a wedged child: idle {(time.monotonic() - sent) * 1000:.0f} ms "
+              f"after the command")
+        time.sleep(0.2)
+        assert valves.closed_last(), valves.frames()[-3:]
+        ex = s["last_run"]
+        assert ex["run"] == "wedge-1" and ex["exit"] == -signal.SIGKILL
+        assert [e.split(":")[0] for e in ex["escalation"]] == ["abort"] * 3
+        assert ex["escalation"][0] == "abort: SIGUSR1"
+        assert "SIGTERM" in ex["escalation"][1] and ex["escalation"][2].endswith("SIGKILL")
+        assert ex["valves_off"] is True and ex["valves_off_attempts"] == 1
+        # and the next run is taken, flies, and ends by an ordinary abort
+        valves.seen.clear()
+        start(c, "next", valves)
+        wait_for(valves.opened, what="the next run to fire its valves")
+        assert c.request({"cmd": "abort"})["ok"]
+        ex = idle(c)["last_run"]
+        assert ex["run"] == "next" and ex["exit"] == 1 and "escalation" in ex
+        assert ex["escalation"] == ["abort: SIGUSR1"]
+        assert ex["summary"]["faults"] == ["abort"]
+        c.close()
+    finally:
+        d.stop()
+
+
+def test_a_child_holding_the_interpreter_is_killed_when_its_heartbeat_stops(tmp_path, valves):
+    d = wedged_daemon(tmp_path, "hold-gil")
+    try:
+        c = d.client()
+        start(c, "wedge-2", valves)
+        wait_for(valves.opened, what="the wedged child to open the valves")
+        s = idle(c)
+        time.sleep(0.2)
+        assert valves.closed_last()
+        ex = s["last_run"]
+        assert ex["exit"] == -signal.SIGKILL and ex["valves_off"] is True
+        assert ex["killed"].startswith("no heartbeat for ") and "SIGKILL" in ex["killed"]
+        c.close()
+    finally:
+        d.stop()
+
+
+def test_an_abort_right_after_run_start_waits_for_the_child_and_keeps_its_summary(
+        tmp_path, valves):
+    """The review's case: an abort within 0.3 s of run_start killed the child by
+    SIGUSR1's default action, with no summary. Now it is delivered once the child
+    can take it: the run ends in SAFE with the abort fault and its summary."""
+    d = Daemon(tmp_path)
+    try:
+        c = d.client()
+        start(c, "early", valves)
+        r = c.request({"cmd": "abort"})
+        assert r == {"ok": True, "run": "early", "delivered": False}
+        ex = idle(c)["last_run"]
+        assert ex["exit"] == 1, ex                      # not -SIGUSR1
+        # delivered the moment the child said it was ready: a few ticks at most
+        assert ex["summary"]["faults"] == ["abort"] and ex["summary"]["running_s"] < 0.5
+        assert ex["escalation"] == ["abort: SIGUSR1"] and ex["valves_off"] is True
+        c.close()
+    finally:
+        d.stop()
+
+
+# -- resources ----------------------------------------------------------------------------
+
+def _rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+LIMIT = ("import os, resource, sys; resource.setrlimit(resource.RLIMIT_NOFILE, (64, 64)); "
+         "os.execv(sys.argv[1], sys.argv[1:])")
+
+
+def test_idle_connections_at_a_low_descriptor_limit_cannot_stop_valves_off(tmp_path, valves):
+    """The review's case: at the open-file limit, idle unauthenticated connections made
+    starting valves-off fail (EMFILE). Here the daemon runs at a limit of 64
+    descriptors with 300 idle connections held open against it."""
+    d = Daemon(tmp_path, wrap=[sys.executable, "-c", LIMIT])
+    idle_socks = []
+    try:
+        c = d.client()                        # the ground's link, before the flood
+        rss0 = _rss_kb(d.proc.pid)
+        for _ in range(300):
+            s = socket.socket()
+            s.setblocking(False)
+            s.connect_ex(("127.0.0.1", d.port))
+            idle_socks.append(s)
+        time.sleep(0.5)
+        start(c, "crowded", valves)
+        wait_for(valves.opened, what="the run to fire its valves")
+        assert c.request({"cmd": "abort"})["ok"]
+        st = idle(c)
+        time.sleep(0.2)
+        assert valves.closed_last()
+        ex = st["last_run"]
+        assert ex["valves_off"] is True and ex["summary"]["faults"] == ["abort"]
+        assert json.loads((d.root / "runs" / "crowded" / "exit.json").read_text())["run"] \
+            == "crowded"
+        assert st["refused_connections"] > 0
+        print(f"300 idle connections at 64 descriptors: {st['refused_connections']} refused "
+              f"at once, {st['rejected_connections']} dropped at the hand-shake timeout; "
+              f"RSS {rss0} -> {_rss_kb(d.proc.pid)} kB")
+        for s in idle_socks:
+            s.close()
+        idle_socks.clear()
+        assert _can_connect(d)                # and a new ground gets in
+        c.close()
+    finally:
+        for s in idle_socks:
+            s.close()
+        d.stop()
+
+
+def test_unauthenticated_peers_cannot_take_memory(tmp_path):
+    """The review's case: 300 connections each buffering a frame of up to 1 MiB before
+    authenticating took the daemon from 37 MB to 350 MB. Before authentication a frame
+    is at most 1 KiB, and at most 8 connections wait to authenticate."""
+    d = Daemon(tmp_path)
+    socks = []
+    try:
+        rss0 = _rss_kb(d.proc.pid)
+        body = os.urandom(256 * 1024)
+        for _ in range(300):
+            s = socket.create_connection(("127.0.0.1", d.port), timeout=5)
+            s.setblocking(False)
+            try:
+                s.send((1 << 20).to_bytes(4, "big") + body)
+            except (BlockingIOError, ConnectionError):
+                pass
+            socks.append(s)
+        time.sleep(1.0)
+        rss1 = _rss_kb(d.proc.pid)
+        print(f"300 connections announcing 1 MiB frames: RSS {rss0} -> {rss1} kB")
+        assert rss1 - rss0 < 100_000, (rss0, rss1)   # the defect: +313 MB
+        c = d.client() if _can_connect(d) else None
+        assert d.proc.poll() is None
+        if c is not None:
+            st = c.request({"cmd": "status"})
+            assert st["rejected_connections"] + st["refused_connections"] >= 290
+            c.close()
+    finally:
+        for s in socks:
+            s.close()
+        d.stop()
+
+
+def _can_connect(d) -> bool:
+    for _ in range(50):
+        try:
+            d.client().close()
+            return True
+        except (EOFError, OSError):
+            time.sleep(0.2)
+    return False
+
+
+# -- a full disk --------------------------------------------------------------------------
+
+NAMESPACE = r"""
+import os, subprocess, sys
+root, size, pids = sys.argv[1], sys.argv[2], sys.argv[3]
+subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", root], check=True)
+for k in range(2):                       # a first daemon, then its restart, on one tmpfs
+    p = subprocess.Popen(sys.argv[4:])
+    with open(f"{pids}.{k}", "w") as f:
+        f.write(str(p.pid))
+    p.wait()
+"""
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("unshare") is None,
+                    reason="a tmpfs in a private mount namespace needs root and unshare")
+def test_a_full_disk_keeps_the_summary_and_the_daemon_restartable(tmp_path, valves):
+    root = tmp_path / "root"
+    root.mkdir()
+    pids = tmp_path / "pid"
+    d = Daemon(tmp_path, root=root, wait=False,
+               wrap=["unshare", "--mount", "--propagation", "private", sys.executable,
+                     "-c", NAMESPACE, str(root), "2m", str(pids)])
+    try:
+        wait_for(lambda: Path(f"{pids}.0").exists() and d._listening(),
+                 what="the daemon on its tmpfs")
+        first = int(Path(f"{pids}.0").read_text())
+        view = Path(f"/proc/{first}/root") / str(root).lstrip("/")  # its mount namespace
+        c = d.client()
+        # a run whose log fills the 2 MiB disk after a few seconds; once it has, the
+        # last bytes go to a file of the test's, so that nothing fits any more
+        start(c, "full", valves, duration=8.0)
+        log_file = view / "runs" / "full" / "full.fswlog"
+        wait_for(lambda: log_file.exists() and os.statvfs(view).f_bavail < 64,
+                 timeout=30, what="the disk full")
+        fd = os.open(view / "filler", os.O_WRONLY | os.O_CREAT, 0o600)
+        try:
+            while True:
+                os.write(fd, b"\0" * 4096)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+        st = idle(c, timeout=60)
+        ex = st["last_run"]
+        s = ex["summary"]
+        assert ex["exit"] == 0 and s["ended"] is True and s["faults"] == []
+        assert s["log_dropped_records"] > 0 and "No space left" in s["log_error"]
+        assert ex["valves_off"] is True
+        time.sleep(0.2)
+        assert valves.closed_last()
+        # the disk did not take the record: it is served from memory, marked unsaved
+        assert ex.get("saved") is False and st["unsaved_records"] == ["full"]
+        info = c.request({"cmd": "run_info", "run": "full"})
+        assert info["exit"]["summary"] == s
+        # a run refused on the full disk leaves nothing behind
+        r = c.request({"cmd": "run_start", "run": "more", "config": valves.config})
+        assert r["ok"] is False and r.get("code") == "disk_full", r
+        assert sorted(p.name for p in (view / "runs").iterdir()) == ["full"]
+        # room again: the record is written within a housekeeping turn
+        (view / "filler").unlink()
+        wait_for(lambda: (view / "runs" / "full" / "exit.json").exists(), timeout=10,
+                 what="the exit record on disk")
+        saved = json.loads((view / "runs" / "full" / "exit.json").read_text())
+        assert saved["summary"] == s
+        assert c.request({"cmd": "status"})["unsaved_records"] == []
+        # an exit record a full disk left empty: reported at the restart, not fatal
+        (view / "runs" / "old").mkdir()
+        (view / "runs" / "old" / "exit.json").write_bytes(b"")
+        c.close()
+        os.kill(first, signal.SIGTERM)
+        wait_for(lambda: Path(f"{pids}.1").exists(), what="the restart")
+        wait_for(d._listening, what="the restarted daemon")
+        c = d.client()
+        st = c.request({"cmd": "status"})
+        assert st["state"] == "idle" and st["last_run"]["run"] == "full"
+        assert [x["run"] for x in st["damaged_records"]] == ["old"]
+        c.close()
+    finally:
+        d.stop()
+        for k in range(2):
+            try:
+                os.kill(int(Path(f"{pids}.{k}").read_text()), signal.SIGKILL)
+            except (OSError, ValueError):
+                pass
+
+
+# -- names and files ----------------------------------------------------------------------
+
+def test_a_link_swapped_in_while_logs_are_read_serves_nothing_outside(tmp_path):
+    """The review's race: between the daemon's checks and its open, a local process
+    swaps the log for a symbolic link to a file outside the root (1,085 of 71,528
+    reads served it). A thread flips it for as long as the reads go on."""
+    d = Daemon(tmp_path)
+    secret = tmp_path / "secret.txt"
+    secret.write_bytes(b"SECRET" * 100)
+    run = d.root / "runs" / "x"
+    run.mkdir(parents=True)
+    inside = b"INSIDE" * 100
+    log = run / "x.fswlog"
+    log.write_bytes(inside)
+    plain, link = run / ".plain", run / ".link"
+    stop = threading.Event()
+    flips = [0]
+
+    def flip():
+        while not stop.is_set():
+            plain.write_bytes(inside)
+            os.replace(plain, log)
+            if link.is_symlink() or link.exists():
+                link.unlink()
+            link.symlink_to(secret)
+            os.replace(link, log)
+            flips[0] += 2
+
+    t = threading.Thread(target=flip, daemon=True)
+    c = d.client()
+    served = refused = 0
+    try:
+        t.start()
+        for _ in range(3000):
+            r = c.request({"cmd": "log_read", "run": "x", "offset": 0, "length": 600})
+            if r["ok"]:
+                assert r["data"] == inside, r["data"][:20]
+                served += 1
+            else:
+                refused += 1
+    finally:
+        stop.set()
+        t.join(timeout=5)
+    print(f"3000 reads while the log flipped {flips[0]} times: {served} served the log, "
+          f"{refused} refused, none outside")
+    assert served > 0 and refused > 0
+    # a hard link to a file outside: refused, not served
+    log.unlink()
+    os.link(secret, log)
+    r = c.request({"cmd": "log_read", "run": "x", "offset": 0, "length": 600})
+    assert r["ok"] is False and "data" not in r and "plain file" in r["error"]
+    r = c.request({"cmd": "log_info", "run": "x"})
+    assert r["ok"] is False and "sha256" not in r
+    c.close()
+    d.stop()
+
+
+@pytest.mark.parametrize("name", ["nl\n", "a\nb", "tab\t", "a" * 97])
+def test_run_names_are_matched_whole(tmp_path, name):
+    d = Daemon(tmp_path)
+    try:
+        c = d.client()
+        r = c.request({"cmd": "run_start", "run": name, "config": "x"})
+        assert r["ok"] is False and r["code"] == "bad_request" and "run name" in r["error"]
+        assert list((d.root / "runs").iterdir()) == []
+        c.close()
+    finally:
+        d.stop()
+
+
+def test_malformed_fields_are_refused_and_counted_and_change_nothing(tmp_path):
+    from flightsw.config import default_config_text
+
+    d = Daemon(tmp_path)
+    try:
+        before = snapshot(d.root)
+        c = d.client()
+        cases = [
+            {"cmd": "run_start", "run": "r", "config": default_config_text(),
+             "scenario": b"bytes"},                   # the review's: the link dropped
+            {"cmd": "run_start", "run": "r", "config": b"toml as bytes"},
+            {"cmd": "run_start", "run": "r", "config": default_config_text(),
+             "duration": float("inf")},
+            {"cmd": "run_start", "run": "r", "config": default_config_text(),
+             "duration": 1e308},
+            {"cmd": "run_start", "run": "r", "config": default_config_text(), "token": -1},
+            {"cmd": "log_read", "run": "r", "offset": "0"},
+            {"cmd": "log_read", "run": "r", "length": True},
+            {"cmd": "deploy_chunk", "upload": "x", "offset": 0, "data": "text"},
+            {"cmd": "status", "id": [1, 2]},
+        ]
+        for req in cases:
+            r = c.request(req)
+            assert r["ok"] is False and r["code"] == "bad_request", (req, r)
+        st = c.request({"cmd": "status"})
+        assert st["bad_requests"] == len(cases) and st["internal_errors"] == 0
+        c.close()
+        assert snapshot(d.root) == before
+        # a hand-shake with a string proof: refused and counted, never a traceback
+        s = Client(d.port)
+        f = s.read_frame()
+        ns = msgpack.unpackb(f[8:-32])["nonce"]
+        auth = msgpack.packb({"v": 2, "kind": "auth", "nonce": os.urandom(32),
+                              "platform": "red", "proof": "x" * 32})
+        s.sock.sendall(frame(0, auth, mac(d.key, b"fsw2 auth", auth)))
+        assert s.closed_by_peer()
+        s.close()
+        wait_for(lambda: "proof is not 32 bytes" in d.log(), what="the refusal logged")
+        c = d.client()
+        assert c.request({"cmd": "status"})["rejected_connections"] == 1
+        c.close()
+        assert "Traceback" not in d.log()
+        assert ns
+    finally:
+        d.stop()
+
+
+# -- the daemon itself killed mid-run ------------------------------------------------------
+
+def test_a_daemon_killed_mid_run_recovers_the_run_at_its_restart(tmp_path, valves):
+    d = Daemon(tmp_path)
+    try:
+        c = d.client()
+        r = start(c, "orphan", valves)
+        wait_for(valves.opened, what="the run to fire its valves")
+        d.proc.kill()                           # the daemon dies; its child flies on
+        d.proc.wait()
+        c.close()
+        assert Path(f"/proc/{r['pid']}").exists()
+        # the same configuration, key and root: the daemon restarted
+        d.proc = subprocess.Popen(d.argv, stdout=subprocess.DEVNULL,
+                                  stderr=open(d.stderr, "ab"), env=d.env)
+        wait_for(d._listening, what="the restarted daemon")
+        wait_for(lambda: not Path(f"/proc/{r['pid']}").exists()
+                 or "Z" in Path(f"/proc/{r['pid']}/stat").read_text().split()[2],
+                 what="the orphan killed")
+        time.sleep(0.3)
+        assert valves.closed_last()
+        c = d.client()
+        info = c.request({"cmd": "run_info", "run": "orphan"})
+        assert info["running"] is False and info["exit"]["orphaned"] is True
+        assert info["exit"]["valves_off"] is True
+        assert "was killed" in info["exit"]["detail"]
+        c.close()
+    finally:
+        d.stop()

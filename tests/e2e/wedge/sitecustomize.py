@@ -1,0 +1,60 @@
+"""A stand-in for a defect: on PYTHONPATH of a daemon under test, it turns the run
+child of a run whose name starts with "wedge" into a wedged process, as
+``FSW_TEST_WEDGE`` says (nothing else it starts is touched: not valves-off, not a
+run of another name):
+
+- ``ignore-signals``: it opens every valve at 50 %, says it is ready, beats its heart,
+  and ignores SIGUSR1 and SIGTERM while it spins: only SIGKILL ends it;
+- ``hold-gil``: it opens every valve, says it is ready, then holds the interpreter in
+  C code that does not return (a regular expression backtracking for ever), so no
+  Python thread runs in it: not its watchdog, not its heartbeat.
+"""
+
+import os
+import sys
+
+_MODE = os.environ.get("FSW_TEST_WEDGE")
+if _MODE and "run" in sys.argv and any(a.startswith("wedge") for a in sys.argv):
+    import flightsw.flight as _flight
+
+    def _wedged(self):
+        import re
+        import signal
+        import time
+
+        signal.signal(signal.SIGUSR1, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        n = len(self.cfg.thrusters.nozzle)
+        self.actuator.write([50.0] * n + [1.0])      # every valve open
+        self._report(b"R")
+        if _MODE == "ignore-signals":
+            while True:
+                self._report(b"h")
+                t = time.monotonic() + 0.05
+                while time.monotonic() < t:
+                    pass
+        re.match(r"(a+)+$", "a" * 64 + "b")           # 2**64 steps, the GIL held
+
+    _flight.Flight.run = _wedged
+
+# ``FSW_TEST_STUCK_AFTER=N``: in any ``flightsw run``, the guidance's N-th update never
+# returns (the old estimator's unwrap loop at theta = 1e17, in pure Python): the tick
+# watchdog must close the valves and end the run.
+_STUCK = os.environ.get("FSW_TEST_STUCK_AFTER")
+if _STUCK and "run" in sys.argv:
+    import math
+
+    import flightsw.guidance as _guidance
+
+    _real = _guidance.CircleGuidance.update
+    _calls = [0]
+
+    def _stuck(self, t):
+        _calls[0] += 1
+        if _calls[0] == int(_STUCK):
+            x = 1e17
+            while x > math.pi:              # 1e17 - 2 pi == 1e17: never ends
+                x = x - 2.0 * math.pi
+        _real(self, t)
+
+    _guidance.CircleGuidance.update = _stuck
