@@ -1,0 +1,231 @@
+"""POSE-2: the pose source's judgement against a plain model of its documented rules,
+on ``fuzz_n`` datagrams (tests/conftest.py: ``--fuzz N``), and the pose packet decoder
+on as many.
+
+The source's decision path (``_consider`` for each datagram of a poll, ``_deliver`` at
+its end) is driven directly with the bytes a socket would have put in its buffer, so
+that the split of datagrams into polls is the test's, not the network's; the sockets
+themselves are tested in tests/test_posein.py. The model below is written from the
+module docstring of flightsw.posein, not from its code: every counter after every
+poll, and every pose delivered, must agree.
+"""
+
+from __future__ import annotations
+
+import array
+import dataclasses
+import math
+import random
+import struct
+
+from flightsw.config import PoseLimits, default_config
+from flightsw.posein import RESYNC_AFTER, RX_FIELDS, UdpPoseSource
+from flightsw.wire import POSE_MAGIC, POSE_SIZE, pack_pose, unpack_pose
+
+BODY = 1
+NOW = 1000.0
+_POSE = struct.Struct("<4sBBHII5d")
+
+
+class Model:
+    """The rules of flightsw.posein, plainly: state-free checks, then continuity with
+    the accepted stream, a new stream followed after RESYNC_AFTER consistent packets,
+    the newest of a poll delivered."""
+
+    def __init__(self, cfg, limits: PoseLimits, now: float):
+        self.cfg, self.lim, self.now = cfg, limits, now
+        self.counts = dict.fromkeys(RX_FIELDS, 0)
+        self.last = None                  # (seq, time) of the last accepted
+        self.cand = None                  # (count, seq, time) of a stream of its own
+
+    def verdict(self, d: bytes):
+        """The state-free counter for ``d``, or None: a plausible, fresh pose."""
+        c, lim = self.cfg, self.lim
+        if len(d) != POSE_SIZE:
+            return "rx_bad_size"
+        if d[:4] != POSE_MAGIC:
+            return "rx_bad_magic"
+        _, ver, flags, body, seq, _, t, x, y, th, q = _POSE.unpack(d)
+        if ver != 1:
+            return "rx_bad_version"
+        if body != c.body_id:
+            return "rx_other_body"
+        if not flags & 1:
+            return "rx_untracked"
+        if not all(map(math.isfinite, (t, x, y, th, q))):
+            return "rx_non_finite"
+        if q < c.min_quality:
+            return "rx_low_quality"
+        if not (lim.x_min <= x <= lim.x_max and lim.y_min <= y <= lim.y_max):
+            return "rx_off_table"
+        if abs(th) > lim.theta_max:
+            return "rx_theta_range"
+        if not 0.0 <= t <= lim.time_max:
+            return "rx_time_step"
+        if c.max_age_s > 0 and abs(self.now - t) > c.max_age_s:
+            return "rx_stale"
+        return None
+
+    def follows(self, prev, seq, t) -> bool:
+        lim = self.lim
+        return (0 < seq - prev[0] <= lim.sequence_gap_max
+                and lim.time_step_min <= t - prev[1] <= lim.time_step_max)
+
+    def poll(self, datagrams):
+        """Judge one poll's datagrams; the pose delivered: (fresh, seq, t, x, y, th, q)
+        or None."""
+        best = None
+        resync = False
+        for d in datagrams:
+            self.counts["rx_datagrams"] += 1
+            v = self.verdict(d)
+            if v is not None:
+                self.counts[v] += 1
+                continue
+            _, _, _, _, seq, _, t, x, y, th, q = _POSE.unpack(d)
+            if self.last is not None and not self.follows(self.last, seq, t):
+                ds = seq - self.last[0]
+                reason = ("rx_old_sequence" if ds <= 0 else "rx_sequence_jump"
+                          if ds > self.lim.sequence_gap_max else "rx_time_step")
+                if self.cand is not None and self.follows(self.cand[1:], seq, t):
+                    self.cand = (self.cand[0] + 1, seq, t)
+                else:
+                    self.cand = (1, seq, t)
+                if self.cand[0] < RESYNC_AFTER:
+                    self.counts[reason] += 1
+                    continue
+                # a stream of its own, and none of ours meanwhile: follow it
+                self.cand = None
+                self.counts["rx_resynced"] += 1
+                self.last = (seq, t)
+                resync = True
+                if best is not None:
+                    self.counts["rx_superseded"] += 1
+                best = (seq, t, x, y, th, q)
+                continue
+            if self.last is not None:
+                self.cand = None          # ours is alive
+            if best is not None:
+                self.counts["rx_superseded"] += 1
+                if seq <= best[0]:
+                    continue
+            best = (seq, t, x, y, th, q)
+        if best is None:
+            return None
+        self.last = (best[0], best[1])
+        self.counts["rx_accepted"] += 1
+        return (2.0 if resync else 1.0, float(best[0]), *best[1:])
+
+
+def _packet(rng: random.Random, stream: dict) -> bytes:
+    """One datagram: mostly the next packet of a stream (which now and then jumps,
+    steps its clock, restarts), else a damaged or random one."""
+    stream["now"] += 0.002                       # the platform's clock: 500 Hz
+    r = rng.random()
+    if r < 0.06:                                 # the sender restarts, or jumps
+        stream["seq"] = rng.choice([0, 1, rng.randrange(2**32), 2**32 - 1,
+                                    stream["seq"] + rng.randrange(1, 3000),
+                                    max(0, stream["seq"] - rng.randrange(1, 50))])
+    else:
+        stream["seq"] += rng.choice([1, 1, 1, 1, 2, 3, 0])
+    if r < 0.02:                                 # its clock steps (and later back)
+        stream["offset"] = rng.choice([0.0, 0.0, 2.0, -1.0, 6.0, -1000.0, -1e6])
+    elif r < 0.04:
+        stream["offset"] += rng.choice([5e-5, 1e-5, -0.002, 0.5])
+    seq = stream["seq"] % 2**32
+    t = stream["now"] + stream["offset"]
+    if rng.random() < 0.01:
+        t = rng.choice([-1.0, 0.0, 1e10, 1e12, math.nan])
+    x, y, th, q, body, tracked, version = 1.5, 1.0, 0.5, 1.0, BODY, True, 1
+    if rng.random() < 0.25:            # one field at, or just past, its bound
+        which = rng.randrange(7)
+        if which == 0:
+            x = rng.choice([-0.5, -0.5000001, 4.2, 4.2000001, rng.uniform(-2, 6)])
+        elif which == 1:
+            y = rng.choice([-0.5, 2.9, 2.9000001, rng.uniform(-2, 5)])
+        elif which == 2:
+            th = rng.choice([-3.1, 100.0, 100.0000001, -1e17, math.nan, math.inf])
+        elif which == 3:
+            q = rng.choice([0.25, 0.2499, math.inf, -0.0])
+        elif which == 4:
+            body = rng.choice([2, BODY + 256, 0])
+        elif which == 5:
+            tracked = False
+        else:
+            version = rng.choice([0, 2, 255])
+    d = bytearray(pack_pose(body, seq, t, x, y, th, q, tracked=tracked, version=version))
+    if rng.random() < 0.05:
+        d[rng.randrange(POSE_SIZE)] ^= 1 << rng.randrange(8)
+    if rng.random() < 0.02:
+        d = d[:rng.randrange(POSE_SIZE)] if rng.random() < 0.5 else d + b"\0"
+    if rng.random() < 0.01:
+        d = bytearray(rng.randbytes(rng.choice([POSE_SIZE, rng.randrange(256)])))
+    return bytes(d)
+
+
+def test_the_pose_source_agrees_with_the_model_of_its_rules(fuzz_n):
+    rng = random.Random(20261215)
+    cfg = dataclasses.replace(default_config().pose, bind="127.0.0.1", port=0, allow=(),
+                              max_age_s=5.0, min_quality=0.25)
+    limits = PoseLimits.of(cfg, (3.7, 2.4))
+    stream = {"seq": 1, "now": NOW, "offset": 0.0}
+    src = UdpPoseSource(cfg, capture_time=lambda: stream["now"], kernel_filter=False,
+                        limits=limits)
+    try:
+        model = Model(cfg, limits, NOW)
+        out = memoryview(array.array("d", bytes(56)))
+        buf = src._mv
+        c = src.counters
+        sent = polls = delivered = resyncs = 0
+        while sent < fuzz_n:
+            batch = [_packet(rng, stream) for _ in range(rng.choice([0, 1, 1, 1, 1, 2, 3, 6]))]
+            model.now = stream["now"]
+            sent += len(batch)
+            have = False
+            for d in batch:                       # what poll() does per datagram
+                buf[:len(d)] = d
+                c[0] += 1.0                       # rx_datagrams
+                have = src._consider(len(d), have)
+            src._deliver(have, out)
+            want = model.poll(batch)
+            polls += 1
+            got = tuple(out) if out[0] else None
+            assert got == want, (polls, batch, got, want)
+            if got:
+                delivered += 1
+                resyncs += got[0] == 2.0
+                assert all(map(math.isfinite, got[2:])) and -0.5 <= got[3] <= 4.2
+            assert dict(zip(RX_FIELDS, map(int, c))) == model.counts, polls
+        # the fuzzer reached every rule, or the agreement says little
+        reached = {k for k, v in model.counts.items() if v}
+        assert reached == set(RX_FIELDS) - {"rx_not_allowed"}, set(RX_FIELDS) - reached
+        print(f"fuzz_pose: {sent} datagrams in {polls} polls, {delivered} delivered, "
+              f"{resyncs} after a resync; {dict((k, v) for k, v in model.counts.items() if v)}")
+        assert delivered > sent // 10 and resyncs > 10
+    finally:
+        src.close()
+
+
+def test_unpack_pose_returns_none_or_exact_fields(fuzz_n):
+    rng = random.Random(7)
+    for k in range(fuzz_n):
+        if k % 2:
+            d = bytearray(pack_pose(rng.randrange(65536), rng.randrange(2**32),
+                                    rng.uniform(-1e9, 1e9), rng.uniform(-10, 10),
+                                    rng.uniform(-10, 10), rng.uniform(-4, 4), rng.random(),
+                                    tracked=rng.random() < 0.5))
+            for _ in range(rng.randrange(3)):
+                d[rng.randrange(len(d))] = rng.randrange(256)
+            if rng.random() < 0.1:
+                d = d[:rng.randrange(len(d) + 1)] + rng.randbytes(rng.randrange(4))
+        else:
+            d = rng.randbytes(rng.choice([POSE_SIZE, rng.randrange(200)]))
+        d = bytes(d)
+        f = unpack_pose(d)
+        if len(d) != POSE_SIZE or d[:4] != POSE_MAGIC:
+            assert f is None
+            continue
+        fields = _POSE.unpack(d)
+        assert (f.version, f.flags, f.body, f.seq) == fields[1:5]
+        assert [struct.pack("<d", v) for v in (f.time, f.x, f.y, f.theta, f.quality)] == \
+            [d[16 + 8 * i:24 + 8 * i] for i in range(5)]
