@@ -11,7 +11,17 @@ thesis) as a starting point.
 Errors are :class:`ConfigError` (a :class:`ValueError`), and every message names the
 key, what was expected and what was found::
 
-    platform.toml: platform.mass_kg: expected a number > 0 (kg), got -17.24
+    platform.toml: platform.mass_kg: expected a number in [0.1, 1000] (kg), got -17.24
+
+Validation reports every problem it finds in one pass: unknown, missing, mistyped and
+out-of-range values, and the checks across values whose inputs are themselves valid.
+``ConfigError.errors`` lists the messages in file order (a missing key after the keys
+present in its table); ``str()`` is them joined by newlines, the first one first.
+
+Every number has a range that makes physical sense for this platform (17 kg on a
+3.7 x 2.4 m table, a 500 Hz loop, runs of minutes), wide enough for any sane tuning
+and narrow enough that no accepted value can overflow, divide by a subnormal or make
+a stage of the tick raise; each bound is justified next to its field.
 
 Requirements (checked in tests/test_config.py):
 
@@ -24,9 +34,13 @@ Requirements (checked in tests/test_config.py):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import importlib.resources
+import json
 import math
+import re
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -51,6 +65,8 @@ __all__ = [
     "PoseConfig",
     "PoseLimits",
     "CAPTURE_TIME_MAX_S",
+    "RUN_DURATION_MAX_S",
+    "check_duration",
     "GpioConfig",
     "SerialConfig",
     "UdpActuatorConfig",
@@ -69,7 +85,20 @@ __all__ = [
 
 
 class ConfigError(ValueError):
-    """A configuration value is missing, unknown, of the wrong type or non-physical."""
+    """Configuration values are missing, unknown, of the wrong type or non-physical.
+
+    ``ConfigError(*messages)``: each message is a full one-line message
+    (``<source>: <key>: expected <what>, got <value>``). :attr:`errors` is their list,
+    in file order; ``str()`` is them joined by newlines, so the first line is the
+    first problem.
+    """
+
+    def __init__(self, *errors: str):
+        self.errors: list[str] = [str(e) for e in errors]
+        super().__init__("\n".join(self.errors))
+
+    def __reduce__(self):
+        return (type(self), tuple(self.errors))
 
 
 # ----------------------------------------------------------------------------------
@@ -139,6 +168,8 @@ def _bounds_text(m: dict) -> str:
         parts.append(f"in [{_fmt(m['ge'])}, {_fmt(m['le'])}]")
     elif m["gt"] is not None and m["le"] is not None:
         parts.append(f"in ({_fmt(m['gt'])}, {_fmt(m['le'])}]")
+    elif m["ge"] is not None and m["lt"] is not None:
+        parts.append(f"in [{_fmt(m['ge'])}, {_fmt(m['lt'])})")
     else:
         for key, sym in (("gt", ">"), ("ge", ">="), ("lt", "<"), ("le", "<=")):
             if m[key] is not None:
@@ -187,7 +218,12 @@ def _got(value: Any) -> str:
         return "a table"
     if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
         return "an array of tables"
-    return repr(value)
+    try:
+        return repr(value)
+    except ValueError:      # an int past sys.get_int_max_str_digits() (4300 digits)
+        if isinstance(value, int):
+            return f"an integer of {value.bit_length()} bits"
+        return f"a {type(value).__name__} holding an integer too long to print"
 
 
 # ----------------------------------------------------------------------------------
@@ -199,17 +235,26 @@ class PlatformConfig:
     """Physical properties of the platform. The controllers never read these: they
     document the platform and give the simulator its nominal plant."""
 
-    mass_kg: float = number("kg", gt=0)
-    inertia_zz_kgm2: float = number("kg m^2", gt=0)
-    side_m: float = number("m", gt=0)
+    # 17.24 kg here: nothing under 100 g carries a computer and a gas tank, and no
+    # platform floating on a granite table weighs a tonne. The simulator divides by it.
+    mass_kg: float = number("kg", ge=0.1, le=1000)
+    # 0.30 here (m s^2 / 6 for a cube): the lightest, smallest platform below (0.1 kg,
+    # 3 cm) has 1.5e-5, a tonne 2.4 m across about 1000. The simulator divides by it.
+    inertia_zz_kgm2: float = number("kg m^2", ge=1e-5, le=1000)
+    # 0.30 here: from 3 cm (room for a nozzle) to 5 m (a tenth of the largest table).
+    side_m: float = number("m", ge=0.03, le=5)
 
 
 @dataclass(frozen=True)
 class TableConfig:
     """The granite table, in the table frame (origin top-left corner, x down, y right)."""
 
-    size_m: tuple[float, float] = vector(2, "m, extent along table x and y", gt=0)
-    slope_acceleration_mps2: tuple[float, float] = vector(2, "m/s^2")
+    # 3.7 x 2.4 m here: a platform needs half a metre to move at all, and the largest
+    # air-bearing floors are some 20 m across; 50 m is generous.
+    size_m: tuple[float, float] = vector(2, "m, extent along table x and y", ge=0.5, le=50)
+    # A levelled granite table gives 1e-3 m/s^2; 1 m/s^2 is a 6 degree tilt, where
+    # nothing floats.
+    slope_acceleration_mps2: tuple[float, float] = vector(2, "m/s^2", ge=-1, le=1)
 
 
 @dataclass(frozen=True)
@@ -217,10 +262,15 @@ class NozzleConfig:
     """One air nozzle, in the body frame (origin at the centre of mass, x = camera)."""
 
     name: str = text()
-    position_m: tuple[float, float] = vector(2, "m")
-    # The direction the nozzle pushes the body: opposite to its exhaust.
+    # On the platform: within half the largest side (platform.side_m) of the centre.
+    position_m: tuple[float, float] = vector(2, "m", ge=-2.5, le=2.5)
+    # The direction the nozzle pushes the body: opposite to its exhaust. Its range is
+    # the unit-vector check across values (_check).
     direction: tuple[float, float] = vector(2, "unit vector")
-    max_thrust_n: float = number("N", gt=0)
+    # 0.25 N here: cold-gas nozzles on air-bearing platforms give 10 mN to 10 N; 1 mN
+    # to 100 N (6 m/s^2 on this platform) is generous, and keeps the ratio of two
+    # nozzles' capacities (at most 1e5) well conditioned for the allocation.
+    max_thrust_n: float = number("N", ge=0.001, le=100)
 
 
 @dataclass(frozen=True)
@@ -228,13 +278,16 @@ class ThrustersConfig:
     # Duty cycles are clamped to [0, duty_max_percent]; the allocation plans with
     # max_thrust_n * duty_max_percent / 100 per nozzle so that a scaled-down command
     # keeps its direction.
-    duty_max_percent: float = number("%", gt=0, le=100)
+    # At least 1 %: below that the nozzles give next to nothing (2.5 mN here), and
+    # the allocation divides by the capacities.
+    duty_max_percent: float = number("%", ge=1, le=100)
     nozzle: tuple[NozzleConfig, ...] = sections()
 
 
 @dataclass(frozen=True)
 class LoopConfig:
-    rate_hz: float = number("Hz", gt=0, le=10000)
+    # 500 Hz here: under 1 Hz nothing is controlled; over 10 kHz no Pi keeps up.
+    rate_hz: float = number("Hz", ge=1, le=10000)
     # Spin for the last part of each wait instead of sleeping (0: never; a Pi has few
     # cores, so spinning is off by default).
     busy_wait_us: float = number("us", ge=0, le=1000)
@@ -250,69 +303,99 @@ class LoopConfig:
 @dataclass(frozen=True)
 class EstimatorConfig:
     # First-order low-pass on the finite-difference velocity and angular rate.
-    velocity_cutoff_hz: float = number("Hz", gt=0)
+    # 5 Hz here: under 0.01 Hz the estimate lags by 16 s (a run is minutes); at most
+    # half the loop rate (checked across values: above Nyquist it filters nothing),
+    # and 5000 Hz is half the fastest loop.
+    velocity_cutoff_hz: float = number("Hz", ge=0.01, le=5000)
 
 
 @dataclass(frozen=True)
 class GuidanceConfig:
     kind: str = choice("circle")
-    center_m: tuple[float, float] = vector(2, "m, table frame")
-    radius_m: float = number("m", gt=0)
-    period_s: float = number("s", gt=0)
+    # On the table (origin at its corner, at most 50 m); the circle inside the
+    # geofence is checked across values.
+    center_m: tuple[float, float] = vector(2, "m, table frame", ge=0, le=50)
+    # 0.8 m here: 1 cm is a point, 25 m half the largest table.
+    radius_m: float = number("m", ge=0.01, le=25)
+    # 180 s here: one turn a second is 5 m/s on this circle, more than 0.25 N can ever
+    # give 17 kg; 1e7 s (four months, 1e6 s is a tested near-standstill) keeps
+    # 2 pi / period far from subnormal.
+    period_s: float = number("s", ge=1, le=1e7)
     direction: str = choice("ccw", "cw")
     # "initial-bearing": start on the circle at the bearing of the first pose from
     # the centre (the thesis' runs); "fixed": start at start_phase_deg.
     start: str = choice("initial-bearing", "fixed")
-    start_phase_deg: float = number("deg, from table +x", default=0.0)
+    # One turn either way is every phase.
+    start_phase_deg: float = number("deg, from table +x", ge=-360, le=360, default=0.0)
 
 
 @dataclass(frozen=True)
 class PDConfig:
     """Eq. (4.1): f = kp (r_des - r) + kd (v_des - v), lengths in gain_length_unit_m."""
 
-    kp: float = number("N per gain length unit", ge=0)
-    kd: float = number("N per gain length unit per s", ge=0)
+    # Thesis: 0.023 N/mm, 0.065 N/(mm/s). The gains scale as 1 / gain_length_unit_m;
+    # 1000 in metres would saturate 0.5 N at 0.5 mm of error (no sane tuning), and is
+    # more generous still in any smaller unit.
+    kp: float = number("N per gain length unit", ge=0, le=1000)
+    kd: float = number("N per gain length unit per s", ge=0, le=1000)
 
 
 @dataclass(frozen=True)
 class AttitudePDConfig:
     """Eq. (4.2): tau = kp (theta_des - theta) + kd (omega_des - omega), radians."""
 
-    kp: float = number("N m/rad", ge=0)
-    kd: float = number("N m s/rad", ge=0)
+    # Thesis: 0.33 and 0.56. The nozzles give about 0.15 N m: 100 saturates at
+    # 1.5 mrad (or mrad/s) of error, past any tuning.
+    kp: float = number("N m/rad", ge=0, le=100)
+    kd: float = number("N m s/rad", ge=0, le=100)
 
 
 @dataclass(frozen=True)
 class SACConfig:
     """Simple Adaptive Control, eqs. (3.4)-(3.32), with sigma-modification."""
 
-    settling_time_s: float = number("s", gt=0)
-    damping_ratio: float = number("", gt=0)
-    alpha_m: float = number("", gt=0)
-    gamma_p_e: float = number("", ge=0)
-    gamma_p_x: float = number("", ge=0)
-    gamma_p_u: float = number("", ge=0)
-    gamma_i_e: float = number("", ge=0)
-    gamma_i_x: float = number("", ge=0)
-    gamma_i_u: float = number("", ge=0)
-    sigma_e: float = number("1/s", ge=0)
-    sigma_x: float = number("1/s", ge=0)
-    sigma_u: float = number("1/s", ge=0)
+    # Thesis: 12 s, 0.9, 1. With the damping ratio below, omega_n = 4 / (ts zeta)
+    # stays finite and at most 80 rad/s; a model settling in an hour follows nothing
+    # in a run of minutes.
+    settling_time_s: float = number("s", ge=1, le=3600)
+    # From a model ringing for ten cycles (0.05) to one twenty times overdamped.
+    damping_ratio: float = number("", ge=0.05, le=20)
+    # y = alpha_m r + v (1/s, positive: C B positive): from position weighed a
+    # hundredth of velocity to a hundred times, past any design either way.
+    alpha_m: float = number("", ge=0.01, le=100)
+    # Thesis: 1e-5, 8e-9, 8e-9, 1e-5, 1e-11, 1e-11 (millimetres). Gamma scales as
+    # gain_length_unit_m^-3: the largest is 1e4 in metres; 1e6 is 100 times that.
+    gamma_p_e: float = number("", ge=0, le=1e6)
+    gamma_p_x: float = number("", ge=0, le=1e6)
+    gamma_p_u: float = number("", ge=0, le=1e6)
+    gamma_i_e: float = number("", ge=0, le=1e6)
+    gamma_i_x: float = number("", ge=0, le=1e6)
+    gamma_i_u: float = number("", ge=0, le=1e6)
+    # Thesis: 0.4 1/s. Forgetting K_I within 10 ms (100 1/s) is no adaptation.
+    sigma_e: float = number("1/s", ge=0, le=100)
+    sigma_x: float = number("1/s", ge=0, le=100)
+    sigma_u: float = number("1/s", ge=0, le=100)
 
 
 @dataclass(frozen=True)
 class ControlConfig:
     position: str = choice("pd", "sac")
-    # The position gains act on lengths in this unit (thesis: millimetres).
-    gain_length_unit_m: float = number("m", gt=0)
+    # The position gains act on lengths in this unit (thesis: millimetres); from a
+    # micrometre to a metre (1 / unit is a gain factor: never a subnormal's inverse).
+    gain_length_unit_m: float = number("m", ge=1e-6, le=1)
     pd: PDConfig = section()
     sac: SACConfig = section()
     attitude: AttitudePDConfig = section()
 
 
+# Runs are minutes (the thesis': 180 s); a day is past any, and keeps the loop's
+# buffers (duration x rate) and every count of ticks small and exact.
+RUN_DURATION_MAX_S = 86400.0
+
+
 @dataclass(frozen=True)
 class RunConfig:
-    duration_s: float = number("s", gt=0)
+    duration_s: float = number("s", gt=0, le=RUN_DURATION_MAX_S)
 
 
 @dataclass(frozen=True)
@@ -326,12 +409,15 @@ class PoseConfig:
     allow: tuple[str, ...] = texts()
     # A pose captured longer ago than this (capture time against this host's clock in
     # the same time base) is stale and rejected; 0: no age check (clocks not synced).
-    max_age_s: float = number("s", ge=0)
+    # An hour: a clock further off than that is not synced at all.
+    max_age_s: float = number("s", ge=0, le=3600)
     min_quality: float = number("", ge=0, le=1)
-    # No accepted pose for this long while running: SAFE.
-    timeout_s: float = number("s", gt=0)
-    # No accepted pose for this long after arming: SAFE.
-    start_timeout_s: float = number("s", gt=0)
+    # No accepted pose for this long while running: SAFE. At least one tick (checked
+    # across values); at most 10 s: in 10 s blind, 0.25 N drives 17 kg 0.7 m.
+    timeout_s: float = number("s", gt=0, le=10)
+    # No accepted pose for this long after arming: SAFE. An hour to start the motion
+    # capture; the valves stay closed meanwhile.
+    start_timeout_s: float = number("s", gt=0, le=3600)
     # Plausibility, checked on every packet before it is used (flightsw.posein): a
     # position further than this outside the table's extent is rejected ...
     table_margin_m: float = number("m", ge=0, le=100, default=0.5)
@@ -341,7 +427,9 @@ class PoseConfig:
     # ... a capture time less than min_time_step_s after the last accepted one (a
     # rate no motion capture has; a step of 1e-300 s would make any rate "infinite")
     # or more than max_time_step_s after it ...
-    min_time_step_s: float = number("s", gt=0, le=0.1, default=1e-4)
+    # (At least 1 us: no motion capture runs at 1 MHz, and 1 / step stays finite; at
+    # most max_time_step_s, checked across values.)
+    min_time_step_s: float = number("s", ge=1e-6, le=0.1, default=1e-4)
     max_time_step_s: float = number("s", gt=0, le=3600, default=1.0)
     # ... and a sequence number this far past the last accepted one. A sender that
     # restarts (or a clock that steps) is followed again after a few consistent
@@ -362,9 +450,13 @@ class SerialConfig:
     """A PWM board on a serial port (pyserial)."""
 
     device: str = text()
-    baud: int = integer(gt=0)
+    # The slowest standard rate to the fastest USB-serial bridges (12 Mbaud).
+    baud: int = integer(ge=50, le=12_000_000)
     framing: str = choice("spot", "checked")
-    rate_hz: float = number("Hz, frames per second", gt=0)
+    # At least 1 frame a second (the board's own watchdog closes the valves after 2 s
+    # without one); at most the loop rate and what the baud carries (checked across
+    # values); 10 kHz is the fastest loop.
+    rate_hz: float = number("Hz, frames per second", ge=1, le=10000)
 
 
 @dataclass(frozen=True)
@@ -373,7 +465,8 @@ class UdpActuatorConfig:
 
     host: str = text()
     port: int = integer(ge=1, le=65535)
-    rate_hz: float = number("Hz, frames per second", gt=0)
+    # As for the serial board: 1 Hz to the loop rate.
+    rate_hz: float = number("Hz, frames per second", ge=1, le=10000)
 
 
 @dataclass(frozen=True)
@@ -382,8 +475,12 @@ class ActuatorConfig:
     # Valve PWM period (GPIO PWM frequency; the board's period for serial and UDP):
     # duties are held for a period, and an on-time shorter than min_on_time_s is not
     # fired but carried into the next period.
-    pwm_hz: float = number("Hz", gt=0, le=1000)
-    min_on_time_s: float = number("s", ge=0)
+    # 5 Hz here: down to 0.1 Hz (a duty held for 10 s; slower is no control), up to
+    # 1 kHz (solenoid valves switch no faster).
+    pwm_hz: float = number("Hz", ge=0.1, le=1000)
+    # Solenoid valves open in milliseconds: a second is no valve. Less than the PWM
+    # period (checked across values).
+    min_on_time_s: float = number("s", ge=0, le=1)
     gpio: GpioConfig = section()
     serial: SerialConfig = section()
     udp: UdpActuatorConfig = section()
@@ -393,7 +490,9 @@ class ActuatorConfig:
 class TelemetryConfig:
     host: str = text(doc="the ground station")
     port: int = integer(ge=1, le=65535)
-    rate_hz: float = number("Hz", gt=0)
+    # 50 Hz here: a frame every 10 s is still a live view; at most the loop rate
+    # (checked across values).
+    rate_hz: float = number("Hz", ge=0.1, le=10000)
     log_dir: str = text()
     # Records per log block; at most 256, so that the loop's bookkeeping of a block
     # stays within CPython's cached small integers (no allocation per tick).
@@ -403,8 +502,11 @@ class TelemetryConfig:
 @dataclass(frozen=True)
 class SafetyConfig:
     # The estimated position must stay this far inside the table edges.
-    geofence_margin_m: float = number("m", ge=0)
-    max_consecutive_slips: int = integer(ge=1)
+    # Less than half the table (checked across values); 25 m is half the largest.
+    geofence_margin_m: float = number("m", ge=0, le=25)
+    # 5 here; the test benches use 1e6 (loaded machines without real time); 1e9
+    # (more than a day at 10 kHz) is "never", and stays an exact float.
+    max_consecutive_slips: int = integer(ge=1, le=10**9)
     air_bearing_in_safe: bool = flag()
 
 
@@ -472,8 +574,22 @@ class PoseLimits:
 # Building dataclasses from TOML data.
 
 
+@functools.cache          # a dataclass's hints never change; resolving them is slow
 def _resolve_hints(cls) -> dict[str, Any]:
     return typing.get_type_hints(cls)
+
+
+@functools.lru_cache(maxsize=64)
+def _layout_problem(thrusters: "ThrustersConfig") -> str | None:
+    """Why the nozzles cannot push the body in every direction, or None (cached: the
+    same layout is checked again on every load and override)."""
+    from .allocation import LayoutError, ThrusterLayout  # geometry lives with allocation
+
+    try:
+        ThrusterLayout.from_config(thrusters)
+    except LayoutError as exc:
+        return str(exc)
+    return None
 
 
 def _section_type(hint: Any) -> Any:
@@ -487,34 +603,97 @@ def _element_type(hint: Any) -> Any:
     return args[0] if args else None
 
 
+class _Errors:
+    """The problems found so far, each with its position in the file: a tuple of the
+    indices of its keys, table by table (a missing key after the keys present)."""
+
+    def __init__(self, source: str):
+        self.source = source
+        self.items: list[tuple[tuple, int, str]] = []
+
+    def add(self, pos: tuple, key: str, text_: str) -> None:
+        where = f"{self.source}: {key}" if key else self.source
+        self.items.append((pos, len(self.items), f"{where}: {text_}"))
+
+    def raise_if_any(self) -> None:
+        if self.items:
+            raise ConfigError(*(m for _, _, m in sorted(self.items)))
+
+
+class _Unavailable(Exception):
+    """A check across values read a value that was itself invalid (and reported)."""
+
+
+class _Partial:
+    """What could be built of a table with errors in it, for the checks across
+    values: its valid values as attributes; reading an invalid one raises
+    :class:`_Unavailable` (the check that needs it is skipped)."""
+
+    def __init__(self, cls, values: dict):
+        self.__dict__.update(values)
+        self.__dict__["_cls"] = cls
+
+    def __getattr__(self, name: str):
+        raise _Unavailable(name)
+
+
+_INVALID = object()   # _convert's "reported, no value"
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
 def build(cls, data: Any, *, key: str = "", source: str = "config"):
     """Build dataclass ``cls`` from TOML data, checking every value.
 
     ``key`` is the dotted path of ``data`` in the file (for messages), ``source`` the
-    file name. Raises :class:`ConfigError`.
+    file name. Raises :class:`ConfigError` with every problem found.
     """
-    where = f"{source}: {key}" if key else source
+    errs = _Errors(source)
+    obj = _build(cls, data, key, errs, ())
+    errs.raise_if_any()
+    return obj
+
+
+def _build(cls, data: Any, key: str, errs: _Errors, pos: tuple):
+    """``cls`` from ``data``; with errors (reported to ``errs``), a :class:`_Partial`,
+    or _INVALID if ``data`` is not a table."""
     if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a table, got {_got(data)}")
+        errs.add(pos, key, f"expected a table, got {_got(data)}")
+        return _INVALID
     hints = _resolve_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    for name in data:
+    at = {}
+    complete = True
+    for i, name in enumerate(data):
+        at[name] = i
         if name not in fields:
-            full = f"{key}.{name}" if key else name
-            raise ConfigError(
-                f"{source}: {full}: unknown key (expected one of: "
-                f"{', '.join(fields)}), got {name!r}")
+            complete = False
+            # A key TOML could write bare as it is; any other quoted, as TOML quotes it
+            # (one line, whatever it holds).
+            shown = (name if isinstance(name, str) and _BARE_KEY.fullmatch(name)
+                     else json.dumps(name) if isinstance(name, str) else repr(name))
+            errs.add(pos + (i,), f"{key}.{shown}" if key else shown,
+                     f"unknown key (expected one of: {', '.join(fields)}), got {_got(name)}")
     values = {}
-    for name, f in fields.items():
+    for j, (name, f) in enumerate(fields.items()):
         full = f"{key}.{name}" if key else name
         meta = f.metadata
         if name not in data:
             if f.default is not dataclasses.MISSING:
+                values[name] = f.default
                 continue
-            raise ConfigError(f"{source}: {full}: expected {_expected(meta)}, got nothing "
-                              f"(the key is missing)")
-        values[name] = _convert(hints[name], meta, data[name], full, source)
-    return cls(**values)
+            complete = False
+            errs.add(pos + (len(data), j), full,
+                     f"expected {_expected(meta)}, got nothing (the key is missing)")
+            continue
+        value = _convert(hints[name], meta, data[name], full, errs, pos + (at[name],))
+        if value is _INVALID:
+            complete = False
+            continue
+        if isinstance(value, _Partial) or (isinstance(value, tuple)
+                                           and any(isinstance(v, _Partial) for v in value)):
+            complete = False
+        values[name] = value
+    return cls(**values) if complete else _Partial(cls, values)
 
 
 def _bad(source: str, key: str, meta: dict, value: Any) -> ConfigError:
@@ -524,6 +703,15 @@ def _bad(source: str, key: str, meta: dict, value: Any) -> ConfigError:
 def _is_number(value: Any) -> bool:
     # bool is an int subclass; "true" is never a number here.
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _is_finite_number(value: Any) -> bool:
+    if not _is_number(value):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:       # an int past the range of a float
+        return False
 
 
 def _in_bounds(x: float, meta: dict) -> bool:
@@ -538,87 +726,146 @@ def _in_bounds(x: float, meta: dict) -> bool:
     return True
 
 
-def _convert(hint: Any, meta: dict, value: Any, key: str, source: str) -> Any:
+def _convert(hint: Any, meta: dict, value: Any, key: str, errs: _Errors, pos: tuple) -> Any:
+    """``value`` checked and converted, or _INVALID (the problem reported to ``errs``)."""
     kind = meta["kind"]
+    ok = True
     if kind == "number":
-        if not _is_number(value) or not math.isfinite(value) or not _in_bounds(value, meta):
-            raise _bad(source, key, meta, value)
-        return float(value)
-    if kind == "integer":
-        if not isinstance(value, int) or isinstance(value, bool) or not _in_bounds(value, meta):
-            raise _bad(source, key, meta, value)
-        return value
-    if kind == "vector":
-        if (not isinstance(value, list) or len(value) != meta["length"]
-                or not all(_is_number(v) and math.isfinite(v) and _in_bounds(v, meta)
-                           for v in value)):
-            raise _bad(source, key, meta, value)
-        return tuple(float(v) for v in value)
-    if kind == "choice":
-        if value not in meta["choices"]:
-            raise _bad(source, key, meta, value)
-        return value
-    if kind == "text":
-        if not isinstance(value, str):
-            raise _bad(source, key, meta, value)
-        return value
-    if kind == "texts":
-        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-            raise _bad(source, key, meta, value)
-        return tuple(value)
-    if kind == "integers":
-        if (not isinstance(value, list)
-                or (meta["length"] is not None and len(value) != meta["length"])
-                or not all(isinstance(v, int) and not isinstance(v, bool) and _in_bounds(v, meta)
-                           for v in value)):
-            raise _bad(source, key, meta, value)
-        return tuple(value)
-    if kind == "flag":
-        if not isinstance(value, bool):
-            raise _bad(source, key, meta, value)
-        return value
-    if kind == "table":
+        ok = _is_finite_number(value) and _in_bounds(value, meta)
+        out = float(value) if ok else None
+    elif kind == "integer":
+        ok = isinstance(value, int) and not isinstance(value, bool) and _in_bounds(value, meta)
+        out = value
+    elif kind == "vector":
+        ok = (isinstance(value, list) and len(value) == meta["length"]
+              and all(_is_finite_number(v) and _in_bounds(v, meta) for v in value))
+        out = tuple(float(v) for v in value) if ok else None
+    elif kind == "choice":
+        ok = isinstance(value, str) and value in meta["choices"]
+        out = value
+    elif kind == "text":
+        ok = isinstance(value, str)
+        out = value
+    elif kind == "texts":
+        ok = isinstance(value, list) and all(isinstance(v, str) for v in value)
+        out = tuple(value) if ok else None
+    elif kind == "integers":
+        ok = (isinstance(value, list)
+              and (meta["length"] is None or len(value) == meta["length"])
+              and all(isinstance(v, int) and not isinstance(v, bool) and _in_bounds(v, meta)
+                      for v in value))
+        out = tuple(value) if ok else None
+    elif kind == "flag":
+        ok = isinstance(value, bool)
+        out = value
+    elif kind == "table":
         if not isinstance(value, dict):
-            raise _bad(source, key, meta, value)
-        return build(_section_type(hint), value, key=key, source=source)
-    if kind == "tables":
+            ok = False
+        else:
+            return _build(_section_type(hint), value, key, errs, pos)
+    elif kind == "tables":
         if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
-            raise _bad(source, key, meta, value)
-        elem = _element_type(hint)
-        return tuple(build(elem, v, key=f"{key}[{i}]", source=source)
-                     for i, v in enumerate(value))
-    raise AssertionError(kind)
+            ok = False
+        else:
+            elem = _element_type(hint)
+            return tuple(_build(elem, v, f"{key}[{i}]", errs, pos + (i,))
+                         for i, v in enumerate(value))
+    else:
+        raise AssertionError(kind)
+    if not ok:
+        errs.add(pos, key, f"expected {_expected(meta)}, got {_got(value)}")
+        return _INVALID
+    return out
 
 
 # ----------------------------------------------------------------------------------
 # Checks across values.
+#
+# Each check reads the values it needs from the configuration built so far; if one of
+# them was invalid (a _Partial raises _Unavailable for it, its own error already
+# reported), the check is skipped: every error reported is a real one, and none is a
+# consequence of another.
+
+# At least n + 1 = 4 (pushing, never pulling, in every direction of (fx, fy, tau));
+# at most 64: more than any air-bearing platform carries (SPOT: 8), and the tick's
+# allocation is O(n) at the loop rate on a Pi (the frames would carry 255).
+NOZZLES_MAX = 64
+
+_KEY_PART = re.compile(r"\[(\d+)\]|([^.\[\]]+)")
 
 
-def _check(cfg: FlightConfig, source: str) -> None:
-    from .allocation import LayoutError, ThrusterLayout  # geometry lives with allocation
+def _position(data: Any, key: str) -> tuple:
+    """Where ``key`` (``"thrusters.nozzle[3].name"``) is in ``data``, as
+    :class:`_Errors` orders them: the index of each key (or list item) on the way;
+    past the end of the table where a key is missing."""
+    pos = []
+    node = data
+    for m in _KEY_PART.finditer(key):
+        index, name = m.groups()
+        if name is not None and isinstance(node, dict) and name in node:
+            pos.append(list(node).index(name))
+            node = node[name]
+        elif index is not None and isinstance(node, list) and int(index) < len(node):
+            pos.append(int(index))
+            node = node[int(index)]
+        else:
+            pos.append(len(node) if isinstance(node, (dict, list)) else 0)
+            break
+    return tuple(pos)
 
-    nozzles = cfg.thrusters.nozzle
-    if len(nozzles) < 4:
-        # Pushing (never pulling) in every direction of (fx, fy, tau) takes n + 1 = 4.
-        raise ConfigError(
-            f"{source}: thrusters.nozzle: expected at least 4 nozzles (one more than the "
-            f"3 degrees of freedom: nozzles only push), got {len(nozzles)}")
-    names = [n.name for n in nozzles]
-    for i, n in enumerate(nozzles):
-        if names.index(n.name) != i:
-            raise ConfigError(
-                f"{source}: thrusters.nozzle[{i}].name: expected a name not used by "
-                f"another nozzle, got {n.name!r}")
-        norm = math.hypot(*n.direction)
-        if abs(norm - 1.0) > 1e-3:
-            raise ConfigError(
-                f"{source}: thrusters.nozzle[{i}].direction: expected a unit vector "
-                f"(length 1 within 0.001), got {list(n.direction)} (length {norm:.4g})")
-    try:
-        ThrusterLayout.from_config(cfg.thrusters)
-    except LayoutError as exc:
-        raise ConfigError(f"{source}: thrusters.nozzle: {exc}") from None
-    _check_io(cfg, source)
+
+def _reporter(errs: _Errors, data: Any):
+    def bad(key: str, text_: str) -> None:
+        errs.add(_position(data, key), key, text_)
+    return bad
+
+
+def _skip():
+    """``with _skip():`` a check that needs a value that was invalid is skipped."""
+    return contextlib.suppress(_Unavailable)
+
+
+def _check(cfg: FlightConfig, source: str, errs: _Errors | None = None,
+           data: Any = None) -> None:
+    """The checks across values. Without ``errs``: raise :class:`ConfigError` with
+    every problem; with it, report to it (ordered by where the keys are in ``data``)."""
+    own = errs is None
+    if own:
+        errs = _Errors(source)
+    bad = _reporter(errs, data)
+    with _skip():
+        nozzles = cfg.thrusters.nozzle
+        layout = True       # worth checking: every nozzle counted, unit directions
+        if len(nozzles) < 4:
+            layout = False
+            bad("thrusters.nozzle",
+                f"expected at least 4 nozzles (one more than the 3 degrees of freedom: "
+                f"nozzles only push), got {len(nozzles)}")
+        if len(nozzles) > NOZZLES_MAX:
+            layout = False
+            bad("thrusters.nozzle", f"expected at most {NOZZLES_MAX} nozzles (more than "
+                f"any platform carries), got {len(nozzles)}")
+        names = set()
+        for i, n in enumerate(nozzles):
+            with _skip():
+                if n.name in names:
+                    bad(f"thrusters.nozzle[{i}].name",
+                        f"expected a name not used by another nozzle, got {n.name!r}")
+                names.add(n.name)
+            with _skip():
+                norm = math.hypot(*n.direction)
+                if abs(norm - 1.0) > 1e-3:
+                    layout = False
+                    bad(f"thrusters.nozzle[{i}].direction",
+                        f"expected a unit vector (length 1 within 0.001), got "
+                        f"{list(n.direction)} (length {norm:.4g})")
+        if layout:
+            problem = _layout_problem(cfg.thrusters)
+            if problem is not None:
+                bad("thrusters.nozzle", problem)
+    _check_io(cfg, source, errs, data)
+    if own:
+        errs.raise_if_any()
 
 
 # Raspberry Pi header pins that are GPIOs (board numbering, 40-pin header).
@@ -638,101 +885,165 @@ def parse_allow(entry: str) -> tuple[bytes, int | None]:
     return bytes(int(p) for p in parts), (int(port) if port else None)
 
 
-def _check_gpio(g, n: int, source: str) -> None:
-    if len(g.pins) != n:
-        raise ConfigError(f"{source}: actuator.gpio.pins: expected {n} pins (one per nozzle), "
-                          f"got {len(g.pins)}")
-    for i, pin in enumerate(g.pins):
+def _check_gpio(g, n: int | None, bad) -> None:
+    """``n``: the number of nozzles, None if unknown (their table was invalid)."""
+    pins = g.pins
+    if n is not None and len(pins) != n:
+        bad("actuator.gpio.pins", f"expected {n} pins (one per nozzle), got {len(pins)}")
+    for i, pin in enumerate(pins):
         if pin not in GPIO_BOARD_PINS:
-            raise ConfigError(f"{source}: actuator.gpio.pins[{i}]: expected a GPIO pin of the "
-                              f"40-pin header (board numbering), got {pin}")
-        if pin in g.pins[:i]:
-            raise ConfigError(f"{source}: actuator.gpio.pins[{i}]: expected a pin not used "
-                              f"by another valve, got {pin}")
-    if g.air_bearing_pin and (g.air_bearing_pin not in GPIO_BOARD_PINS
-                              or g.air_bearing_pin in g.pins):
-        raise ConfigError(f"{source}: actuator.gpio.air_bearing_pin: expected 0 or a GPIO pin "
-                          f"not used by a valve, got {g.air_bearing_pin}")
+            bad(f"actuator.gpio.pins[{i}]", f"expected a GPIO pin of the 40-pin header "
+                f"(board numbering), got {pin}")
+        elif pin in pins[:i]:
+            bad(f"actuator.gpio.pins[{i}]", f"expected a pin not used by another valve, "
+                f"got {pin}")
+    with _skip():
+        ab = g.air_bearing_pin
+        if ab and (ab not in GPIO_BOARD_PINS or ab in pins):
+            bad("actuator.gpio.air_bearing_pin", f"expected 0 or a GPIO pin not used by a "
+                f"valve, got {ab}")
 
 
-def _check_io(cfg: FlightConfig, source: str) -> None:
-    n = len(cfg.thrusters.nozzle)
-    rate = cfg.loop.rate_hz
-    act = cfg.actuator
-    period = 1.0 / act.pwm_hz
-    if act.min_on_time_s >= period:
-        raise ConfigError(f"{source}: actuator.min_on_time_s: expected less than the PWM "
-                          f"period ({period:g} s), got {act.min_on_time_s:g}")
-    ser = act.serial
-    if act.kind == "gpio":       # only the back-end in use is held to its hardware
-        _check_gpio(act.gpio, n, source)
-    if act.kind == "serial":
-        if ser.framing == "spot" and n != 8:
-            raise ConfigError(f"{source}: actuator.serial.framing: expected 'checked' for "
-                              f"{n} nozzles (the spot framing carries 8), got 'spot'")
-        from .wire import SPOT_FRAME_SIZE, checked_frame_size
+def _check_io(cfg: FlightConfig, source: str, errs: _Errors | None = None,
+              data: Any = None) -> None:
+    """The checks across values of the loop, the ports, the pose input, the guidance
+    and the geofence (see :func:`_check` for ``errs`` and ``data``)."""
+    own = errs is None
+    if own:
+        errs = _Errors(source)
+    bad = _reporter(errs, data)
+    n = rate = None
+    with _skip():
+        n = len(cfg.thrusters.nozzle)
+    with _skip():
+        rate = cfg.loop.rate_hz
+    with _skip():
+        period = 1.0 / cfg.actuator.pwm_hz
+        if cfg.actuator.min_on_time_s >= period:
+            bad("actuator.min_on_time_s", f"expected less than the PWM period "
+                f"({period:g} s), got {cfg.actuator.min_on_time_s:g}")
+    with _skip():
+        if cfg.actuator.kind == "gpio":   # only the back-end in use is held to its hardware
+            _check_gpio(cfg.actuator.gpio, n, bad)
+    with _skip():
+        if cfg.actuator.kind == "serial":
+            ser = cfg.actuator.serial
+            with _skip():
+                if ser.framing == "spot" and n is not None and n != 8:
+                    bad("actuator.serial.framing", f"expected 'checked' for {n} nozzles "
+                        f"(the spot framing carries 8), got 'spot'")
+            with _skip():
+                from .wire import SPOT_FRAME_SIZE, checked_frame_size
 
-        size = SPOT_FRAME_SIZE if ser.framing == "spot" else checked_frame_size(n)
-        line_max = ser.baud / (10.0 * size)      # 8N1: 10 bits per byte
-        if ser.rate_hz > line_max:
-            raise ConfigError(f"{source}: actuator.serial.rate_hz: expected at most "
-                              f"{line_max:.0f} (what {ser.baud} baud carries in {size}-byte "
-                              f"frames), got {ser.rate_hz:g}")
-    for key, value in (("actuator.serial.rate_hz", ser.rate_hz),
-                       ("actuator.udp.rate_hz", act.udp.rate_hz),
-                       ("telemetry.rate_hz", cfg.telemetry.rate_hz)):
-        if value > rate:
-            raise ConfigError(f"{source}: {key}: expected at most the loop rate "
-                              f"({rate:g} Hz), got {value:g}")
-    for i, entry in enumerate(cfg.pose.allow):
-        try:
-            parse_allow(entry)
-        except ValueError:
-            raise ConfigError(f"{source}: pose.allow[{i}]: expected an IPv4 address, "
-                              f"optionally with :port, got {entry!r}") from None
-    if cfg.pose.timeout_s < 1.0 / rate:
-        raise ConfigError(f"{source}: pose.timeout_s: expected at least one tick "
-                          f"({1.0 / rate:g} s), got {cfg.pose.timeout_s:g}")
+                if ser.framing == "spot":
+                    size = SPOT_FRAME_SIZE
+                elif n is not None and 1 <= n <= 255:
+                    size = checked_frame_size(n)
+                else:
+                    raise _Unavailable("thrusters.nozzle")
+                line_max = ser.baud / (10.0 * size)      # 8N1: 10 bits per byte
+                if ser.rate_hz > line_max:
+                    bad("actuator.serial.rate_hz", f"expected at most {line_max:.0f} (what "
+                        f"{ser.baud} baud carries in {size}-byte frames), got {ser.rate_hz:g}")
+    if rate is not None:
+        for key, path in (("actuator.serial.rate_hz", ("actuator", "serial", "rate_hz")),
+                          ("actuator.udp.rate_hz", ("actuator", "udp", "rate_hz")),
+                          ("telemetry.rate_hz", ("telemetry", "rate_hz"))):
+            with _skip():
+                value = cfg
+                for p in path:
+                    value = getattr(value, p)
+                if value > rate:
+                    bad(key, f"expected at most the loop rate ({rate:g} Hz), got {value:g}")
+        with _skip():
+            fc = cfg.estimator.velocity_cutoff_hz
+            if fc > rate / 2:
+                bad("estimator.velocity_cutoff_hz", f"expected at most half the loop rate "
+                    f"(loop.rate_hz / 2 = {rate / 2:g} Hz), got {fc!r}")
+        with _skip():
+            if cfg.pose.timeout_s < 1.0 / rate:
+                bad("pose.timeout_s", f"expected at least one tick ({1.0 / rate:g} s), "
+                    f"got {cfg.pose.timeout_s:g}")
+    with _skip():
+        for i, entry in enumerate(cfg.pose.allow):
+            try:
+                parse_allow(entry)
+            except ValueError:
+                bad(f"pose.allow[{i}]", f"expected an IPv4 address, optionally with :port, "
+                    f"got {entry!r}")
+    with _skip():
+        lo, hi = cfg.pose.min_time_step_s, cfg.pose.max_time_step_s
+        if lo > hi:
+            bad("pose.min_time_step_s", f"expected at most pose.max_time_step_s "
+                f"({hi!r} s), got {lo!r}")
     # The circle must fit inside the geofence, or every run would end in SAFE.
-    m = cfg.safety.geofence_margin_m
-    (cx, cy), r = cfg.guidance.center_m, cfg.guidance.radius_m
-    sx, sy = cfg.table.size_m
-    if 2 * m >= min(sx, sy):
-        raise ConfigError(f"{source}: safety.geofence_margin_m: expected less than half the "
-                          f"table ({min(sx, sy) / 2:g} m), got {m:g}")
-    if cx - r < m or cy - r < m or cx + r > sx - m or cy + r > sy - m:
-        raise ConfigError(
-            f"{source}: guidance.radius_m: expected a circle inside the geofence (table "
-            f"{sx:g} x {sy:g} m less {m:g} m), got radius {r:g} m about ({cx:g}, {cy:g})")
+    with _skip():
+        m = cfg.safety.geofence_margin_m
+        sx, sy = cfg.table.size_m
+        if 2 * m >= min(sx, sy):
+            bad("safety.geofence_margin_m", f"expected less than half the table "
+                f"({min(sx, sy) / 2:g} m), got {m:g}")
+        else:
+            (cx, cy), r = cfg.guidance.center_m, cfg.guidance.radius_m
+            if cx - r < m or cy - r < m or cx + r > sx - m or cy + r > sy - m:
+                bad("guidance.radius_m", f"expected a circle inside the geofence (table "
+                    f"{sx:g} x {sy:g} m less {m:g} m), got radius {r:g} m about "
+                    f"({cx:g}, {cy:g})")
+    if own:
+        errs.raise_if_any()
 
 
 def _from_data(data: dict, source: str) -> FlightConfig:
-    cfg = build(FlightConfig, data, source=source)
-    _check(cfg, source)
+    """Build and check a configuration; ConfigError with every problem."""
+    errs = _Errors(source)
+    cfg = _build(FlightConfig, data, "", errs, ())
+    if cfg is not _INVALID:
+        _check(cfg, source, errs, data)
+    errs.raise_if_any()
     return cfg
+
+
+def check_duration(value: Any, key: str = "run.duration_s") -> float:
+    """``value`` as a run length in seconds, held to the bound of ``run.duration_s``
+    (``(0, RUN_DURATION_MAX_S]``): for ``flightsw run --duration`` and the daemon's
+    ``run_start`` ``duration``. ``key`` names the value in the message
+    (``"--duration: expected a number in (0, 86400] (s), got inf"``). Raises
+    :class:`ConfigError`."""
+    meta = {f.name: f for f in dataclasses.fields(RunConfig)}["duration_s"].metadata
+    if not (_is_finite_number(value) and _in_bounds(value, meta)):
+        raise ConfigError(f"{key}: expected {_expected(meta)}, got {_got(value)}")
+    return float(value)
+
+
+def _parse_toml(text_: str, source: str) -> dict:
+    try:
+        return tomllib.loads(text_)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: expected TOML, got a syntax error: {exc}") from None
+    except ValueError as exc:   # tomllib lets int() refuse a number of 4300+ digits
+        raise ConfigError(f"{source}: expected TOML, got a value Python cannot read: "
+                          f"{exc}") from None
+
+
+def _read_text(path: Path) -> str:
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: expected a readable file, got: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path.name}: expected UTF-8 text, got: {exc}") from None
 
 
 def load_config_text(text_: str, source: str = "config") -> FlightConfig:
     """Parse and validate a configuration given as TOML text."""
-    try:
-        data = tomllib.loads(text_)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: expected TOML, got a syntax error: {exc}") from None
-    return _from_data(data, source)
+    return _from_data(_parse_toml(text_, source), source)
 
 
 def read_toml(path: str | Path) -> dict:
     """A TOML file as a dict; ConfigError naming the file if unreadable or not TOML.
     (The daemons' own files: ``daemon.toml``, ``ground.toml``.)"""
     path = Path(path)
-    try:
-        text_ = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: expected a readable file, got: {exc.strerror}") from None
-    try:
-        return tomllib.loads(text_)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path.name}: expected TOML, got a syntax error: {exc}") from None
+    return _parse_toml(_read_text(path), path.name)
 
 
 def load_config(path: str | Path | None = None) -> FlightConfig:
@@ -740,11 +1051,7 @@ def load_config(path: str | Path | None = None) -> FlightConfig:
     if path is None:
         return default_config()
     path = Path(path)
-    try:
-        text_ = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: expected a readable file, got: {exc.strerror}") from None
-    return load_config_text(text_, source=path.name)
+    return load_config_text(_read_text(path), source=path.name)
 
 
 def default_config_text() -> str:

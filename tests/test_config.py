@@ -11,9 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 import re
 import subprocess
 import sys
+import typing
 
 import numpy as np
 import pytest
@@ -21,10 +23,11 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from flightsw.allocation import LayoutError, ThrusterAllocator, ThrusterLayout
+from flightsw import config
 from flightsw.cli import main as flightsw_main
-from flightsw.config import (ConfigError, FlightConfig, as_dict, default_config,
-                             default_config_text, load_config, load_config_text,
-                             with_overrides)
+from flightsw.config import (RUN_DURATION_MAX_S, ConfigError, FlightConfig, as_dict,
+                             check_duration, default_config, default_config_text,
+                             load_config, load_config_text, with_overrides)
 from flightsw.control.sac import SAC
 from flightsw.record import GROUPS
 
@@ -50,6 +53,14 @@ def message(text: str, source: str = SOURCE) -> str:
     with pytest.raises(ConfigError) as e:
         load_config_text(text, source=source)
     return str(e.value)
+
+
+def errors(text: str, source: str = SOURCE) -> list[str]:
+    """Every message of the ConfigError that loading ``text`` raises."""
+    with pytest.raises(ConfigError) as e:
+        load_config_text(text, source=source)
+    assert str(e.value) == "\n".join(e.value.errors)
+    return e.value.errors
 
 
 def _toml_value(v) -> str:
@@ -236,53 +247,58 @@ CFG1_CASES = [
         id="unknown-top-level"),
     pytest.param(
         "[platform]", "[platformx]",
-        f"platform.toml: platformx: unknown key (expected one of: {TOP_KEYS}), got 'platformx'",
+        [f"platform.toml: platformx: unknown key (expected one of: {TOP_KEYS}), "
+         "got 'platformx'",
+         "platform.toml: platform: expected a table, got nothing (the key is missing)"],
         id="unknown-section"),
     pytest.param(
         "kp = 0.023", "kpp = 0.023",
-        "platform.toml: control.pd.kpp: unknown key (expected one of: kp, kd), got 'kpp'",
+        ["platform.toml: control.pd.kpp: unknown key (expected one of: kp, kd), got 'kpp'",
+         "platform.toml: control.pd.kp: expected a number in [0, 1000] (N per gain length "
+         "unit), got nothing (the key is missing)"],
         id="unknown-nested"),
     pytest.param(
         "[control.pd]", "[control.pdd]",
-        "platform.toml: control.pdd: unknown key (expected one of: position, "
-        "gain_length_unit_m, pd, sac, attitude), got 'pdd'",
+        ["platform.toml: control.pdd: unknown key (expected one of: position, "
+         "gain_length_unit_m, pd, sac, attitude), got 'pdd'",
+         "platform.toml: control.pd: expected a table, got nothing (the key is missing)"],
         id="unknown-nested-section"),
     pytest.param(
         "mass_kg = 17.24", 'mass_kg = "17.24"',
-        "platform.toml: platform.mass_kg: expected a number > 0 (kg), got '17.24'",
+        "platform.toml: platform.mass_kg: expected a number in [0.1, 1000] (kg), got '17.24'",
         id="string-for-number"),
     pytest.param(
         "mass_kg = 17.24", "mass_kg = true",
-        "platform.toml: platform.mass_kg: expected a number > 0 (kg), got True",
+        "platform.toml: platform.mass_kg: expected a number in [0.1, 1000] (kg), got True",
         id="bool-for-number"),
     pytest.param(
         "size_m = [3.7, 2.4]", "size_m = [3.7, 2.4, 1.0]",
-        "platform.toml: table.size_m: expected a list of 2 numbers, each > 0 "
+        "platform.toml: table.size_m: expected a list of 2 numbers, each in [0.5, 50] "
         "(m, extent along table x and y), got [3.7, 2.4, 1.0]",
         id="vector-too-long"),
     pytest.param(
         "slope_acceleration_mps2 = [-0.0003, 0.001]", "slope_acceleration_mps2 = [-0.0003]",
-        "platform.toml: table.slope_acceleration_mps2: expected a list of 2 numbers "
-        "(m/s^2), got [-0.0003]",
+        "platform.toml: table.slope_acceleration_mps2: expected a list of 2 numbers, "
+        "each in [-1, 1] (m/s^2), got [-0.0003]",
         id="vector-too-short"),
     pytest.param(
         "size_m = [3.7, 2.4]", "size_m = 3.7",
-        "platform.toml: table.size_m: expected a list of 2 numbers, each > 0 "
+        "platform.toml: table.size_m: expected a list of 2 numbers, each in [0.5, 50] "
         "(m, extent along table x and y), got 3.7",
         id="scalar-for-vector"),
     pytest.param(
         "size_m = [3.7, 2.4]", 'size_m = [3.7, "a"]',
-        "platform.toml: table.size_m: expected a list of 2 numbers, each > 0 "
+        "platform.toml: table.size_m: expected a list of 2 numbers, each in [0.5, 50] "
         "(m, extent along table x and y), got [3.7, 'a']",
         id="string-in-vector"),
     pytest.param(
         "size_m = [3.7, 2.4]", "size_m = [3.7, -2.4]",
-        "platform.toml: table.size_m: expected a list of 2 numbers, each > 0 "
+        "platform.toml: table.size_m: expected a list of 2 numbers, each in [0.5, 50] "
         "(m, extent along table x and y), got [3.7, -2.4]",
         id="negative-in-vector"),
     pytest.param(
         "kp = 0.023", "# kp removed",
-        "platform.toml: control.pd.kp: expected a number >= 0 "
+        "platform.toml: control.pd.kp: expected a number in [0, 1000] "
         "(N per gain length unit), got nothing (the key is missing)",
         id="missing-pd-kp"),
     pytest.param(
@@ -291,44 +307,46 @@ CFG1_CASES = [
         id="missing-schema"),
     pytest.param(
         "mass_kg = 17.24", "mass_kg = -17.24",
-        "platform.toml: platform.mass_kg: expected a number > 0 (kg), got -17.24",
+        "platform.toml: platform.mass_kg: expected a number in [0.1, 1000] (kg), got -17.24",
         id="negative-mass"),
     pytest.param(
         "mass_kg = 17.24", "mass_kg = inf",
-        "platform.toml: platform.mass_kg: expected a number > 0 (kg), got inf",
+        "platform.toml: platform.mass_kg: expected a number in [0.1, 1000] (kg), got inf",
         id="infinite-mass"),
     pytest.param(
         "mass_kg = 17.24", "mass_kg = nan",
-        "platform.toml: platform.mass_kg: expected a number > 0 (kg), got nan",
+        "platform.toml: platform.mass_kg: expected a number in [0.1, 1000] (kg), got nan",
         id="nan-mass"),
     pytest.param(
         "radius_m = 0.8", "radius_m = 0",
-        "platform.toml: guidance.radius_m: expected a number > 0 (m), got 0",
+        "platform.toml: guidance.radius_m: expected a number in [0.01, 25] (m), got 0",
         id="zero-radius"),
     pytest.param(
         "duty_max_percent = 100.0", "duty_max_percent = 120",
-        "platform.toml: thrusters.duty_max_percent: expected a number in (0, 100] (%), got 120",
+        "platform.toml: thrusters.duty_max_percent: expected a number in [1, 100] (%), got 120",
         id="duty-120"),
     pytest.param(
         "duty_max_percent = 100.0", "duty_max_percent = 0",
-        "platform.toml: thrusters.duty_max_percent: expected a number in (0, 100] (%), got 0",
+        "platform.toml: thrusters.duty_max_percent: expected a number in [1, 100] (%), got 0",
         id="duty-0"),
     pytest.param(
         "kd = 0.065", "kd = -0.065",
-        "platform.toml: control.pd.kd: expected a number >= 0 "
+        "platform.toml: control.pd.kd: expected a number in [0, 1000] "
         "(N per gain length unit per s), got -0.065",
         id="negative-pd-gain"),
     pytest.param(
         "kp = 0.33", "kp = -0.33",
-        "platform.toml: control.attitude.kp: expected a number >= 0 (N m/rad), got -0.33",
+        "platform.toml: control.attitude.kp: expected a number in [0, 100] (N m/rad), "
+        "got -0.33",
         id="negative-attitude-gain"),
     pytest.param(
         "gamma_p_e = 1.0e-5", "gamma_p_e = -1.0e-5",
-        "platform.toml: control.sac.gamma_p_e: expected a number >= 0, got -1e-05",
+        "platform.toml: control.sac.gamma_p_e: expected a number in [0, 1000000], "
+        "got -1e-05",
         id="negative-sac-gain"),
     pytest.param(
         "rate_hz = 500.0              # timestep", "rate_hz = 20000.0 # timestep",
-        "platform.toml: loop.rate_hz: expected a number in (0, 10000] (Hz), got 20000.0",
+        "platform.toml: loop.rate_hz: expected a number in [1, 10000] (Hz), got 20000.0",
         id="rate-too-high"),
     pytest.param(
         'position = "sac"', 'position = "lqr"',
@@ -360,12 +378,14 @@ CFG1_CASES = [
 
 @pytest.mark.parametrize("old, new, expected", CFG1_CASES)
 def test_cfg1_rejects_with_exact_message(old, new, expected):
-    assert message(edit(old, new)) == expected
+    expected = [expected] if isinstance(expected, str) else expected
+    assert errors(edit(old, new)) == expected
+    assert message(edit(old, new)) == "\n".join(expected)
 
 
 def test_cfg1_source_name_is_used():
     assert message(edit("mass_kg = 17.24", "mass_kg = -1"), source="lab.toml") == (
-        "lab.toml: platform.mass_kg: expected a number > 0 (kg), got -1")
+        "lab.toml: platform.mass_kg: expected a number in [0.1, 1000] (kg), got -1")
 
 
 def test_cfg1_table_of_wrong_type():
@@ -441,43 +461,53 @@ def test_cfg1_optional_key_has_its_default_and_is_checked():
     assert (cfg.guidance.start, cfg.guidance.start_phase_deg) == ("fixed", 45.0)
     text = edit('start = "initial-bearing"', 'start = "fixed"\nstart_phase_deg = "north"')
     assert message(text) == ("platform.toml: guidance.start_phase_deg: expected a number "
-                             "(deg, from table +x), got 'north'")
+                             "in [-360, 360] (deg, from table +x), got 'north'")
 
 
 @settings(max_examples=40, deadline=None, database=None)
-@given(st.floats(max_value=0.0, allow_nan=False))
-def test_cfg1_any_non_positive_mass_is_rejected(mass):
+@given(st.one_of(st.floats(max_value=0.1, exclude_max=True),
+                 st.floats(min_value=1000.0, exclude_min=True)))
+@example(math.nan)
+@example(math.inf)
+@example(5e-324)
+@example(0.09999999999999999)
+@example(1000.0000000000001)
+def test_cfg1_any_mass_outside_its_range_is_rejected(mass):
     text = edit("mass_kg = 17.24", f"mass_kg = {_toml_value(mass)}")
-    assert message(text) == (
-        f"platform.toml: platform.mass_kg: expected a number > 0 (kg), got {mass!r}")
+    assert errors(text) == [
+        f"platform.toml: platform.mass_kg: expected a number in [0.1, 1000] (kg), got {mass!r}"]
 
 
 @settings(max_examples=40, deadline=None, database=None)
-@given(st.floats(min_value=0.0, max_value=1e6, exclude_min=True))
-def test_cfg1_any_positive_finite_mass_is_accepted(mass):
+@given(st.floats(min_value=0.1, max_value=1000.0))
+@example(0.1)
+@example(1000.0)
+def test_cfg1_any_mass_in_its_range_is_accepted(mass):
     cfg = load_config_text(edit("mass_kg = 17.24", f"mass_kg = {_toml_value(mass)}"),
                            source=SOURCE)
     assert cfg.platform.mass_kg == mass
 
 
 @settings(max_examples=40, deadline=None, database=None)
-@given(st.one_of(st.floats(max_value=0.0, allow_nan=False),
-                 st.floats(min_value=1e-6, max_value=100.0),
+@given(st.one_of(st.floats(max_value=1.0, allow_nan=False),
+                 st.floats(min_value=1.0, max_value=100.0),
                  st.floats(min_value=100.0, exclude_min=True)))
 @example(100.0)
+@example(1.0)
+@example(0.9999999999999999)
 @example(0.0)
 @example(-0.0)
+@example(1e-200)
 @example(100.00000000000001)
 @example(math.inf)
 def test_cfg1_duty_max_percent_bounds(duty):
-    # Tiny positive duties are left to test_cfg1_extreme_thrust_is_handled.
     text = edit("duty_max_percent = 100.0", f"duty_max_percent = {_toml_value(duty)}")
-    if 0.0 < duty <= 100.0:
+    if 1.0 <= duty <= 100.0:
         cfg = load_config_text(text, source=SOURCE)
         assert cfg.thrusters.duty_max_percent == duty
     else:
         assert message(text) == ("platform.toml: thrusters.duty_max_percent: expected a "
-                                 f"number in (0, 100] (%), got {duty!r}")
+                                 f"number in [1, 100] (%), got {duty!r}")
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -642,7 +672,7 @@ def test_load_config_names_the_file_in_value_errors(tmp_path):
     path.write_text(edit("radius_m = 0.8", "radius_m = -0.8"), encoding="utf-8")
     with pytest.raises(ConfigError) as e:
         load_config(path)
-    assert str(e.value) == "lab.toml: guidance.radius_m: expected a number > 0 (m), got -0.8"
+    assert str(e.value) == "lab.toml: guidance.radius_m: expected a number in [0.01, 25] (m), got -0.8"
 
 
 def test_load_config_missing_file(tmp_path):
@@ -718,9 +748,9 @@ def test_configuration_is_frozen():
     ({"control.pd.kpp": 1.0},
      "override: control.pd.kpp: unknown key (expected one of: kp, kd), got 'kpp'"),
     ({"platform.mass_kg": -1.0},
-     "override: platform.mass_kg: expected a number > 0 (kg), got -1.0"),
+     "override: platform.mass_kg: expected a number in [0.1, 1000] (kg), got -1.0"),
     ({"run.duration_s": True},
-     "override: run.duration_s: expected a number > 0 (s), got True"),
+     "override: run.duration_s: expected a number in (0, 86400] (s), got True"),
     ({"zzz": 1}, f"override: zzz: unknown key (expected one of: {TOP_KEYS}), got 'zzz'"),
     ({"nope.x": 1}, "override: nope.x: unknown key (expected one of the tables of the top "
                     "level: platform, table, thrusters, loop, estimator, guidance, control, "
@@ -742,9 +772,10 @@ def test_with_overrides_checks_the_layout_too():
     nozzles = as_dict(cfg)["thrusters"]["nozzle"][:2]
     with pytest.raises(ConfigError) as e:
         with_overrides(cfg, **{"thrusters.nozzle": nozzles})
-    assert str(e.value) == ("override: thrusters.nozzle: expected at least 4 nozzles "
-                            "(one more than the 3 degrees of freedom: nozzles only push), "
-                            "got 2")
+    assert e.value.errors == [
+        "override: thrusters.nozzle: expected at least 4 nozzles (one more than the 3 "
+        "degrees of freedom: nozzles only push), got 2",
+        "override: actuator.gpio.pins: expected 2 pins (one per nozzle), got 8"]
 
 
 def test_with_overrides_accepts_the_configs_own_vector_values():
@@ -778,9 +809,11 @@ def test_cli_config_check_default(tmp_path, capsys):
 
 @pytest.mark.parametrize("old, new, expected", [
     ("mass_kg = 17.24", "mass_kg = -17.24",
-     "flightsw: bad.toml: platform.mass_kg: expected a number > 0 (kg), got -17.24\n"),
+     "flightsw: bad.toml: platform.mass_kg: expected a number in [0.1, 1000] (kg), got -17.24\n"),
     ("kp = 0.023", "kpp = 0.023",
-     "flightsw: bad.toml: control.pd.kpp: unknown key (expected one of: kp, kd), got 'kpp'\n"),
+     "flightsw: bad.toml: control.pd.kpp: unknown key (expected one of: kp, kd), got 'kpp'\n"
+     "flightsw: bad.toml: control.pd.kp: expected a number in [0, 1000] (N per gain length "
+     "unit), got nothing (the key is missing)\n"),
 ])
 def test_cli_config_check_bad_file(tmp_path, capsys, old, new, expected):
     path = tmp_path / "bad.toml"
@@ -789,7 +822,6 @@ def test_cli_config_check_bad_file(tmp_path, capsys, old, new, expected):
     out, err = capsys.readouterr()
     assert out == ""
     assert err == expected
-    assert err.count("\n") == 1
 
 
 def test_cli_config_check_missing_file(tmp_path, capsys):
@@ -820,3 +852,444 @@ def test_cli_subprocess(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 0
     assert load_config_text(p.stdout, source="shown.toml") == default_config()
+
+
+# ----------------------------------------------------------------------------------
+# Ranges that make physical sense: the value just outside each bound is refused with
+# the exact message, the value just inside is accepted.
+
+
+def below(x: float) -> float:
+    return math.nextafter(x, -math.inf)
+
+
+def above(x: float) -> float:
+    return math.nextafter(x, math.inf)
+
+
+def set_key(data: dict, key: str, value) -> None:
+    """``data`` with ``key`` (``"thrusters.nozzle[3].max_thrust_n"``) set to ``value``."""
+    parts = [int(p) if p.isdigit() else p for p in re.findall(r"[^.\[\]]+", key)]
+    node = data
+    for p in parts[:-1]:
+        node = node[p]
+    node[parts[-1]] = value
+
+
+def text_with(**dotted) -> str:
+    data = default_data()
+    for key, value in dotted.items():
+        set_key(data, key, value)
+    return toml_dumps(data)
+
+
+def load_with(**dotted) -> FlightConfig:
+    return load_config_text(text_with(**dotted), source=SOURCE)
+
+
+# The circle on a 0.5 m table; every rate at most 1 Hz; the widest circle.
+SMALL_CIRCLE = {"guidance.center_m": [0.25, 0.25], "guidance.radius_m": 0.01}
+LOOP_1HZ = {"telemetry.rate_hz": 1.0, "actuator.udp.rate_hz": 1.0,
+            "actuator.serial.rate_hz": 1.0, "estimator.velocity_cutoff_hz": 0.5,
+            "pose.timeout_s": 1.0}
+LOOP_10KHZ = {"loop.rate_hz": 10000.0}
+WIDE_CIRCLE = {"table.size_m": [50.0, 50.0], "guidance.center_m": [25.0, 25.0],
+               "safety.geofence_margin_m": 0.0}
+
+# key, expected, low, high, low excluded, value as written (a vector: both
+# elements, or one), what else must change for the low and the high end to be accepted
+BOUNDS = [
+    ("platform.mass_kg", "a number in [0.1, 1000] (kg)", 0.1, 1000.0),
+    ("platform.inertia_zz_kgm2", "a number in [1e-05, 1000] (kg m^2)", 1e-5, 1000.0),
+    ("platform.side_m", "a number in [0.03, 5] (m)", 0.03, 5.0),
+    ("table.size_m", "a list of 2 numbers, each in [0.5, 50] (m, extent along table x and y)",
+     0.5, 50.0, False, lambda v: [v, v], SMALL_CIRCLE),
+    ("table.slope_acceleration_mps2", "a list of 2 numbers, each in [-1, 1] (m/s^2)",
+     -1.0, 1.0, False, lambda v: [v, v]),
+    ("thrusters.duty_max_percent", "a number in [1, 100] (%)", 1.0, 100.0),
+    ("thrusters.nozzle[3].max_thrust_n", "a number in [0.001, 100] (N)", 0.001, 100.0),
+    ("thrusters.nozzle[3].position_m", "a list of 2 numbers, each in [-2.5, 2.5] (m)",
+     -2.5, 2.5, False, lambda v: [v, -0.075]),
+    ("loop.rate_hz", "a number in [1, 10000] (Hz)", 1.0, 10000.0, False, None, LOOP_1HZ),
+    ("estimator.velocity_cutoff_hz", "a number in [0.01, 5000] (Hz)", 0.01, 5000.0,
+     False, None, {}, LOOP_10KHZ),
+    ("guidance.radius_m", "a number in [0.01, 25] (m)", 0.01, 25.0, False, None, {},
+     WIDE_CIRCLE),
+    ("guidance.period_s", "a number in [1, 10000000] (s)", 1.0, 1e7),
+    ("guidance.start_phase_deg", "a number in [-360, 360] (deg, from table +x)",
+     -360.0, 360.0),
+    ("control.gain_length_unit_m", "a number in [1e-06, 1] (m)", 1e-6, 1.0),
+    ("control.pd.kp", "a number in [0, 1000] (N per gain length unit)", 0.0, 1000.0),
+    ("control.pd.kd", "a number in [0, 1000] (N per gain length unit per s)", 0.0, 1000.0),
+    ("control.attitude.kp", "a number in [0, 100] (N m/rad)", 0.0, 100.0),
+    ("control.attitude.kd", "a number in [0, 100] (N m s/rad)", 0.0, 100.0),
+    ("control.sac.settling_time_s", "a number in [1, 3600] (s)", 1.0, 3600.0),
+    ("control.sac.damping_ratio", "a number in [0.05, 20]", 0.05, 20.0),
+    ("control.sac.alpha_m", "a number in [0.01, 100]", 0.01, 100.0),
+    *[(f"control.sac.gamma_{g}", "a number in [0, 1000000]", 0.0, 1e6)
+      for g in ("p_e", "p_x", "p_u", "i_e", "i_x", "i_u")],
+    *[(f"control.sac.sigma_{g}", "a number in [0, 100] (1/s)", 0.0, 100.0)
+      for g in ("e", "x", "u")],
+    ("run.duration_s", "a number in (0, 86400] (s)", 0.0, 86400.0, True),
+    ("pose.max_age_s", "a number in [0, 3600] (s)", 0.0, 3600.0),
+    ("pose.start_timeout_s", "a number in (0, 3600] (s)", 0.0, 3600.0, True),
+    ("pose.min_time_step_s", "a number in [1e-06, 0.1] (s)", 1e-6, 0.1),
+    ("actuator.pwm_hz", "a number in [0.1, 1000] (Hz)", 0.1, 1000.0, False, None, {},
+     {"actuator.min_on_time_s": 0.0}),
+    ("actuator.min_on_time_s", "a number in [0, 1] (s)", 0.0, 1.0, False, None, {},
+     {"actuator.pwm_hz": 0.5}),
+    ("actuator.serial.baud", "an integer in [50, 12000000]", 50, 12_000_000),
+    ("actuator.serial.rate_hz", "a number in [1, 10000] (Hz, frames per second)",
+     1.0, 10000.0, False, None, {}, LOOP_10KHZ),
+    ("actuator.udp.rate_hz", "a number in [1, 10000] (Hz, frames per second)",
+     1.0, 10000.0, False, None, {}, LOOP_10KHZ),
+    ("telemetry.rate_hz", "a number in [0.1, 10000] (Hz)", 0.1, 10000.0, False, None, {},
+     LOOP_10KHZ),
+    ("safety.max_consecutive_slips", "an integer in [1, 1000000000]", 1, 10**9),
+]
+
+
+def _bound_cases():
+    for case in BOUNDS:
+        key, expected, low, high, *rest = case
+        low_open, shape, also_low, also_high = (rest + [False, None, {}, {}][len(rest):])
+        shape = shape or (lambda v: v)
+        integer = isinstance(low, int)
+        out_low = low if low_open else (low - 1 if integer else below(low))
+        in_low = above(low) if low_open else low
+        out_high = high + 1 if integer else above(high)
+        yield key, expected, shape(out_low), shape(in_low), also_low, "low"
+        yield key, expected, shape(out_high), shape(high), also_high, "high"
+
+
+BOUND_CASES = [pytest.param(*c, id=f"{c[0]}-{c[5]}") for c in _bound_cases()]
+
+
+@pytest.mark.parametrize("key, expected, outside, inside, also, end", BOUND_CASES)
+def test_bound_refuses_just_outside(key, expected, outside, inside, also, end):
+    assert errors(text_with(**{key: outside})) == [
+        f"platform.toml: {key}: expected {expected}, got {outside!r}"]
+
+
+@pytest.mark.parametrize("key, expected, outside, inside, also, end", BOUND_CASES)
+def test_bound_accepts_just_inside(key, expected, outside, inside, also, end):
+    cfg = load_with(**also, **{key: inside})
+    got = cfg
+    for p in re.findall(r"[^.\[\]]+", key):
+        got = got[int(p)] if p.isdigit() else getattr(got, p)
+    assert got == (tuple(inside) if isinstance(inside, list) else inside)
+
+
+def test_every_number_of_the_configuration_is_bounded():
+    """Every number and integer of the flight configuration has a lower and an upper
+    bound (a direction's range is the unit-vector check)."""
+    unbounded = []
+
+    def walk(cls, prefix):
+        for f in dataclasses.fields(cls):
+            m = f.metadata
+            key = f"{prefix}{f.name}"
+            if m["kind"] in ("table", "tables"):
+                hint = typing.get_type_hints(cls)[f.name]
+                sub = typing.get_args(hint)[0] if m["kind"] == "tables" else hint
+                walk(sub, key + ".")
+            elif m["kind"] in ("number", "integer", "vector", "integers") \
+                    and key != "thrusters.nozzle.direction":
+                if (m["gt"] is None and m["ge"] is None) or (m["lt"] is None and m["le"] is None):
+                    unbounded.append(key)
+
+    walk(FlightConfig, "")
+    assert unbounded == []
+
+
+def test_guidance_center_bounds():
+    # Inside the bounds the circle check decides (a circle about the corner cannot fit).
+    for outside in ([-5e-324, 1.206], [above(50.0), 1.206]):
+        assert errors(text_with(**{"guidance.center_m": outside})) == [
+            "platform.toml: guidance.center_m: expected a list of 2 numbers, each in "
+            f"[0, 50] (m, table frame), got {outside!r}"]
+    assert errors(text_with(**{"guidance.center_m": [0.0, 1.206]})) == [
+        "platform.toml: guidance.radius_m: expected a circle inside the geofence (table "
+        "3.7 x 2.4 m less 0.2 m), got radius 0.8 m about (0, 1.206)"]
+    cfg = load_with(**{"table.size_m": [50.0, 2.4], "guidance.center_m": [49.0, 1.206]})
+    assert cfg.guidance.center_m == (49.0, 1.206)
+
+
+def test_pose_timeout_bounds():
+    assert errors(text_with(**{"pose.timeout_s": 0.0})) == [
+        "platform.toml: pose.timeout_s: expected a number in (0, 10] (s), got 0.0"]
+    # Just above 0 the one-tick check refuses it.
+    assert errors(text_with(**{"pose.timeout_s": 5e-324})) == [
+        "platform.toml: pose.timeout_s: expected at least one tick (0.002 s), got 4.94066e-324"]
+    assert load_with(**{"pose.timeout_s": 0.002}).pose.timeout_s == 0.002
+
+
+def test_geofence_margin_bounds():
+    assert errors(text_with(**{"safety.geofence_margin_m": above(25.0)})) == [
+        "platform.toml: safety.geofence_margin_m: expected a number in [0, 25] (m), "
+        f"got {above(25.0)!r}"]
+    # 25 m is within the range; on the largest table it is half of it, refused.
+    assert errors(text_with(**{**WIDE_CIRCLE, "safety.geofence_margin_m": 25.0})) == [
+        "platform.toml: safety.geofence_margin_m: expected less than half the table "
+        "(25 m), got 25"]
+    assert load_with(**{"safety.geofence_margin_m": 0.0}).safety.geofence_margin_m == 0.0
+
+
+@pytest.mark.parametrize("rate, cutoff", [(500.0, 251.0), (500.0, above(250.0)),
+                                          (1.0, 0.75), (10000.0, above(5000.0))])
+def test_velocity_cutoff_at_most_half_the_loop_rate(rate, cutoff):
+    also = LOOP_1HZ if rate == 1.0 else {}
+    msgs = errors(text_with(**{**also, "loop.rate_hz": rate,
+                               "estimator.velocity_cutoff_hz": cutoff}))
+    if cutoff > 5000.0:
+        assert msgs == ["platform.toml: estimator.velocity_cutoff_hz: expected a number "
+                        f"in [0.01, 5000] (Hz), got {cutoff!r}"]
+    else:
+        assert msgs == ["platform.toml: estimator.velocity_cutoff_hz: expected at most half "
+                        f"the loop rate (loop.rate_hz / 2 = {rate / 2:g} Hz), got {cutoff!r}"]
+        cfg = load_with(**{**also, "loop.rate_hz": rate,
+                           "estimator.velocity_cutoff_hz": rate / 2})
+        assert cfg.estimator.velocity_cutoff_hz == rate / 2
+
+
+def test_min_time_step_at_most_the_max():
+    assert errors(text_with(**{"pose.min_time_step_s": 0.1, "pose.max_time_step_s": 0.05})) \
+        == ["platform.toml: pose.min_time_step_s: expected at most pose.max_time_step_s "
+            "(0.05 s), got 0.1"]
+    cfg = load_with(**{"pose.min_time_step_s": 0.05, "pose.max_time_step_s": 0.05})
+    assert (cfg.pose.min_time_step_s, cfg.pose.max_time_step_s) == (0.05, 0.05)
+
+
+def _many_nozzles(count: int) -> list[dict]:
+    base = default_data()["thrusters"]["nozzle"]
+    return [dict(base[i % 8], name=f"n{i}") for i in range(count)]
+
+
+def test_at_most_64_nozzles():
+    over = {"actuator.kind": "udp"}      # the GPIO has 26 pins
+    assert len(load_with(**over, **{"thrusters.nozzle": _many_nozzles(64)})
+               .thrusters.nozzle) == 64
+    assert errors(text_with(**over, **{"thrusters.nozzle": _many_nozzles(65)})) == [
+        "platform.toml: thrusters.nozzle: expected at most 64 nozzles (more than any "
+        "platform carries), got 65"]
+
+
+# ----------------------------------------------------------------------------------
+# Every error at once.
+
+FIVE_ERRORS = [
+    ("mass_kg = 17.24", "mass_kg = 17.24\ncolour = \"red\"",
+     "platform.toml: platform.colour: unknown key (expected one of: mass_kg, "
+     "inertia_zz_kgm2, side_m), got 'colour'"),
+    ("slope_acceleration_mps2 = [-0.0003, 0.001]", "",
+     "platform.toml: table.slope_acceleration_mps2: expected a list of 2 numbers, each in "
+     "[-1, 1] (m/s^2), got nothing (the key is missing)"),
+    ("max_thrust_n = 0.25\n\n[[thrusters.nozzle]]\nname = \"+y@+x\"",
+     "max_thrust_n = 1e308\n\n[[thrusters.nozzle]]\nname = \"+y@+x\"",
+     "platform.toml: thrusters.nozzle[3].max_thrust_n: expected a number in [0.001, 100] "
+     "(N), got 1e+308"),
+    ("priority = 80 ", "priority = \"high\" ",
+     "platform.toml: loop.priority: expected an integer in [0, 99], got 'high'"),
+    ("velocity_cutoff_hz = 5.0", "velocity_cutoff_hz = 300.0",
+     "platform.toml: estimator.velocity_cutoff_hz: expected at most half the loop rate "
+     "(loop.rate_hz / 2 = 250 Hz), got 300.0"),
+    ("period_s = 180.0", "period_s = 5e-324",
+     "platform.toml: guidance.period_s: expected a number in [1, 10000000] (s), got 5e-324"),
+    ("duration_s = 180.0", "duration_s = inf",
+     "platform.toml: run.duration_s: expected a number in (0, 86400] (s), got inf"),
+]
+
+
+def five_errors_text() -> str:
+    text = DEFAULT_TEXT
+    # Edited from the last to the first, so that each edit finds its text.
+    for old, new, _ in reversed(FIVE_ERRORS):
+        text = edit(old, new, text=text)
+    return text
+
+
+def test_every_error_of_a_file_at_once_in_file_order():
+    """An unknown key, a missing key, out-of-range values (one in an array of tables),
+    a wrong type and a check across values: all of them, in the order of the file."""
+    with pytest.raises(ConfigError) as e:
+        load_config_text(five_errors_text(), source=SOURCE)
+    expected = [m for _, _, m in FIVE_ERRORS]
+    assert e.value.errors == expected
+    assert str(e.value) == "\n".join(expected)
+    assert str(e.value).split("\n")[0] == expected[0]
+
+
+def test_cli_config_check_prints_every_error(tmp_path, capsys):
+    path = tmp_path / "platform.toml"
+    path.write_text(five_errors_text(), encoding="utf-8")
+    assert flightsw_main(["config", "check", str(path)]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert err == "".join(f"flightsw: {m}\n" for _, _, m in FIVE_ERRORS)
+
+
+def test_errors_in_a_reordered_file_follow_the_file():
+    # [run] before [platform], keys of [platform] reversed.
+    data = default_data()
+    data = {"run": {"duration_s": -1.0},
+            **{k: v for k, v in data.items() if k != "run"}}
+    data["platform"] = {"side_m": -1.0, "inertia_zz_kgm2": -1.0, "mass_kg": -1.0}
+    assert [m.split(":")[1].strip() for m in errors(toml_dumps(data))] == [
+        "run.duration_s", "platform.side_m", "platform.inertia_zz_kgm2", "platform.mass_kg"]
+
+
+def test_checks_across_values_skip_what_was_invalid():
+    # The loop rate is what four checks compare with: only its own error.
+    assert errors(text_with(**{"loop.rate_hz": "fast"})) == [
+        "platform.toml: loop.rate_hz: expected a number in [1, 10000] (Hz), got 'fast'"]
+    # A nozzle without a direction: its error, no layout error; the other checks run.
+    data = default_data()
+    del data["thrusters"]["nozzle"][2]["direction"]
+    data["thrusters"]["nozzle"][5]["name"] = "+x@+y"
+    data["actuator"]["gpio"]["pins"][1] = 7
+    assert errors(toml_dumps(data)) == [
+        "platform.toml: thrusters.nozzle[2].direction: expected a list of 2 numbers "
+        "(unit vector), got nothing (the key is missing)",
+        "platform.toml: thrusters.nozzle[5].name: expected a name not used by another "
+        "nozzle, got '+x@+y'",
+        "platform.toml: actuator.gpio.pins[1]: expected a pin not used by another valve, "
+        "got 7"]
+
+
+def test_every_nozzle_error_at_once():
+    data = default_data()
+    data["thrusters"]["nozzle"][1]["max_thrust_n"] = -1.0
+    data["thrusters"]["nozzle"][3]["direction"] = [0.6, 0.6]
+    data["thrusters"]["nozzle"][6]["colour"] = "red"
+    assert errors(toml_dumps(data)) == [
+        "platform.toml: thrusters.nozzle[1].max_thrust_n: expected a number in "
+        "[0.001, 100] (N), got -1.0",
+        "platform.toml: thrusters.nozzle[3].direction: expected a unit vector (length 1 "
+        "within 0.001), got [0.6, 0.6] (length 0.8485)",
+        "platform.toml: thrusters.nozzle[6].colour: unknown key (expected one of: name, "
+        "position_m, direction, max_thrust_n), got 'colour'"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Item:
+    name: str = config.text()
+    port: int = config.integer(ge=1, le=65535)
+
+
+@dataclasses.dataclass(frozen=True)
+class Head:
+    root: str = config.text()
+
+
+@dataclasses.dataclass(frozen=True)
+class File:
+    head: Head = config.section()
+    item: tuple[Item, ...] = config.sections(default=())
+
+
+def test_build_collects_every_error_for_any_schema():
+    """The daemon's, the ground's and the scenarios' loaders use build: the same."""
+    build = config.build
+    data = {"head": {"root": 5, "x": 1},
+            "item": [{"name": "a", "port": 1}, {"name": 2, "port": 70000}, {"port": 0}]}
+    with pytest.raises(ConfigError) as e:
+        build(File, data, source="g.toml")
+    assert e.value.errors == [
+        "g.toml: head.root: expected a string, got 5",
+        "g.toml: head.x: unknown key (expected one of: root), got 'x'",
+        "g.toml: item[1].name: expected a string, got 2",
+        "g.toml: item[1].port: expected an integer in [1, 65535], got 70000",
+        "g.toml: item[2].port: expected an integer in [1, 65535], got 0",
+        "g.toml: item[2].name: expected a string, got nothing (the key is missing)"]
+    assert build(File, {"head": {"root": "/"}}, source="g.toml") == File(Head("/"), ())
+    with pytest.raises(ConfigError) as e:
+        build(File, [], key="x", source="g.toml")
+    assert e.value.errors == ["g.toml: x: expected a table, got []"]
+
+
+def test_config_error_api():
+    one = ConfigError("a.toml: x: expected 1, got 2")
+    assert one.errors == ["a.toml: x: expected 1, got 2"]
+    assert str(one) == "a.toml: x: expected 1, got 2"
+    two = ConfigError("a.toml: x: expected 1, got 2", "a.toml: y: expected 3, got 4")
+    assert two.errors == ["a.toml: x: expected 1, got 2", "a.toml: y: expected 3, got 4"]
+    assert str(two) == "a.toml: x: expected 1, got 2\na.toml: y: expected 3, got 4"
+    assert isinstance(two, ValueError)
+    back = pickle.loads(pickle.dumps(two))
+    assert type(back) is ConfigError and back.errors == two.errors and str(back) == str(two)
+
+
+# ----------------------------------------------------------------------------------
+# Values Python itself cannot hold.
+
+
+def test_an_integer_too_long_for_python_in_the_text():
+    text = edit("mass_kg = 17.24", "mass_kg = 1" + "0" * 5000)
+    msgs = errors(text)
+    assert len(msgs) == 1
+    assert msgs[0].startswith("platform.toml: expected TOML, got a value Python cannot read: ")
+
+
+@pytest.mark.parametrize("key", ["platform.mass_kg", "safety.max_consecutive_slips",
+                                 "table.size_m"])
+def test_an_integer_too_large_for_a_float_in_the_data(key):
+    cfg = default_config()
+    huge = 10 ** 5000
+    value = [huge, 1.0] if key == "table.size_m" else huge
+    with pytest.raises(ConfigError) as e:
+        with_overrides(cfg, **{key: value})
+    assert len(e.value.errors) == 1
+    if key == "table.size_m":
+        assert e.value.errors[0].startswith("override: table.size_m: expected a list of 2 "
+                                            "numbers, each in [0.5, 50]")
+        assert e.value.errors[0].endswith("got a list holding an integer too long to print")
+    else:
+        assert e.value.errors[0].endswith(f"got an integer of {huge.bit_length()} bits")
+    with pytest.raises(ConfigError) as e:
+        with_overrides(cfg, **{"platform.mass_kg": 10 ** 400})   # too large for a float
+    assert e.value.errors == [f"override: platform.mass_kg: expected a number in [0.1, 1000] "
+                              f"(kg), got {10 ** 400}"]
+
+
+def test_a_file_that_is_not_utf8(tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_bytes(b"schema = 1\n\xff\n")
+    with pytest.raises(ConfigError) as e:
+        load_config(path)
+    assert str(e.value) == ("bad.toml: expected UTF-8 text, got: 'utf-8' codec can't decode "
+                            "byte 0xff in position 11: invalid start byte")
+    assert flightsw_main(["config", "check", str(path)]) == 2
+    assert capsys.readouterr().err == f"flightsw: {e.value}\n"
+
+
+# ----------------------------------------------------------------------------------
+# The run length, held to one bound wherever it comes from.
+
+
+@pytest.mark.parametrize("value", [0, 0.0, -1.0, above(86400.0), math.inf, math.nan, True,
+                                   "60", None, [60.0], 10 ** 400])
+def test_check_duration_refuses(value):
+    with pytest.raises(ConfigError) as e:
+        check_duration(value, "run_start: duration")
+    assert e.value.errors == [f"run_start: duration: expected a number in (0, 86400] (s), "
+                              f"got {value!r}"]
+
+
+@pytest.mark.parametrize("value", [5e-324, 0.002, 180, 86400, 86400.0])
+def test_check_duration_accepts(value):
+    got = check_duration(value, "--duration")
+    assert got == value and type(got) is float
+    assert RUN_DURATION_MAX_S == 86400.0
+    assert check_duration(180.0) == 180.0
+
+
+@pytest.mark.parametrize("arg", ["inf", "nan", "0", "-5", "86400.00000001", "1e308"])
+def test_cli_run_duration_is_held_to_the_run_bound(tmp_path, capsys, arg):
+    path = tmp_path / "platform.toml"
+    path.write_text(DEFAULT_TEXT, encoding="utf-8")
+    assert flightsw_main(["run", "--config", str(path), "--duration", arg,
+                          "--no-realtime", "--no-log"]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert err == (f"flightsw: --duration: expected a number in (0, 86400] (s), "
+                   f"got {float(arg)!r}\n")
