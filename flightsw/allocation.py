@@ -384,7 +384,11 @@ class ThrusterAllocator:
             f[i] = ft[i] + beta * ff[i]
             i += 1
         self._balance(f)
-        thrust, duty, per_n, dmax = self._thrust, self._duty, self._duty_per_n, self._duty_max
+        # (one name a line: a tuple of four or more on the right is built, per tick)
+        thrust = self._thrust
+        duty = self._duty
+        per_n = self._duty_per_n
+        dmax = self._duty_max
         i = 0
         while i < n:
             fi = f[i]

@@ -1,5 +1,11 @@
 """PIPE-3: the tick allocates nothing (tracemalloc) and the GC stays out of a run.
 
+These tests enforce the hot-path rules (flightsw/record.py, "the hot path"): nothing
+made per tick, not even a tuple from a free list (tests/alloc_probe.py empties them, so
+that whatever a tick makes is seen, to the byte, with no slack against an empty
+function); the sensitivity tests show that the probe catches each kind of object a
+tick could make by mistake.
+
 Allocation is deterministic, so it is asserted; time is not.
 """
 
@@ -12,6 +18,7 @@ import tracemalloc
 
 import pytest
 
+from alloc_probe import AllocProbe
 from flightsw.pipeline import Pipeline
 from flightsw.ports import LockstepPoses
 from flightsw.rt import gc_paused
@@ -95,6 +102,83 @@ def test_tick_peak_is_no_higher_than_an_empty_function(cfg, controller):
     assert peak <= base, (peak, base)
     # and the tick did real work in that time
     assert p.values[p.layout.index["pose_accepted"]] == 1800 + N
+
+
+@pytest.mark.parametrize("controller", ["pd", "sac"])
+def test_a_tick_makes_nothing_not_even_a_tuple_with_no_slack(cfg, controller):
+    """The zero-slack probe (tests/alloc_probe.py): every tick's (kept, dropped) bytes
+    no higher than an empty function's, with the free lists of tuples, dicts and
+    lists emptied before each, over 10,000 ticks."""
+    ts, xs, ys, ths = _poses(2000 + N)
+    rows = [array.array("d", (k + 1, ts[k], xs[k], ys[k], ths[k])) for k in range(len(ts))]
+    poses = ReplayPoses(rows)
+    p = Pipeline(cfg, poses, controller=controller)
+    for t in ts[:1800]:
+        p.tick(t)
+    probe = AllocProbe()
+    timed = ts[1800:1800 + N]
+    with gc_paused():
+        base = probe.baseline(timed)
+        seen = probe.run(p.tick, timed)
+    assert AllocProbe.within(seen, base), (sorted(seen)[-3:], sorted(base))
+    assert p.values[p.layout.index["pose_accepted"]] == 1800 + N
+
+
+class _Obj:
+    x = 1.5
+    y = 2.5
+    buf = [0.0] * 4
+
+    def method(self):
+        pass
+
+
+_o = _Obj()
+_ST = __import__("struct").Struct("<dd")
+_B = bytearray(16)
+LEAKS = {
+    "a 2-tuple": lambda t: (_o.x, _o.y),
+    "a 1-tuple": lambda t: (_o.x,),
+    "tuple unpacking of a call": lambda t: divmod(t, 7.0),
+    "a small list": lambda t: [_o.x, _o.y],
+    "an empty list": lambda t: [],
+    "a dict": lambda t: {"t": t},
+    "an int above 256": lambda t: 1000 + int(t),
+    "struct.unpack": lambda t: _ST.unpack_from(_B, 0),
+    "an f-string": lambda t: f"{t}",
+    "a bound method": lambda t: _o.method,
+    "a closure": lambda t: (lambda: t),
+}
+
+
+@pytest.mark.parametrize("leak", LEAKS)
+def test_the_probe_sees_every_kind_of_transient_object(leak):
+    """Mutation testing found that a tuple or a small list made per tick slipped under
+    "peak <= base": each kind of object is caught here, in every call."""
+    fn = LEAKS[leak]
+    args = [float(k) for k in range(300)]
+    probe = AllocProbe()
+    with gc_paused():
+        base = probe.baseline(args)
+        seen = probe.run(fn, args)
+    assert not AllocProbe.within(seen, base), (leak, seen, base)
+    # ... and not by chance: every single call shows it
+    kept = max(k for k, _ in base)
+    dropped = max(d for _, d in base)
+    assert all(k > kept or d > dropped for k, d in seen), (leak, sorted(seen)[:3], base)
+
+
+def test_the_probe_sees_nothing_in_float_arithmetic_on_prepared_buffers():
+    def clean(t):
+        b = _o.buf
+        b[0] = t * 2.0
+        b[1] = b[0] + _o.x
+        b[2] = b[1] if b[1] > b[0] else b[0]
+
+    args = [float(k) for k in range(300)]
+    probe = AllocProbe()
+    with gc_paused():
+        assert AllocProbe.within(probe.run(clean, args), probe.baseline(args))
 
 
 def test_the_harness_sees_one_transient_object(cfg):
