@@ -100,6 +100,9 @@ def cmd_run(args) -> int:
 
     if args.duration is not None:     # the bound of run.duration_s
         args.duration = check_duration(args.duration, "--duration")
+    if not 0.1 <= args.lockstep_timeout <= 600.0:
+        raise ConfigError(f"--lockstep-timeout: expected seconds in [0.1, 600], got "
+                          f"{args.lockstep_timeout!r}")
     cfg = load_config(args.config)
     if args.actuator:
         cfg = with_overrides(cfg, **{"actuator.kind": args.actuator})
@@ -230,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
                 "log": cmd_log, "config": cmd_config, "daemon": cmd_daemon,
                 "selftest": cmd_selftest}[args.command](args)
     except ConfigError as exc:
-        print(f"flightsw: {exc}", file=sys.stderr)
+        for line in str(exc).splitlines() or [""]:    # every error, each on its line
+            print(f"flightsw: {line}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -98,8 +98,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from . import __version__
-from .config import (ConfigError, build, choice, flag, integer, load_config_text, number,
-                     read_toml, section, text)
+from .config import (RUN_DURATION_MAX_S, ConfigError, build, choice, flag, integer,
+                     load_config_text, number, read_toml, section, text)
 from .link import MAX_FRAME, LinkError, read_key, server_handshake
 from .releases import ReleaseError, Releases
 from .sdnotify import until_stopped
@@ -111,7 +111,7 @@ log = logging.getLogger("flightsw.daemon")
 
 RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,95}")
 CHUNK = 256 * 1024
-MAX_DURATION_S = 86400.0          # a run's duration, s (as run.duration_s)
+MAX_DURATION_S = RUN_DURATION_MAX_S   # a run's duration, s: run.duration_s's bound
 MAX_CONFIG_BYTES = 1 << 20
 MAX_UPLOADS = 2                   # wheels being received at once
 SUMMARY_MAX = 1 << 20             # bytes of a child's stdout kept (its JSON summary)

@@ -333,8 +333,13 @@ def test_load_scenarios_missing_file(tmp_path):
         id="negative-noise"),
     pytest.param(
         '[[scenario]]\nname = "x"\nbase = "nominal"\nperturbation = { period_s = 5.0 }\n',
+        # every missing key at once, one line each (flightsw.config reports all)
         "bad.toml: scenario[0].perturbation.amplitude_n: expected a number >= 0 (N), "
-        "got nothing (the key is missing)",
+        "got nothing (the key is missing)\n"
+        "bad.toml: scenario[0].perturbation.bias_n: expected a number (N), got nothing "
+        "(the key is missing)\n"
+        "bad.toml: scenario[0].perturbation.direction_deg: expected a number (deg, "
+        "counter-clockwise from table +x), got nothing (the key is missing)",
         id="incomplete-perturbation"),
     pytest.param(
         '[[scenario]]\nbase = "nominal"\n',

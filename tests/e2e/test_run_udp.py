@@ -206,5 +206,5 @@ def test_a_bad_configuration_is_refused_before_anything_moves(tmp_path):
     p = subprocess.run([sys.executable, "-m", "flightsw", "run", "--config", str(cfg)],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2
-    assert p.stderr == ("flightsw: bad.toml: platform.mass_kg: expected a number > 0 (kg), "
-                        "got -1.0\n")
+    assert p.stderr == ("flightsw: bad.toml: platform.mass_kg: expected a number in "
+                        "[0.1, 1000] (kg), got -1.0\n")
