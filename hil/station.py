@@ -18,7 +18,7 @@ from pathlib import Path
 from flightsw.config import default_config, dumps, with_overrides
 from flightsw.link import new_key
 
-__all__ = ["Station", "Platform", "free_port", "wait_for", "checkout_wheel"]
+__all__ = ["Station", "Platform", "free_port", "wait_for", "readline_within", "checkout_wheel"]
 
 
 def free_port(kind=socket.SOCK_DGRAM) -> int:
@@ -27,6 +27,27 @@ def free_port(kind=socket.SOCK_DGRAM) -> int:
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+def readline_within(proc: subprocess.Popen, timeout: float) -> str:
+    """The next line ``proc`` writes on its stdout, waiting at most ``timeout`` s
+    (AssertionError after that, or if it exits first): a process that never speaks
+    cannot hang its caller."""
+    import select
+
+    deadline = time.monotonic() + timeout
+    fd = proc.stdout.fileno()
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise AssertionError(f"no line from {proc.args[:4]} within {timeout:g} s")
+        ready, _, _ = select.select([fd], [], [], min(left, 0.5))
+        if ready:
+            line = proc.stdout.readline()
+            if not line and proc.poll() is not None:
+                raise AssertionError(f"{proc.args[:4]} exited ({proc.returncode}) "
+                                     f"without a line")
+            return line
 
 
 def wait_for(predicate, timeout=30.0, every=0.05, what="the condition"):
@@ -89,8 +110,8 @@ class Platform:
              "--udp-port", str(self.board_port), "--timing", timing, "--scenario", scenario,
              "--duration", str(duration), "--json", "--start-timeout", "120", *extra],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        p.stdout.readline()               # "hil serve: valves on ..." once it is bound
         self.serves.append(p)
+        readline_within(p, 60.0)          # "hil serve: valves on ..." once it is bound
         return p
 
     def stop(self):

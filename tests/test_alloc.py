@@ -366,7 +366,7 @@ def test_tick_with_udp_poses_and_real_valves_allocates_nothing(cfg, tmp_path):
 
         def gated(i, real=real, gate=gate, waiting=waiting):
             waiting.set()
-            gate.wait()           # the writer thread waits here while we measure
+            gate.wait(60.0)       # the writer thread waits here while we measure (bounded)
             real(i)
 
         log._write_block = gated

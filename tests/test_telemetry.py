@@ -191,7 +191,7 @@ def test_no_allocation_per_tick(tmp_path):
 
     def gated(i):
         waiting.set()
-        gate.wait()
+        gate.wait(60.0)           # (bounded: a failed test must not hang the suite)
         real(i)
 
     w._write_block = gated

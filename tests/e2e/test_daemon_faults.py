@@ -482,7 +482,7 @@ def test_a_daemon_killed_mid_run_recovers_the_run_at_its_restart(tmp_path, valve
         r = start(c, "orphan", valves)
         wait_for(valves.opened, what="the run to fire its valves")
         d.proc.kill()                           # the daemon dies; its child flies on
-        d.proc.wait()
+        d.proc.wait(30)
         c.close()
         assert Path(f"/proc/{r['pid']}").exists()
         # the same configuration, key and root: the daemon restarted

@@ -112,7 +112,7 @@ def test_the_ground_daemon_killed_mid_run(station, wheels):
     run = r["run"]
     time.sleep(0.5)
     station.ground_proc.kill()                        # SIGKILL, mid-run
-    station.ground_proc.wait()
+    station.ground_proc.wait(30)
     time.sleep(2.0)
     station.start_ground()
     meta = wait_for(lambda: _collected(station, run), timeout=120, what="the log collected")
@@ -130,7 +130,7 @@ def test_a_run_that_never_reached_the_platform_ends_failed(station):
     """The link dropped during run_start, before the platform got it: on its next
     start the ground daemon asks the platform, which has no log (code no_log)."""
     station.ground_proc.kill()
-    station.ground_proc.wait()
+    station.ground_proc.wait(30)
     name = "red-20261213T000000Z-pd"
     (station.runs / name).mkdir(parents=True)
     RunRecord(station.runs / name, {

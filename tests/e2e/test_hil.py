@@ -21,6 +21,7 @@ from flightsw.telemetry import read_log
 from hil.benchrun import bench_run
 from hil.runner import run_scenario
 from hil.scenario import PoseNoise, builtin_scenarios
+from hil.station import readline_within
 
 pytestmark = pytest.mark.slow
 
@@ -220,7 +221,7 @@ def test_hil_serve_and_flightsw_run_as_two_commands(tmp_path):
          "--scenario", "perturbation", "--duration", "5", "--timing", "lockstep", "--json",
          "--log", str(tmp_path / "shim.fswlog")], stdout=subprocess.PIPE, text=True)
     try:
-        first = serve.stdout.readline()            # it says where the valves are expected
+        first = readline_within(serve, 60.0)       # it says where the valves are expected
         assert f"udp 127.0.0.1:{board_port}" in first and f"127.0.0.1:{pose_port}" in first
         fly = subprocess.run([sys.executable, "-m", "flightsw", "run", "--config", str(path),
                               "--clock", "lockstep", "--duration", "5", "--no-log", "--json",
