@@ -184,27 +184,41 @@ def format_bench(r: dict) -> str:
 
 
 
-def run_loop_bench(cfg: FlightConfig, seconds: float, realtime: bool = True) -> dict:
+def run_loop_bench(cfg: FlightConfig, seconds: float, realtime: bool = True,
+                   watchdog: bool = True) -> dict:
     """The scheduler alone at ``loop.rate_hz`` for ``seconds``: an empty tick, so what
-    is measured is the wake-up lateness the platform gives the loop."""
+    is measured is the wake-up lateness the platform gives the loop. With ``watchdog``
+    (as every flight has), the tick watchdog's thread runs beside it and watches each
+    tick (its cost on the lateness is what ``--no-watchdog`` compares)."""
     from .clock import MonotonicClock
     from .rtsetup import restore, setup_realtime, summary
     from .scheduler import RateLoop
+    from .watchdog import TickWatchdog
 
     rate = cfg.loop.rate_hz
     n = int(seconds * rate)
     loop = RateLoop(MonotonicClock(), rate, cfg.loop.busy_wait_us * 1e-6, capacity=n + 10)
     left = [n]
+    wd = TickWatchdog(cfg.loop.watchdog_s, lambda: None) if watchdog else None
+    begin = wd.begin if wd else (lambda: None)
+    end = wd.end if wd else (lambda: None)
 
     def tick(t, late):
+        begin()
         left[0] -= 1
+        end()
         return left[0] > 0
 
     steps = setup_realtime(cfg.loop) if realtime else []
+    if wd:
+        wd.interrupt = False
+        wd.start()
     try:
         with gc_paused():
             loop.run(tick)
     finally:
+        if wd:
+            wd.stop()
         if realtime:
             restore()
     s = loop.stats()
@@ -212,6 +226,7 @@ def run_loop_bench(cfg: FlightConfig, seconds: float, realtime: bool = True) -> 
             "lateness_p50_us": s["lateness_p50_us"], "lateness_p99_us": s["lateness_p99_us"],
             "lateness_p999_us": s["lateness_p999_us"], "lateness_max_us": s["lateness_max_us"],
             "busy_wait_us": cfg.loop.busy_wait_us, "realtime": summary(steps),
+            "watchdog": watchdog, "watchdog_tripped": bool(wd and wd.tripped),
             "python": platform.python_version(), "machine": platform.machine()}
 
 
@@ -225,7 +240,10 @@ def format_loop_bench(r: dict) -> str:
         f"p99.9 {r['lateness_p999_us']:.1f} us, max {r['lateness_max_us']:.1f} us; "
         f"{r['slips']} slips",
         f"real-time set-up in effect: {', '.join(on) or 'none'}; "
-        f"not: {', '.join(off) or 'none'}",
+        f"not: {', '.join(off) or 'none'}; tick watchdog "
+        f"{'on' if r.get('watchdog') else 'off'}"
+        + (" (it tripped: a tick ran past loop.watchdog_s)" if r.get("watchdog_tripped")
+           else ""),
     ])
 
 

@@ -64,6 +64,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="measure the scheduler alone at loop.rate_hz: wake-up lateness")
     b.add_argument("--seconds", type=float, default=10.0, help="with --loop: how long (default 10)")
     b.add_argument("--no-realtime", action="store_true", help="with --loop: skip the real-time set-up")
+    b.add_argument("--no-watchdog", action="store_true",
+                   help="with --loop: without the tick watchdog's thread (to compare)")
     b.add_argument("--watchdog", action="store_true",
                    help="measure the tick watchdog: stuck ticks injected, time to valves closed")
     b.add_argument("--trips", type=int, default=20,
@@ -143,7 +145,7 @@ def cmd_bench(args) -> int:
         if not args.seconds > 0:
             raise ConfigError(f"--seconds: expected a number > 0, got {args.seconds!r}")
         result = run_loop_bench(load_config(args.config), args.seconds,
-                                realtime=not args.no_realtime)
+                                realtime=not args.no_realtime, watchdog=not args.no_watchdog)
         print(json.dumps(result, indent=2) if args.json else format_loop_bench(result))
         return 0
     if args.ticks < 20_000:
