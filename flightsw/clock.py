@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import time
 
-__all__ = ["MonotonicClock", "VirtualClock", "ClockError"]
+__all__ = ["MonotonicClock", "VirtualClock", "ClockError", "LockstepClock"]
+
+_MAX_DROPS = 1024      # repeated (earlier) poses a lockstep wait takes off at most
 
 
 class ClockError(ValueError):
@@ -117,6 +119,7 @@ class LockstepClock:
 
     def sleep_until(self, deadline: float) -> None:
         sock = self._sock
+        drops = 0
         while True:
             try:
                 n = sock.recv_into(self._buf, 64, self._peek_flags)
@@ -126,10 +129,17 @@ class LockstepClock:
                 return
             if n == 56:
                 t = self._time[0]
-                if t < deadline - 1e-9:       # an earlier time: a repeat, drop it
-                    sock.recv_into(self._buf, 64)
+                if t < deadline - 1e-9 and drops < _MAX_DROPS:   # an earlier time: a
+                    sock.recv_into(self._buf, 64)                 # repeat, drop it
                     self.dropped += 1
+                    drops += 1
                     continue
+                if t < deadline - 1e-9:
+                    # a flood of old packets: time moves on to the deadline, and the
+                    # pose source judges what waits (bounded, like everything here)
+                    if deadline > self._t:
+                        self._t = deadline
+                    return
                 if t > self._t:
                     self._t = t
                 if self._source is not None:
