@@ -199,6 +199,7 @@ class Bench:
         self.installs: list[dict] = []
         self.violations: list[str] = []
         self.uploads: dict[str, Upload] = {}
+        self.kept: list[str] = []          # ended runs whose folders stay, oldest first
         self.spawn_failed: list[bool] = []
         fork = random.Random(SEED + 1)
 
@@ -274,9 +275,12 @@ class Bench:
         d._keep_exit(run.name, info)
         self.exits[run.name] = info
         d.run = None
-        if rng.random() < 0.7:             # its folder cleared: the name may come back
-            shutil.rmtree(self.runs / run.name)
-            self.exits.pop(run.name)
+        self.kept.append(run.name)
+        if rng.random() < 0.7 or len(self.kept) > 6:     # a folder cleared: its name free
+            gone = self.kept.pop(-1 if self.kept[-1] == run.name and len(self.kept) <= 6
+                                else 0)
+            shutil.rmtree(self.runs / gone)
+            self.exits.pop(gone)
 
     def close(self) -> None:
         d = self.daemon
@@ -440,7 +444,8 @@ def valid(cmd: str, rng: random.Random, bench: Bench, deep: bool = False) -> tup
         req["upload"] = rng.choice(live) if live and rng.random() < 0.9 else \
             rng.randbytes(8).hex()
     elif cmd == "run_start":
-        free = [n for n in POOL if not os.path.lexists(bench.runs / n)]
+        taken = set(bench.kept) | ({bench.daemon.run.name} if bench.daemon.run else set())
+        free = [n for n in POOL if n not in taken]
         req["run"] = rng.choice(free) if free and rng.random() < 0.7 else run_name(rng, bench)
         req["config"], note["good_config"] = config_text(rng, deep)
         for k, v in (("controller", lambda: rng.choice(["pd", "sac"])),
@@ -591,7 +596,7 @@ class Case:
                     d._deliver_abort(d.run)
                 elif r < 0.25:
                     d.run.on_status(b"E")
-                elif r < 0.45:
+                elif r < 0.35:
                     b.end_run(rng)
             if rng.random() < 0.01:
                 b.swap_b()
