@@ -11,9 +11,10 @@ Three passes after a warm-up:
 2. the same stages called one by one from ``Pipeline.stages`` with a timestamp
    between each (per-stage medians and p99; their sum exceeds the whole tick by the
    timer calls);
-3. tracemalloc: for every tick, the peak of traced memory above what was traced
-   when the tick began, less the same for an empty function; averaged over ticks
-   (``alloc_bytes_per_tick``, 0 when the tick allocates nothing).
+3. allocation, with flightsw.allocprobe (tracemalloc, with the free lists of
+   tuples, dicts and lists emptied before every tick, so that even a tuple made and
+   dropped shows): the most any tick made beyond an empty function measured the same
+   way (``alloc_bytes_per_tick``, 0 when the tick allocates nothing).
 
 Figures are measured, never asserted: tests check the shape of the output only.
 """
@@ -24,10 +25,10 @@ import array
 import math
 import platform
 import time
-import tracemalloc
 
 import numpy as np
 
+from .allocprobe import AllocProbe, excess_bytes
 from .config import FlightConfig
 from .pipeline import Pipeline
 from .ports import LockstepPoses
@@ -105,37 +106,26 @@ def run_bench(cfg: FlightConfig, controller: str | None = None, ticks: int = 50_
                 a = b
                 i += 1
 
-    # 3. Allocation, against an empty function.
-    def empty(t):
-        pass
-
-    def traced(fn, start: int) -> float:
-        acc = 0
-        get = tracemalloc.get_traced_memory
-        reset = tracemalloc.reset_peak
-        for k in range(start - 100, start):   # settle under tracing first
-            put(k + 1, ts[k], xs[k], ys[k], ths[k])
-            fn(ts[k])
-        for k in range(start, start + alloc_ticks):
-            put(k + 1, ts[k], xs[k], ys[k], ths[k])
-            t = ts[k]
-            reset()
-            cur0 = get()[0]
-            fn(t)
-            acc += get()[1] - cur0
-        return acc / alloc_ticks
-
+    # 3. Allocation, against an empty function, under the probe.
     pipe.reset()
-    for k in range(warmup - 100):
+    for k in range(warmup):
         put(k + 1, ts[k], xs[k], ys[k], ths[k])
         tick(ts[k])
-    tracemalloc.start()
-    try:
-        with gc_paused():
-            base = traced(empty, warmup)
-            pipe_bytes = traced(tick, warmup)
-    finally:
-        tracemalloc.stop()
+    ks = list(range(warmup, warmup + alloc_ticks))
+    feed = [(k + 1, ts[k], xs[k], ys[k], ths[k]) for k in ks]
+
+    def fed_tick(row):
+        put(row[0], row[1], row[2], row[3], row[4])
+        tick(row[1])
+
+    def fed_empty(row):
+        put(row[0], row[1], row[2], row[3], row[4])
+
+    probe = AllocProbe()
+    with gc_paused():
+        base = probe.run(fed_empty, feed)
+        seen = probe.run(fed_tick, feed)
+    pipe_bytes = excess_bytes(seen, base)
 
     med, p99, mx = _stats_us(whole)
     stages = {}
@@ -151,7 +141,7 @@ def run_bench(cfg: FlightConfig, controller: str | None = None, ticks: int = 50_
         "tick_median_us": round(med, 3),
         "tick_p99_us": round(p99, 3),
         "tick_max_us": round(mx, 3),
-        "alloc_bytes_per_tick": round(max(0.0, pipe_bytes - base), 3),
+        "alloc_bytes_per_tick": pipe_bytes,
         "alloc_ticks": alloc_ticks,
         "stages": stages,
         "stages_p99": stages_p99,
@@ -177,8 +167,8 @@ def format_bench(r: dict) -> str:
         f"{'tick':<12}{r['tick_median_us']:>11.2f}{r['tick_p99_us']:>10.2f}"
         f"   max {r['tick_max_us']:.1f} us, budget {r['budget_us']:g} us",
         "",
-        f"allocated per tick: {r['alloc_bytes_per_tick']:g} bytes "
-        f"(tracemalloc over {r['alloc_ticks']} ticks, against an empty function)",
+        f"allocated per tick: {r['alloc_bytes_per_tick']:g} bytes at most "
+        f"(over {r['alloc_ticks']} ticks, free lists emptied, against an empty function)",
     ]
     return "\n".join(lines)
 

@@ -1,7 +1,7 @@
 """PIPE-3: the tick allocates nothing (tracemalloc) and the GC stays out of a run.
 
 These tests enforce the hot-path rules (flightsw/record.py, "the hot path"): nothing
-made per tick, not even a tuple from a free list (tests/alloc_probe.py empties them, so
+made per tick, not even a tuple from a free list (flightsw/allocprobe.py empties them, so
 that whatever a tick makes is seen, to the byte, with no slack against an empty
 function); the sensitivity tests show that the probe catches each kind of object a
 tick could make by mistake.
@@ -18,7 +18,7 @@ import tracemalloc
 
 import pytest
 
-from alloc_probe import AllocProbe
+from flightsw.allocprobe import AllocProbe
 from flightsw.pipeline import Pipeline
 from flightsw.ports import LockstepPoses
 from flightsw.rt import gc_paused
@@ -106,7 +106,7 @@ def test_tick_peak_is_no_higher_than_an_empty_function(cfg, controller):
 
 @pytest.mark.parametrize("controller", ["pd", "sac"])
 def test_a_tick_makes_nothing_not_even_a_tuple_with_no_slack(cfg, controller):
-    """The zero-slack probe (tests/alloc_probe.py): every tick's (kept, dropped) bytes
+    """The zero-slack probe (flightsw/allocprobe.py): every tick's (kept, dropped) bytes
     no higher than an empty function's, with the free lists of tuples, dicts and
     lists emptied before each, over 10,000 ticks."""
     ts, xs, ys, ths = _poses(2000 + N)

@@ -1,5 +1,6 @@
 """A probe that sees every object a call makes, with no slack: the hot-path rule "the
-tick allocates nothing" checked to the byte (tests/test_alloc.py).
+tick allocates nothing" checked to the byte (``flightsw bench``, ``flightsw selftest``,
+tests/test_alloc.py). Off the hot path: it costs some 10 us a call.
 
 Why tracemalloc alone is not enough: CPython keeps free lists of small tuples, lists,
 dicts (and floats). A tuple made and dropped inside a tick is taken from its free list
@@ -32,7 +33,7 @@ from __future__ import annotations
 
 import tracemalloc
 
-__all__ = ["AllocProbe"]
+__all__ = ["AllocProbe", "excess_bytes"]
 
 _PROTOS = [[None] * n for n in range(21)]
 _TWO = _PROTOS[2]
@@ -125,3 +126,11 @@ class AllocProbe:
 
 def _empty(a) -> None:
     pass
+
+
+def excess_bytes(seen, base) -> int:
+    """The most any call of ``seen`` made beyond the harness (kept plus dropped bytes
+    above ``base``'s highest): 0 for a call that makes nothing."""
+    kept = max(k for k, _ in base)
+    dropped = max(d for _, d in base)
+    return max((max(0, k - kept) + max(0, d - dropped) for k, d in seen), default=0)
