@@ -189,7 +189,9 @@ def run_loop_bench(cfg: FlightConfig, seconds: float, realtime: bool = True,
     n = int(seconds * rate)
     loop = RateLoop(MonotonicClock(), rate, cfg.loop.busy_wait_us * 1e-6, capacity=n + 10)
     left = [n]
-    wd = TickWatchdog(cfg.loop.watchdog_s, lambda: None) if watchdog else None
+    wd = TickWatchdog(cfg.loop.watchdog_s, lambda: None,
+                      priority=min(99, cfg.loop.priority + 1) if realtime and cfg.loop.priority
+                      else 0) if watchdog else None
     begin = wd.begin if wd else (lambda: None)
     end = wd.end if wd else (lambda: None)
 

@@ -292,12 +292,15 @@ class LoopConfig:
     # cores, so spinning is off by default).
     busy_wait_us: float = number("us", ge=0, le=1000)
     # Real-time set-up, each step skipped with a warning where not permitted:
-    priority: int = integer(ge=0, le=99, doc="SCHED_FIFO priority, 0: do not ask")
+    # (at most 98: the tick watchdog's thread runs one above the loop, to preempt it)
+    priority: int = integer(ge=0, le=98, doc="SCHED_FIFO priority, 0: do not ask")
     cpu: int = integer(ge=-1, le=1023, doc="CPU to pin the loop to, -1: any")
     lock_memory: bool = flag()
     # A tick still running after this long is stuck: a watchdog thread closes every
     # valve and the run ends in SAFE with the "watchdog" fault (flightsw.watchdog).
-    watchdog_s: float = number("s", ge=0.002, le=10.0, default=0.02)
+    # (at most 0.1 s: a watchdog that lets a stuck tick hold the valves for seconds
+    # guards nothing)
+    watchdog_s: float = number("s", ge=0.002, le=0.1, default=0.02)
 
 
 @dataclass(frozen=True)

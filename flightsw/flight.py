@@ -135,8 +135,12 @@ class Flight:
         self.status_fd = status_fd
         if status_fd >= 0:
             os.set_blocking(status_fd, False)     # a report never stops the loop
+        # The watchdog's thread runs above the loop's SCHED_FIFO priority, when the loop
+        # asks for one (and is allowed it): it must preempt a stuck loop on one CPU.
+        wd_priority = min(99, cfg.loop.priority + 1) if realtime and cfg.loop.priority else 0
         self.watchdog = TickWatchdog(cfg.loop.watchdog_s, self.actuator.close,
-                                     self._on_watchdog, heartbeat_fd=status_fd)
+                                     self._on_watchdog, heartbeat_fd=status_fd,
+                                     priority=wd_priority)
         self._wd_begin = self.watchdog.begin
         self._wd_end = self.watchdog.end
         idx = self.pipeline.layout.index

@@ -28,7 +28,7 @@ On the PWM board, its own 2 s watchdog closes them as well.
 Measured by ``flightsw bench --watchdog`` (stuck ticks injected, the actuator closed
 from the watchdog thread): see README, "Safety".
 
-Requirements (tests/test_watchdog.py, tests/e2e/test_watchdog.py): WD-1 a tick stuck
+Requirements (tests/test_watchdog.py, tests/e2e/test_watchdog_gpio.py): WD-1 a tick stuck
 past the timeout closes every valve and ends the run in SAFE with the watchdog fault,
 on the GPIO path too, with the process still answering SIGTERM; WD-2 a tick that ends
 in time never trips it; WD-3 it trips once per run and says where the loop was stuck.
@@ -63,13 +63,20 @@ class TickWatchdog:
     """
 
     def __init__(self, timeout_s: float, close, on_trip=None, *, heartbeat_fd: int = -1,
-                 heartbeat_s: float = 0.1, poll_s: float | None = None):
+                 heartbeat_s: float = 0.1, poll_s: float | None = None,
+                 priority: int = 0):
         self.timeout = float(timeout_s)
         self.poll = poll_s if poll_s is not None else min(0.05, max(0.001, timeout_s / 4))
         self._close = close
         self._on_trip = on_trip
         self._hb_fd = heartbeat_fd
         self._hb_every = heartbeat_s
+        # SCHED_FIFO priority of the watchdog's thread (0: as it comes). Above the
+        # loop's: on a single CPU a loop stuck at SCHED_FIFO would otherwise never let
+        # it run (the kernel's real-time throttling gave it 5 %: a 20 ms watchdog
+        # tripped after 950 ms).
+        self.priority = priority
+        self.priority_set: str | None = None
         self._now = time.monotonic
         self._began = 0.0        # monotonic start of the tick in progress; 0: none
         self._stop = False
@@ -118,10 +125,17 @@ class TickWatchdog:
         self._thread = None
 
     def _run(self) -> None:
+        if self.priority > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+                self.priority_set = f"SCHED_FIFO {self.priority}"
+            except (OSError, AttributeError) as exc:
+                self.priority_set = f"not set ({exc})"
         sleep = time.sleep
         now = self._now
         poll = self.poll
         timeout = self.timeout
+        beat_every = self._hb_every
         next_beat = 0.0
         while not self._stop:
             sleep(poll)
@@ -131,8 +145,11 @@ class TickWatchdog:
                 if not self.tripped:
                     self._trip(t - began)
                 continue            # stuck: no heartbeat, whatever else happens
-            if self._hb_fd >= 0 and t >= next_beat:
-                next_beat = t + self._hb_every
+            # A beat says "no tick has been running for long": a tick in progress for
+            # longer than a beat's interval withholds it, whatever the timeout.
+            if self._hb_fd >= 0 and t >= next_beat and (
+                    began == 0.0 or t - began <= beat_every):
+                next_beat = t + beat_every
                 self._beat()
 
     def _beat(self) -> None:
@@ -172,4 +189,5 @@ class TickWatchdog:
                 "stuck_s": None if self.stuck_s is None else round(self.stuck_s, 6),
                 "where": self.where,
                 "close_s": None if self.close_s is None else round(self.close_s, 6),
-                "close_error": self.close_error, "heartbeats": self.heartbeats}
+                "close_error": self.close_error, "heartbeats": self.heartbeats,
+                "priority": self.priority_set}

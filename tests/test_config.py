@@ -946,6 +946,8 @@ BOUNDS = [
     ("telemetry.rate_hz", "a number in [0.1, 10000] (Hz)", 0.1, 10000.0, False, None, {},
      LOOP_10KHZ),
     ("safety.max_consecutive_slips", "an integer in [1, 1000000000]", 1, 10**9),
+    ("loop.watchdog_s", "a number in [0.002, 0.1] (s)", 0.002, 0.1),
+    ("loop.priority", "an integer in [0, 98]", 0, 98),
 ]
 
 
@@ -1089,7 +1091,7 @@ FIVE_ERRORS = [
      "platform.toml: thrusters.nozzle[3].max_thrust_n: expected a number in [0.001, 100] "
      "(N), got 1e+308"),
     ("priority = 80 ", "priority = \"high\" ",
-     "platform.toml: loop.priority: expected an integer in [0, 99], got 'high'"),
+     "platform.toml: loop.priority: expected an integer in [0, 98], got 'high'"),
     ("velocity_cutoff_hz = 5.0", "velocity_cutoff_hz = 300.0",
      "platform.toml: estimator.velocity_cutoff_hz: expected at most half the loop rate "
      "(loop.rate_hz / 2 = 250 Hz), got 300.0"),

@@ -104,13 +104,13 @@ def test_a_stuck_tick_closes_the_valves_from_the_watchdog_thread_and_ends_safe(c
 
 
 def test_a_slow_tick_that_ends_in_time_does_not_trip_it(cfg):
-    c = with_overrides(cfg, **{"loop.watchdog_s": 0.5, "safety.max_consecutive_slips": 10**6})
-    poses = Poses(stuck_at=20, how="spin", stuck_s=0.1)       # 100 ms of a 500 ms budget
+    c = with_overrides(cfg, **{"loop.watchdog_s": 0.1, "safety.max_consecutive_slips": 10**6})
+    poses = Poses(stuck_at=20, how="spin", stuck_s=0.03)      # 30 ms of a 100 ms budget
     f, valves, s = fly(c, poses, duration_s=0.2)
     assert poses.unstuck
     assert s["ended"] and s["faults"] == []
     assert s["watchdog"]["tripped"] is False and s["watchdog"]["stuck_s"] is None
-    assert s["longest_tick_us"] >= 100_000
+    assert s["longest_tick_us"] >= 30_000
     assert [name for _, name in valves.closed] == ["MainThread"]
 
 

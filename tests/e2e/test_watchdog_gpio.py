@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -33,8 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # tests/, for gpi
 
 from flightsw.wire import pack_pose  # noqa: E402
 
-from gpio_kit import (AIR_GPIO, VALVE_GPIOS, close_sequence, is_low, last_call,  # noqa: E402
-                      open_calls, read_log)
+from gpio_kit import (AIR_GPIO, REPO, VALVE_GPIOS, close_sequence, is_low,  # noqa: E402
+                      last_call, open_calls, read_log)
 from test_gpio_signals import PoseSender, setup, start_run, stop, wait_for_open_valve  # noqa: E402,F401
 
 WEDGE = Path(__file__).resolve().parent / "wedge"
@@ -126,3 +128,37 @@ def test_a_stuck_tick_closes_every_gpio_valve_within_the_watchdog_time(setup):
         assert last_call(calls, g) == ("gpio_write", g, 0), g
     assert last_call(calls, AIR_GPIO) == ("gpio_write", AIR_GPIO, 0)
     assert math.isfinite(wd["close_s"])
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("taskset") is None,
+                    reason="SCHED_FIFO for the loop needs root; pinning needs taskset")
+def test_on_a_single_cpu_the_watchdog_preempts_a_stuck_loop_at_sched_fifo(setup):
+    """The review's case: on one CPU a loop stuck at SCHED_FIFO 80 let its watchdog
+    thread (then at the normal policy) run only in the kernel's real-time throttling
+    window, so a 20 ms watchdog tripped after 950 ms. Its thread runs one priority
+    above the loop now."""
+    env = dict(setup["env"])
+    env["PYTHONPATH"] = f"{WEDGE}:{env['PYTHONPATH']}"
+    env["FSW_TEST_STUCK_AFTER"] = "600"
+    proc = subprocess.Popen(
+        ["taskset", "-c", "0", sys.executable, "-m", "flightsw", "run", "--config",
+         str(setup["config"]), "--duration", "60", "--no-log", "--json", "--controller",
+         "pd"], cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True)
+    try:
+        with PoseSender(setup["pose_port"]):
+            out, err = proc.communicate(timeout=60)
+    finally:
+        stop(proc)
+    s = json.loads(out)
+    if not s["realtime"]["sched_fifo"]["ok"]:
+        pytest.skip(f"SCHED_FIFO refused here: {s['realtime']['sched_fifo']['detail']}")
+    wd = s["watchdog"]
+    print(f"one CPU, SCHED_FIFO: tripped after {wd['stuck_s'] * 1000:.1f} ms "
+          f"({wd['priority']})")
+    assert s["faults"] == ["watchdog"]
+    assert wd["priority"] == "SCHED_FIFO 81"
+    assert wd["stuck_s"] < 5 * wd["timeout_s"], wd      # the defect: 0.95 s
+    calls = read_log(setup["log"])
+    for g in VALVE_GPIOS:
+        assert last_call(calls, g) == ("gpio_write", g, 0), g
