@@ -129,6 +129,8 @@ class LockstepClock:
                 return
             if n == 56:
                 t = self._time[0]
+                if not t - t == 0.0:           # NaN or infinite: no time at all (the
+                    t = deadline               # pose source refuses the packet itself)
                 if t < deadline - 1e-9 and drops < _MAX_DROPS:   # an earlier time: a
                     sock.recv_into(self._buf, 64)                 # repeat, drop it
                     self.dropped += 1

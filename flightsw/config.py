@@ -65,6 +65,8 @@ __all__ = [
     "PoseConfig",
     "PoseLimits",
     "CAPTURE_TIME_MAX_S",
+    "JUMP_SLACK_M",
+    "JUMP_SLACK_RAD",
     "RUN_DURATION_MAX_S",
     "check_duration",
     "GpioConfig",
@@ -438,6 +440,13 @@ class PoseConfig:
     # restarts (or a clock that steps) is followed again after a few consistent
     # packets, so one implausible packet never locks the real sender out.
     max_sequence_gap: int = integer(ge=1, le=1 << 31, default=1000)
+    # ... and a pose further from the last accepted one than this speed and this rate
+    # allow over their capture-time step (plus 5 cm and 0.1 rad for noise): a glitch
+    # (a marker swapped, a body briefly mistaken for another) is not the platform
+    # moving. A jump that stays is followed like a new stream. The platform moves at
+    # a few cm/s and turns at a few deg/s; it cannot reach these.
+    max_speed_mps: float = number("m/s", gt=0, le=100, default=2.0)
+    max_rate_radps: float = number("rad/s", gt=0, le=1000, default=10.0)
 
 
 @dataclass(frozen=True)
@@ -541,6 +550,9 @@ class FlightConfig:
 # Capture times are seconds on the relay's clock (CLOCK_REALTIME: about 1.8e9 today)
 # or the simulator's (from 0): anything outside [0, 1e10] s (year 2286) is no clock.
 CAPTURE_TIME_MAX_S = 1e10
+# What noise may add to a step between two poses, beyond the speed and rate limits.
+JUMP_SLACK_M = 0.05
+JUMP_SLACK_RAD = 0.1
 
 
 @dataclass(frozen=True)
@@ -548,8 +560,10 @@ class PoseLimits:
     """What a plausible pose is: position (m, table frame) within the table's extent
     and ``pose.table_margin_m``, ``|theta| <= theta_max`` (rad), a capture time (s) in
     ``[0, time_max]`` and from ``time_step_min`` to ``time_step_max`` after the last
-    accepted one, a sequence number at most ``sequence_gap_max`` past it. Without a table size the
-    position is not bounded (a pose source tested on its own)."""
+    accepted one, a sequence number at most ``sequence_gap_max`` past it, a position
+    and an attitude within ``speed_max`` (m/s) and ``rate_max`` (rad/s) of the last
+    accepted over the time step, plus ``JUMP_SLACK_M`` and ``JUMP_SLACK_RAD``. Without
+    a table size the position is not bounded (a pose source tested on its own)."""
 
     x_min: float
     x_max: float
@@ -560,6 +574,8 @@ class PoseLimits:
     time_step_min: float
     time_step_max: float
     sequence_gap_max: float
+    speed_max: float = float("inf")
+    rate_max: float = float("inf")
 
     @classmethod
     def of(cls, pose: PoseConfig, table_size_m=None) -> "PoseLimits":
@@ -570,7 +586,8 @@ class PoseLimits:
             m = pose.table_margin_m
             x0, x1, y0, y1 = -m, table_size_m[0] + m, -m, table_size_m[1] + m
         return cls(x0, x1, y0, y1, pose.max_abs_theta_rad, CAPTURE_TIME_MAX_S,
-                   pose.min_time_step_s, pose.max_time_step_s, float(pose.max_sequence_gap))
+                   pose.min_time_step_s, pose.max_time_step_s, float(pose.max_sequence_gap),
+                   pose.max_speed_mps, pose.max_rate_radps)
 
 
 # ----------------------------------------------------------------------------------

@@ -17,8 +17,12 @@ controllers see neither a spike nor the bad value:
   (``pose_repeated``);
 - invalid (``pose_invalid``): a non-finite value; a position outside the table and
   its margin or an attitude beyond the bound (:class:`flightsw.config.PoseLimits`);
-  a capture time less than the minimum step or more than the maximum after the
-  last accepted.
+  a sequence number more than the gap bound past the last accepted (so that one
+  absurd sequence number cannot lock every later pose out); a capture time less than
+  the minimum step or more than the maximum after the last accepted; a position or
+  attitude further from the last accepted than the speed and rate bounds allow over
+  that step (a glitch, not the platform moving: it would put metres per second into
+  the derivative gain).
 
 The UDP pose source checks the same at the door and counts each reason apart; these
 checks hold for every source (the simulator's too), so that nothing a source
@@ -42,7 +46,7 @@ from __future__ import annotations
 
 import math
 
-from .config import PoseLimits
+from .config import JUMP_SLACK_M, JUMP_SLACK_RAD, PoseLimits
 from .record import GROUPS, offsets
 
 __all__ = ["Estimator"]
@@ -92,6 +96,10 @@ class Estimator:
         self._t_max = limits.time_max
         self._step_min = limits.time_step_min
         self._step_max = limits.time_step_max
+        self._gap_max = limits.sequence_gap_max
+        self._speed = limits.speed_max
+        self._rate = limits.rate_max
+        self._hypot = math.hypot
         self.reset()
 
     def reset(self) -> None:
@@ -159,14 +167,16 @@ class Estimator:
             self._extrapolate(t)
             return
         dt = tc - self._tc
-        if not self._step_min <= dt <= self._step_max:
-            o[_INVALID] = o[_INVALID] + 1.0
-            self._extrapolate(t)
-            return
         # The step in (-pi, pi]: remainder gives [-pi, pi], and -pi is +pi.
         dth = self._remainder(th - self._th_raw, _TWO_PI)
         if dth == -math.pi:
             dth = math.pi
+        if (seq - self._seq > self._gap_max or not self._step_min <= dt <= self._step_max
+                or self._hypot(x - self._x, y - self._y) > self._speed * dt + JUMP_SLACK_M
+                or abs(dth) > self._rate * dt + JUMP_SLACK_RAD):
+            o[_INVALID] = o[_INVALID] + 1.0
+            self._extrapolate(t)
+            return
         a = 1.0 - self._exp(-self._wc * dt)
         inv = 1.0 / dt
         self._vx = self._vx + a * ((x - self._x) * inv - self._vx)

@@ -19,19 +19,24 @@ when:
 - it does not continue the stream of accepted packets: a sequence number not above
   the last accepted (``rx_old_sequence``) or more than ``pose.max_sequence_gap`` past
   it (``rx_sequence_jump``); a capture time less than ``pose.min_time_step_s`` or
-  more than ``pose.max_time_step_s`` after the last accepted (``rx_time_step``).
+  more than ``pose.max_time_step_s`` after the last accepted (``rx_time_step``); a
+  position or attitude further from the last accepted than ``pose.max_speed_mps`` and
+  ``pose.max_rate_radps`` allow over that step, plus 5 cm and 0.1 rad (``rx_jump``:
+  a glitch of the motion capture, not the platform moving).
 
 Valid packets replaced by a newer one within the same tick are counted as superseded.
 
 **Following a new stream.** A sender that restarts (sequence from 1 again), a clock
-that steps, or a spoofed packet with sequence 2^32 - 1 all break continuity. The
-packets that break it are counted, and the source watches them: when
-:data:`RESYNC_AFTER` of them in a row continue each other (a consistent stream of
-their own) while no packet of the accepted stream arrives, that stream is followed
-from then on (``rx_resynced``) and its first pose is delivered with ``pose_fresh`` =
-2, which the estimator takes as a new anchor. So one implausible packet can never
-lock the real sender out, and a real restart is followed within a few packets; of
-two live streams, the accepted one keeps winning.
+that steps, a pose that jumps and stays there (the motion capture re-identified the
+body), or a spoofed packet with sequence 2^32 - 1 all break continuity. The packets
+that break it are counted, and the source watches them: when :data:`RESYNC_AFTER`
+of them continue each other (a consistent stream of their own) and the accepted
+stream has been silent for :data:`RESYNC_SILENCE` ticks (no packet of it in that
+many polls), that stream is followed from then on (``rx_resynced``) and its first
+pose is delivered with ``pose_fresh`` = 2, which the estimator takes as a new anchor.
+So one implausible packet can never lock the real sender out, a real restart is
+followed within a few packets, and while the accepted stream is alive no other (a
+burst of spoofed packets between two of its packets included) can take its place.
 
 **Reading allocates nothing.** ``ioctl(FIONREAD)`` says whether a datagram is
 waiting (so an empty socket never raises ``BlockingIOError``), ``recv_into`` reads
@@ -75,7 +80,7 @@ import socket
 import struct
 import termios
 
-from .config import PoseConfig, PoseLimits, parse_allow
+from .config import JUMP_SLACK_M, JUMP_SLACK_RAD, PoseConfig, PoseLimits, parse_allow
 from .record import GROUPS
 from .wire import POSE_FLAG_TRACKED, POSE_MAGIC, POSE_SIZE, POSE_VERSION
 
@@ -85,17 +90,20 @@ RX_FIELDS = tuple(f.name for f in GROUPS["rx"])
 _RX = {name: i for i, name in enumerate(RX_FIELDS)}
 (_DATAGRAMS, _ACCEPTED, _SUPERSEDED, _BAD_SIZE, _BAD_MAGIC, _BAD_VERSION, _OTHER_BODY,
  _UNTRACKED, _NON_FINITE, _OLD_SEQUENCE, _STALE, _LOW_QUALITY, _NOT_ALLOWED, _OFF_TABLE,
- _THETA_RANGE, _TIME_STEP, _SEQUENCE_JUMP, _RESYNCED) = (_RX[n] for n in (
+ _THETA_RANGE, _TIME_STEP, _SEQUENCE_JUMP, _RESYNCED, _JUMP) = (_RX[n] for n in (
     "rx_datagrams", "rx_accepted", "rx_superseded", "rx_bad_size", "rx_bad_magic",
     "rx_bad_version", "rx_other_body", "rx_untracked", "rx_non_finite", "rx_old_sequence",
     "rx_stale", "rx_low_quality", "rx_not_allowed", "rx_off_table", "rx_theta_range",
-    "rx_time_step", "rx_sequence_jump", "rx_resynced"))
+    "rx_time_step", "rx_sequence_jump", "rx_resynced", "rx_jump"))
+_TWO_PI = 2.0 * math.pi
 _N_RX = len(RX_FIELDS)
 # The counters that are rejections (their sum is the live frame's rx_rejected).
 REJECT_FIELDS = tuple(n for n in RX_FIELDS if n not in (
     "rx_datagrams", "rx_accepted", "rx_superseded", "rx_resynced"))
 
-RESYNC_AFTER = 5     # consistent packets of a new stream before it is followed
+RESYNC_AFTER = 5     # consistent packets of a new stream before it is followed ...
+RESYNC_SILENCE = 10  # ... and polls (ticks: 20 ms at 500 Hz) the accepted one must be
+                     # silent for: a live stream is never taken over
 _BUF = 512           # the receive buffer
 _READ = 256          # bytes read of a datagram: a pose is 56, "256 or more" is enough
                      # to reject one, and a count of at most 256 is never a new int
@@ -237,6 +245,10 @@ class UdpPoseSource:
         self._step_min = lim.time_step_min
         self._step_max = lim.time_step_max
         self._gap_max = lim.sequence_gap_max
+        self._speed = lim.speed_max
+        self._rate = lim.rate_max
+        self._hypot = math.hypot
+        self._remainder = math.remainder
         self._isfinite = math.isfinite
         self._best = array.array("d", bytes(8 * 6))   # seq, time, x, y, theta, quality
         self.counters = counters if counters is not None else array.array(
@@ -308,10 +320,34 @@ class UdpPoseSource:
         """Forget the accepted stream: the next valid packet starts it."""
         self._last_seq = -1.0
         self._last_tc = 0.0
+        self._last_x = 0.0
+        self._last_y = 0.0
+        self._last_th = 0.0
         self._cand_n = 0
         self._cand_seq = 0.0
         self._cand_tc = 0.0
+        self._cand_x = 0.0
+        self._cand_y = 0.0
+        self._cand_th = 0.0
+        self._silent = 0           # polls without a packet of the accepted stream
         self._resync = False
+
+    def _continues(self, seq: float, tc: float, x: float, y: float, th: float,
+                   seq0: float, tc0: float, x0: float, y0: float, th0: float) -> int:
+        """-1 if (seq, tc, x, y, th) continues the packet (seq0, ...), else the counter
+        of the reason it does not."""
+        ds = seq - seq0
+        if ds <= 0.0:
+            return _OLD_SEQUENCE
+        if ds > self._gap_max:
+            return _SEQUENCE_JUMP
+        dt = tc - tc0
+        if not self._step_min <= dt <= self._step_max:
+            return _TIME_STEP
+        if (self._hypot(x - x0, y - y0) > self._speed * dt + JUMP_SLACK_M
+                or abs(self._remainder(th - th0, _TWO_PI)) > self._rate * dt + JUMP_SLACK_RAD):
+            return _JUMP
+        return -1
 
     def reset(self) -> None:
         """A new run: forget the last sequence number, zero the counts."""
@@ -407,39 +443,39 @@ class UdpPoseSource:
         seq = b[8] + 256.0 * b[9] + 65536.0 * b[10] + 16777216.0 * b[11]
         # Does it continue the accepted stream?
         if self._last_seq >= 0.0:
-            ds = seq - self._last_seq
-            dtc = tc - self._last_tc
-            if ds <= 0.0:
-                reason = _OLD_SEQUENCE
-            elif ds > self._gap_max:
-                reason = _SEQUENCE_JUMP
-            elif not self._step_min <= dtc <= self._step_max:
-                reason = _TIME_STEP
-            else:
-                reason = -1
+            reason = self._continues(seq, tc, x, y, th, self._last_seq, self._last_tc,
+                                     self._last_x, self._last_y, self._last_th)
             if reason >= 0:
                 # Not this stream: does it continue a stream of its own?
-                if (self._cand_n > 0 and 0.0 < seq - self._cand_seq <= self._gap_max
-                        and self._step_min <= tc - self._cand_tc <= self._step_max):
+                if self._cand_n > 0 and self._continues(
+                        seq, tc, x, y, th, self._cand_seq, self._cand_tc, self._cand_x,
+                        self._cand_y, self._cand_th) < 0:
                     self._cand_n += 1
                 else:
                     self._cand_n = 1
                 self._cand_seq = seq
                 self._cand_tc = tc
-                if self._cand_n < RESYNC_AFTER:
+                self._cand_x = x
+                self._cand_y = y
+                self._cand_th = th
+                if self._cand_n < RESYNC_AFTER or self._silent < RESYNC_SILENCE:
                     c[reason] = c[reason] + 1.0
                     return have
-                # RESYNC_AFTER of them in a row and none of ours: follow it.
+                # A consistent stream of its own, and ours silent: follow it.
                 self._cand_n = 0
                 c[_RESYNCED] = c[_RESYNCED] + 1.0
                 self._resync = True
                 self._last_seq = seq
                 self._last_tc = tc
+                self._last_x = x
+                self._last_y = y
+                self._last_th = th
                 if have:
                     c[_SUPERSEDED] = c[_SUPERSEDED] + 1.0
                 have = False                  # what this tick had was the old stream
             else:
                 self._cand_n = 0              # ours is alive: no take-over
+                self._silent = 0
         best = self._best
         if have:
             c[_SUPERSEDED] = c[_SUPERSEDED] + 1.0     # one of the two is superseded
@@ -491,6 +527,8 @@ class UdpPoseSource:
         c = self.counters
         b = self._mv
         have = False
+        if self._silent < RESYNC_SILENCE:       # (counted up to where it matters only:
+            self._silent += 1                   # no int above 256 is ever made)
         if self.steering:
             # The kernel's rejects wait in their own queues; count them every few
             # ticks (system calls saved on most ticks).
@@ -533,6 +571,9 @@ class UdpPoseSource:
         best = self._best
         self._last_seq = best[0]
         self._last_tc = best[1]
+        self._last_x = best[2]
+        self._last_y = best[3]
+        self._last_th = best[4]
         c[_ACCEPTED] = c[_ACCEPTED] + 1.0
         if self._resync:
             self._resync = False

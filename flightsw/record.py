@@ -147,6 +147,8 @@ GROUPS: dict[str, tuple[Field, ...]] = {
            "rejected: sequence more than pose.max_sequence_gap past the last accepted"),
         _f("rx_resynced", "count", "times a new stream (sender restarted, clock stepped) "
            "was followed after consistent packets"),
+        _f("rx_jump", "count", "rejected: further from the last accepted than "
+           "pose.max_speed_mps and pose.max_rate_radps allow over the time step"),
     ),
     "loop": (  # the real-time loop and the safety monitor
         _f("state", "1", "0 idle, 1 armed, 2 running, 3 safe"),

@@ -19,6 +19,7 @@ import pytest
 import flightsw.telemetry as tel
 from flightsw.clock import VirtualClock
 from flightsw.flight import Flight
+from flightsw.record import RecordLayout
 from flightsw.telemetry import read_log
 
 
@@ -122,7 +123,7 @@ def test_a_full_disk_under_the_log_ends_no_flight(cfg, tmp_path, monkeypatch):
 
         def write(self, fd, data):
             size = os.fstat(fd).st_size
-            limit = head.setdefault(fd, size + 250 * 8 * 113 + 16 + 1000)
+            limit = head.setdefault(fd, size + 250 * 8 * RecordLayout(8).size + 16 + 1000)
             room = limit - os.lseek(fd, 0, os.SEEK_CUR)
             if room <= 0:
                 raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))

@@ -163,15 +163,19 @@ def make():
     filtering mode, closed after the test."""
     made = []
 
-    def _make(mode, allow=None, clock=None, table=None, **kw):
+    def _make(mode, allow=None, clock=None, table=None, motion=False, **kw):
         if mode == "none":
             allow = []
         elif allow is None:
             allow = ["127.0.0.1"]
         cfg = pose_cfg(allow=allow, **kw)
+        limits = PoseLimits.of(cfg, table)
+        if not motion:
+            # packets of these tests tell themselves apart by x: no speed bound, unless
+            # the test is about it
+            limits = dataclasses.replace(limits, speed_max=INF, rate_max=INF)
         src = UdpPoseSource(cfg, capture_time=clock if clock is not None else Clock(),
-                            kernel_filter=(mode != "python"),
-                            limits=PoseLimits.of(cfg, table) if table else None)
+                            kernel_filter=(mode != "python"), limits=limits)
         made.append(src)
         assert src.filtering == mode
         return src
@@ -187,18 +191,18 @@ def make():
 
 def test_rx_fields_are_the_records_rx_group_in_the_sources_order():
     assert RX_FIELDS == tuple(f.name for f in GROUPS["rx"])
-    assert len(RX_FIELDS) == 18
+    assert len(RX_FIELDS) == 19
     order = (posein._DATAGRAMS, posein._ACCEPTED, posein._SUPERSEDED, posein._BAD_SIZE,
              posein._BAD_MAGIC, posein._BAD_VERSION, posein._OTHER_BODY, posein._UNTRACKED,
              posein._NON_FINITE, posein._OLD_SEQUENCE, posein._STALE,
              posein._LOW_QUALITY, posein._NOT_ALLOWED, posein._OFF_TABLE,
              posein._THETA_RANGE, posein._TIME_STEP, posein._SEQUENCE_JUMP,
-             posein._RESYNCED)
+             posein._RESYNCED, posein._JUMP)
     names = ("rx_datagrams", "rx_accepted", "rx_superseded", "rx_bad_size", "rx_bad_magic",
              "rx_bad_version", "rx_other_body", "rx_untracked", "rx_non_finite",
              "rx_old_sequence", "rx_stale", "rx_low_quality", "rx_not_allowed",
              "rx_off_table", "rx_theta_range", "rx_time_step", "rx_sequence_jump",
-             "rx_resynced")
+             "rx_resynced", "rx_jump")
     assert [RX[n] for n in names] == list(order)
     assert posein.REJECT_FIELDS == tuple(n for n in names if n not in (
         "rx_datagrams", "rx_accepted", "rx_superseded", "rx_resynced"))
@@ -277,6 +281,13 @@ REJECTIONS = [
     ("time-before", "rx_time_step", P(seq=11, time=T(9)), {}, 10),
     ("time-step-below-min", "rx_time_step", P(seq=11, time=T(10) + 5e-5), {}, 10),
     ("time-step-above-max", "rx_time_step", P(seq=11, time=T(10) + 1.0001), {}, 10),
+    # the review's glitch: 1.5 m in 2 ms (2 m/s allows 4 mm, and 5 cm of noise)
+    ("jump-1.5-m", "rx_jump", P(seq=11, x=1.25 + 1.5), {"motion": True}, 10),
+    ("jump-just-past", "rx_jump", P(seq=11, x=1.25 + 2.0 * 0.002 + 0.05 + 1e-6),
+     {"motion": True}, 10),
+    ("jump-turned-pi", "rx_jump", P(seq=11, theta=-0.5 + math.pi), {"motion": True}, 10),
+    ("jump-rate-just-past", "rx_jump", P(seq=11, theta=-0.5 + 10.0 * 0.002 + 0.1 + 1e-6),
+     {"motion": True}, 10),
 ]
 
 
@@ -311,10 +322,11 @@ def test_each_rejection_is_counted_once_and_a_valid_pose_still_passes(make, send
         assert drain(src, out, 1) == [values(seq=prior)]
     nxt = (prior or 0) + 1
     t = T(nxt) if prior is not None else 10.0
+    x = 1.26 if overrides.get("motion") else 2.5       # (within the speed bound)
     _check_rejected_then_valid(
         src, out, lambda: a.sendto(datagram, src.address), field,
-        lambda: a.sendto(P(seq=nxt, time=t, x=2.5), src.address),
-        values(seq=nxt, time=t, x=2.5))
+        lambda: a.sendto(P(seq=nxt, time=t, x=x), src.address),
+        values(seq=nxt, time=t, x=x))
 
 
 OFF_TABLE = [(-0.5000001, 1.0), (3.7 + 0.5000001, 1.0), (1.0, -0.5000001),
@@ -682,14 +694,37 @@ def test_a_restarted_sender_is_followed_after_resync_after_packets(make, senders
     a = senders["a"]
     for k in range(100, 105):
         assert _step(src, out, a, [P(seq=k)]) == values(seq=k)
-    # the relay restarts: sequence from 1, its clock from 0
-    n = posein.RESYNC_AFTER
+    # the relay restarts: sequence from 1, its clock from 0, the body moved 0.75 m (a
+    # jump that stays): followed once RESYNC_AFTER consistent packets have come and the
+    # old stream has been silent for RESYNC_SILENCE polls
+    n = max(posein.RESYNC_AFTER, posein.RESYNC_SILENCE)
     got = [_step(src, out, a, [P(seq=k, time=0.5 + 0.002 * k, x=2.0)]) for k in range(1, n + 3)]
     assert got[:n - 1] == [None] * (n - 1)
     assert got[n - 1] == values(seq=n, time=0.5 + 0.002 * n, x=2.0, fresh=2.0)
     assert got[n:] == [values(seq=k, time=0.5 + 0.002 * k, x=2.0) for k in (n + 1, n + 2)]
     assert counts(src) == {"rx_datagrams": 5.0 + n + 2, "rx_accepted": 5.0 + 3,
                            "rx_old_sequence": n - 1.0, "rx_resynced": 1.0}
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_a_burst_of_spoofed_packets_cannot_take_a_live_stream(make, senders, mode):
+    """The review's takeover: every 10th tick, 5 self-consistent spoofed packets in one
+    burst between two packets of the live relay. The relay is never silent for
+    RESYNC_SILENCE polls, so the burst is counted and never followed."""
+    src = make(mode)
+    out = new_out()
+    a = senders["a"]
+    spoof = 10_000
+    for k in range(1, 201):
+        burst = []
+        if k % 10 == 0:
+            for _ in range(posein.RESYNC_AFTER):
+                spoof += 1
+                burst.append(P(seq=spoof, time=500.0 + 0.002 * spoof, x=3.0, y=2.0))
+        got = _step(src, out, a, burst + [P(seq=k)])
+        assert got == values(seq=k), (k, got)
+    assert src.counters[RX["rx_resynced"]] == 0.0
+    assert src.counters[RX["rx_accepted"]] == 200.0
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -739,15 +774,15 @@ def test_attach_continues_the_counts_into_the_records_rx_group(make, senders):
 def test_counters_of_the_wrong_length_are_refused(senders):
     src = UdpPoseSource(pose_cfg(), capture_time=Clock())
     try:
-        with pytest.raises(ValueError, match="expected 18 values, got 17"):
-            src.attach(array.array("d", bytes(8 * 17)))
-        with pytest.raises(ValueError, match="expected 18 values, got 19"):
-            src.attach(array.array("d", bytes(8 * 19)))
+        with pytest.raises(ValueError, match="expected 19 values, got 18"):
+            src.attach(array.array("d", bytes(8 * 18)))
+        with pytest.raises(ValueError, match="expected 19 values, got 20"):
+            src.attach(array.array("d", bytes(8 * 20)))
     finally:
         src.close()
-    with pytest.raises(ValueError, match="expected 18 values, got 1"):
+    with pytest.raises(ValueError, match="expected 19 values, got 1"):
         UdpPoseSource(pose_cfg(), capture_time=Clock(), counters=array.array("d", [0.0]))
-    given_ = array.array("d", bytes(8 * 18))
+    given_ = array.array("d", bytes(8 * 19))
     src = UdpPoseSource(pose_cfg(), capture_time=Clock(), counters=given_)
     try:
         assert src.counters is given_
@@ -863,7 +898,7 @@ def _f64(v: float) -> bytes:
 STATE_FREE = ("rx_not_allowed", "rx_bad_size", "rx_bad_magic", "rx_bad_version",
               "rx_other_body", "rx_untracked", "rx_non_finite", "rx_low_quality",
               "rx_theta_range")
-CONTINUITY = ("rx_old_sequence", "rx_sequence_jump", "rx_time_step")
+CONTINUITY = ("rx_old_sequence", "rx_sequence_jump", "rx_time_step", "rx_jump")
 
 
 @pytest.mark.parametrize("mode", MODES)

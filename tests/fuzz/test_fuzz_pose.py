@@ -2,10 +2,10 @@
 on ``fuzz_n`` datagrams (tests/conftest.py: ``--fuzz N``), and the pose packet decoder
 on as many.
 
-The source's decision path (``_consider`` for each datagram of a poll, ``_deliver`` at
-its end) is driven directly with the bytes a socket would have put in its buffer, so
-that the split of datagrams into polls is the test's, not the network's; the sockets
-themselves are tested in tests/test_posein.py. The model below is written from the
+The source's ``poll`` runs for real, on a stand-in for its socket that holds the
+datagrams of one poll (so that the split of datagrams into polls is the test's, not
+the network's; the sockets themselves, the kernel's steering and its dropping of
+zero-length datagrams are tested in tests/test_posein.py). The model below is written from the
 module docstring of flightsw.posein, not from its code: every counter after every
 poll, and every pose delivered, must agree.
 """
@@ -18,8 +18,8 @@ import math
 import random
 import struct
 
-from flightsw.config import PoseLimits, default_config
-from flightsw.posein import RESYNC_AFTER, RX_FIELDS, UdpPoseSource
+from flightsw.config import JUMP_SLACK_M, JUMP_SLACK_RAD, PoseLimits, default_config
+from flightsw.posein import RESYNC_AFTER, RESYNC_SILENCE, RX_FIELDS, UdpPoseSource
 from flightsw.wire import POSE_MAGIC, POSE_SIZE, pack_pose, unpack_pose
 
 BODY = 1
@@ -29,14 +29,16 @@ _POSE = struct.Struct("<4sBBHII5d")
 
 class Model:
     """The rules of flightsw.posein, plainly: state-free checks, then continuity with
-    the accepted stream, a new stream followed after RESYNC_AFTER consistent packets,
-    the newest of a poll delivered."""
+    the accepted stream (sequence, time and motion), a new stream followed after
+    RESYNC_AFTER consistent packets once the accepted one has been silent for
+    RESYNC_SILENCE polls, the newest of a poll delivered."""
 
     def __init__(self, cfg, limits: PoseLimits, now: float):
         self.cfg, self.lim, self.now = cfg, limits, now
         self.counts = dict.fromkeys(RX_FIELDS, 0)
-        self.last = None                  # (seq, time) of the last accepted
-        self.cand = None                  # (count, seq, time) of a stream of its own
+        self.last = None                  # (seq, time, x, y, theta) of the last accepted
+        self.cand = None                  # (count, seq, time, x, y, theta) of another
+        self.silent = 0                   # polls without a packet of the accepted stream
 
     def verdict(self, d: bytes):
         """The state-free counter for ``d``, or None: a plausible, fresh pose."""
@@ -66,16 +68,28 @@ class Model:
             return "rx_stale"
         return None
 
-    def follows(self, prev, seq, t) -> bool:
+    def why_not(self, prev, seq, t, x, y, th):
+        """Why (seq, t, x, y, th) does not continue ``prev``, or None if it does."""
         lim = self.lim
-        return (0 < seq - prev[0] <= lim.sequence_gap_max
-                and lim.time_step_min <= t - prev[1] <= lim.time_step_max)
+        ds, dt = seq - prev[0], t - prev[1]
+        if ds <= 0:
+            return "rx_old_sequence"
+        if ds > lim.sequence_gap_max:
+            return "rx_sequence_jump"
+        if not lim.time_step_min <= dt <= lim.time_step_max:
+            return "rx_time_step"
+        turn = abs(math.remainder(th - prev[4], 2 * math.pi))
+        if (math.hypot(x - prev[2], y - prev[3]) > lim.speed_max * dt + JUMP_SLACK_M
+                or turn > lim.rate_max * dt + JUMP_SLACK_RAD):
+            return "rx_jump"
+        return None
 
     def poll(self, datagrams):
         """Judge one poll's datagrams; the pose delivered: (fresh, seq, t, x, y, th, q)
         or None."""
         best = None
         resync = False
+        self.silent = min(self.silent + 1, RESYNC_SILENCE)
         for d in datagrams:
             self.counts["rx_datagrams"] += 1
             v = self.verdict(d)
@@ -83,21 +97,20 @@ class Model:
                 self.counts[v] += 1
                 continue
             _, _, _, _, seq, _, t, x, y, th, q = _POSE.unpack(d)
-            if self.last is not None and not self.follows(self.last, seq, t):
-                ds = seq - self.last[0]
-                reason = ("rx_old_sequence" if ds <= 0 else "rx_sequence_jump"
-                          if ds > self.lim.sequence_gap_max else "rx_time_step")
-                if self.cand is not None and self.follows(self.cand[1:], seq, t):
-                    self.cand = (self.cand[0] + 1, seq, t)
+            here = (seq, t, x, y, th)
+            reason = None if self.last is None else self.why_not(self.last, *here)
+            if reason is not None:
+                if self.cand is not None and self.why_not(self.cand[1:], *here) is None:
+                    self.cand = (self.cand[0] + 1, *here)
                 else:
-                    self.cand = (1, seq, t)
-                if self.cand[0] < RESYNC_AFTER:
+                    self.cand = (1, *here)
+                if self.cand[0] < RESYNC_AFTER or self.silent < RESYNC_SILENCE:
                     self.counts[reason] += 1
                     continue
-                # a stream of its own, and none of ours meanwhile: follow it
+                # a stream of its own, and ours silent: follow it
                 self.cand = None
                 self.counts["rx_resynced"] += 1
-                self.last = (seq, t)
+                self.last = here
                 resync = True
                 if best is not None:
                     self.counts["rx_superseded"] += 1
@@ -105,6 +118,7 @@ class Model:
                 continue
             if self.last is not None:
                 self.cand = None          # ours is alive
+                self.silent = 0
             if best is not None:
                 self.counts["rx_superseded"] += 1
                 if seq <= best[0]:
@@ -112,7 +126,7 @@ class Model:
             best = (seq, t, x, y, th, q)
         if best is None:
             return None
-        self.last = (best[0], best[1])
+        self.last = best[:5]
         self.counts["rx_accepted"] += 1
         return (2.0 if resync else 1.0, float(best[0]), *best[1:])
 
@@ -163,6 +177,22 @@ def _packet(rng: random.Random, stream: dict) -> bytes:
     return bytes(d)
 
 
+class Queue:
+    """The socket's face poll() uses: ``recv_into`` of the next datagram queued."""
+
+    def __init__(self):
+        self.datagrams = []
+
+    def recv_into(self, buf, nbytes=0):
+        d = self.datagrams.pop(0)
+        n = min(len(d), nbytes or len(buf))
+        buf[:n] = d[:n]
+        return n
+
+    def close(self):
+        pass
+
+
 def test_the_pose_source_agrees_with_the_model_of_its_rules(fuzz_n):
     rng = random.Random(20261215)
     cfg = dataclasses.replace(default_config().pose, bind="127.0.0.1", port=0, allow=(),
@@ -174,19 +204,20 @@ def test_the_pose_source_agrees_with_the_model_of_its_rules(fuzz_n):
     try:
         model = Model(cfg, limits, NOW)
         out = memoryview(array.array("d", bytes(56)))
-        buf = src._mv
         c = src.counters
+        real_socks = src._socks
+        queue = Queue()
+        src.sock = queue
+        src._waiting = lambda fd: bool(queue.datagrams)
+        assert src.filtering == "none" and src._empty_filtered
         sent = polls = delivered = resyncs = 0
         while sent < fuzz_n:
             batch = [_packet(rng, stream) for _ in range(rng.choice([0, 1, 1, 1, 1, 2, 3, 6]))]
+            batch = [d for d in batch if d]       # (the kernel drops empty datagrams)
             model.now = stream["now"]
             sent += len(batch)
-            have = False
-            for d in batch:                       # what poll() does per datagram
-                buf[:len(d)] = d
-                c[0] += 1.0                       # rx_datagrams
-                have = src._consider(len(d), have)
-            src._deliver(have, out)
+            queue.datagrams[:] = batch
+            src.poll(out)
             want = model.poll(batch)
             polls += 1
             got = tuple(out) if out[0] else None
@@ -203,7 +234,8 @@ def test_the_pose_source_agrees_with_the_model_of_its_rules(fuzz_n):
               f"{resyncs} after a resync; {dict((k, v) for k, v in model.counts.items() if v)}")
         assert delivered > sent // 10 and resyncs > 10
     finally:
-        src.close()
+        for sock in real_socks:
+            sock.close()
 
 
 def test_unpack_pose_returns_none_or_exact_fields(fuzz_n):
