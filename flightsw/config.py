@@ -1043,6 +1043,9 @@ def _parse_toml(text_: str, source: str) -> dict:
     except ValueError as exc:   # tomllib lets int() refuse a number of 4300+ digits
         raise ConfigError(f"{source}: expected TOML, got a value Python cannot read: "
                           f"{exc}") from None
+    except RecursionError:      # arrays or tables nested hundreds deep
+        raise ConfigError(f"{source}: expected TOML, got values nested too deep to "
+                          f"read") from None
 
 
 def _read_text(path: Path) -> str:

@@ -88,6 +88,7 @@ import logging
 import math
 import os
 import re
+import reprlib
 import secrets
 import shutil
 import signal
@@ -114,7 +115,8 @@ CHUNK = 256 * 1024
 MAX_DURATION_S = RUN_DURATION_MAX_S   # a run's duration, s: run.duration_s's bound
 MAX_CONFIG_BYTES = 1 << 20
 MAX_UPLOADS = 2                   # wheels being received at once
-SUMMARY_MAX = 1 << 20             # bytes of a child's stdout kept (its JSON summary)
+SUMMARY_MAX = 256 * 1024          # bytes of a child's stdout kept (its JSON summary: a
+                                  # few KiB; a status that carries it must fit a frame)
 STDERR_TAIL = 64 * 1024           # bytes of a child's stderr kept
 _RESERVE_FDS = 8                  # descriptors held back for valves-off and a run
 
@@ -276,8 +278,18 @@ def check_request(req: dict) -> tuple[str, dict]:
     return cmd, {k: v for k, v in req.items() if k in spec}
 
 
+_REPR = reprlib.Repr()
+_REPR.maxlevel = 3            # (a request nested hundreds deep: repr() would recurse)
+_REPR.maxstring = 50
+_REPR.maxother = 50
+
+
 def _shown(v) -> str:
-    r = repr(v)
+    """A short repr of a peer's value, whatever it is (never raises)."""
+    try:
+        r = _REPR.repr(v)
+    except Exception:         # noqa: BLE001
+        return f"a {type(v).__name__}"
     return r if len(r) <= 60 else r[:57] + "..."
 
 
@@ -597,7 +609,7 @@ class PlatformDaemon:
                 resp = await self._answer(req)
                 if _ANY_ID(req.get("id")):
                     resp["id"] = req["id"]
-                await link.send(resp)
+                await self._send(link, resp)
         except LinkError as exc:
             if str(exc) != "connection closed":
                 self.rejected += 1
@@ -607,6 +619,25 @@ class PlatformDaemon:
         finally:
             self._connected -= 1
             link.close()
+
+    async def _send(self, link, resp: dict) -> None:
+        """Send an answer; one the link cannot carry (past the frame limit, a value
+        msgpack cannot pack) is replaced by a refusal that says so, never a dead link."""
+        try:
+            await link.send(resp)
+            return
+        except LinkError as exc:
+            if not str(exc).startswith("frame of"):
+                raise
+            why = f"the answer does not fit the link ({exc})"
+        except (TypeError, ValueError, OverflowError) as exc:
+            why = f"the answer cannot be packed ({type(exc).__name__})"
+        self.internal_errors += 1
+        log.error("%s", why)
+        small = {"ok": False, "error": why, "code": "internal"}
+        if "id" in resp:
+            small["id"] = resp["id"]
+        await link.send(small)
 
     async def _answer(self, req: dict) -> dict:
         """The answer to one request; never raises."""
@@ -910,13 +941,7 @@ class PlatformDaemon:
                 pass
             code = run.proc.returncode
             off = await self._valves_off(run.folder / "config.toml")
-            summary = None
-            try:
-                summary = json.loads(run.stdout.decode(errors="replace"))
-                if not isinstance(summary, dict):
-                    summary = None
-            except ValueError:
-                pass
+            summary = _summary(run.stdout)
             info = {"run": run.name, "exit": code, "started_unix": run.started,
                     "ended_unix": time.time(), **off, "summary": summary,
                     "release": run.request.get("release")}
@@ -1148,6 +1173,23 @@ async def _drain(stream, into: bytearray, limit: int, head: bool) -> None:
             into += chunk
             if len(into) > limit:
                 del into[:len(into) - limit]
+
+
+def _summary(raw: bytes) -> dict | None:
+    """The child's JSON summary, if it is one the link can carry: an object, packable
+    by msgpack (no integer past 64 bits), within SUMMARY_MAX bytes; else None."""
+    if len(raw) >= SUMMARY_MAX:
+        return None
+    try:
+        summary = json.loads(raw.decode(errors="replace"))
+        if not isinstance(summary, dict):
+            return None
+        import msgpack
+
+        msgpack.packb(summary, use_bin_type=True)
+    except (ValueError, TypeError, OverflowError, RecursionError):
+        return None
+    return summary
 
 
 def _hash_fd(fd: int) -> tuple[int, str]:

@@ -60,6 +60,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import hmac
+import reprlib
 import secrets
 import struct
 from pathlib import Path
@@ -218,9 +219,23 @@ def _field(m: dict, key: str, kind, what: str):
     elif kind is str:
         if not isinstance(v, str) or not 0 < len(v.encode("utf-8", "replace")) <= MAX_NAME:
             raise LinkError(f"malformed {what}: {key} is not a name")
-    elif v != kind:
-        raise LinkError(f"malformed {what}: {key} {v!r:.40}, expected {kind!r}")
+    elif type(v) is not str or v != kind:
+        raise LinkError(f"malformed {what}: {key} {_short(v)}, expected {kind!r}")
     return v
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel = 2            # (a value nested hundreds deep: repr() would recurse)
+_REPR.maxstring = 40
+_REPR.maxother = 40
+
+
+def _short(v) -> str:
+    """A short repr of a peer's value, whatever it is."""
+    try:
+        return _REPR.repr(v)
+    except Exception:         # noqa: BLE001 - nothing a peer sends may raise here
+        return f"a {type(v).__name__}"
 
 
 async def _read_exchange_frame(reader, timeout: float, what: str) -> bytes:
@@ -245,15 +260,15 @@ async def server_handshake(reader, writer, key: bytes, platform: str,
         raise LinkError("authentication frame with a bad tag (wrong key?)")
     auth = _decode(body)
     version = auth.get("v")
-    if version != VERSION:
-        raise LinkError(f"authentication of link version {version!r:.20}, expected "
+    if type(version) is not int or version != VERSION:    # (2.0 and True are not 2)
+        raise LinkError(f"authentication of link version {_short(version)}, expected "
                         f"{VERSION} (update the ground station)")
     _field(auth, "kind", "auth", "authentication")
     nc = _field(auth, "nonce", bytes, "authentication")
     wanted = _field(auth, "platform", str, "authentication")
     proof = _field(auth, "proof", bytes, "authentication")
     if wanted != platform:
-        raise LinkError(f"authentication meant for {wanted!r:.70}, this is {platform!r}")
+        raise LinkError(f"authentication meant for {_short(wanted)}, this is {platform!r}")
     if not hmac.compare_digest(proof, _mac(key, b"fsw2 client", ns, nc, name)):
         raise LinkError("bad client proof")
     ks = _mac(key, b"fsw2 session", ns, nc, name)
@@ -279,8 +294,8 @@ async def client_handshake(reader, writer, key: bytes, max_frame: int = MAX_FRAM
         raise LinkError("hello with a bad tag: the platform has another key")
     hello = _decode(body)
     version = hello.get("v")
-    if version != VERSION:
-        raise LinkError(f"hello of link version {version!r:.20}, expected {VERSION}")
+    if type(version) is not int or version != VERSION:
+        raise LinkError(f"hello of link version {_short(version)}, expected {VERSION}")
     _field(hello, "kind", "hello", "hello")
     ns = _field(hello, "nonce", bytes, "hello")
     answered = _field(hello, "platform", str, "hello")
@@ -300,6 +315,7 @@ async def client_handshake(reader, writer, key: bytes, max_frame: int = MAX_FRAM
     if seq != _SEQ.pack(1) or not hmac.compare_digest(tag, _mac(ks, b"P", seq, body)):
         raise LinkError("the platform did not accept the key")
     ok = _decode(body)
+    _field(ok, "kind", "ok", "answer")
     proof = _field(ok, "proof", bytes, "answer")
     if not hmac.compare_digest(proof, _mac(key, b"fsw2 server", nc, ns, name)):
         raise LinkError("bad platform proof")

@@ -944,8 +944,12 @@ def test_an_answer_always_fits_the_link(bench, monkeypatch):
         run.stdout += b'{"ok": true, "ticks": 18446744073709551616}'
         d.run = run
         await d._finish_run(run)
+        # the summary the link could not carry is not in the record (its text is kept,
+        # as printed, in summary.json)
         assert d.run is None and json.loads((bench.runs / "big" / "exit.json").read_text())[
-            "summary"] == {"ok": True, "ticks": 2 ** 64}
+            "summary"] is None
+        assert json.loads((bench.runs / "big" / "summary.json").read_text()) == {
+            "ok": True, "ticks": 2 ** 64}
         out = []
         for req in ({"cmd": "status"}, {"cmd": "run_info", "run": "big"}):
             resp = await d._answer(req)
