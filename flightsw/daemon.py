@@ -82,6 +82,7 @@ from __future__ import annotations
 
 import asyncio
 import errno
+import fcntl
 import hashlib
 import json
 import logging
@@ -100,7 +101,7 @@ from pathlib import Path
 
 from . import __version__
 from .config import (RUN_DURATION_MAX_S, ConfigError, build, choice, flag, integer,
-                     load_config_text, number, read_toml, section, text)
+                     load_config_text, number, parse_allow, read_toml, section, text, texts)
 from .link import MAX_FRAME, LinkError, read_key, server_handshake
 from .releases import ReleaseError, Releases
 from .sdnotify import until_stopped
@@ -142,6 +143,15 @@ class DaemonSection:
     heartbeat_timeout_s: float = number("s", ge=0.2, le=60, default=1.0)
     end_timeout_s: float = number("s", ge=1, le=600, default=60.0)
     abort_escalation_s: float = number("s", ge=0.01, le=10, default=0.2)
+    # An abort that comes before the child can take it: this long, then SIGKILL.
+    abort_grace_s: float = number("s", ge=0.1, le=60, default=2.0)
+    # PX4's data-link-loss failsafe: no request from the ground for this long while a
+    # run flies ends it in SAFE (fault link_lost; the ground pings every 5 s). 0: off.
+    link_loss_timeout_s: float = number("s", ge=0, le=3600, default=0.0)
+    # Who may connect: "a.b.c.d" entries (the ground stations); empty: anyone. And at
+    # most this many connections of one address waiting to authenticate.
+    allow: tuple[str, ...] = texts(default=())
+    max_pending_per_host: int = integer(ge=1, le=256, default=2)
     # Releases: what a wheel may unpack to, and how many are kept.
     release_max_bytes: int = integer(ge=1 << 20, le=1 << 32, default=64 << 20)
     release_max_files: int = integer(ge=16, le=1 << 16, default=4096)
@@ -173,7 +183,16 @@ class Busy(ValueError):
 
 
 def load_daemon_config(path: str | Path) -> DaemonConfig:
-    return build(DaemonConfig, read_toml(path), source=Path(path).name)
+    cfg = build(DaemonConfig, read_toml(path), source=Path(path).name)
+    for i, entry in enumerate(cfg.daemon.allow):
+        try:
+            ok = parse_allow(entry)[1] is None
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ConfigError(f"{Path(path).name}: daemon.allow[{i}]: expected an IPv4 "
+                              f"address, got {entry!r}")
+    return cfg
 
 
 def health(root: Path) -> dict:
@@ -363,6 +382,8 @@ class Run:
         self.abort_sent: float | None = None   # SIGUSR1 went out
         self.escalation: list[str] = []        # what the daemon did to end it
         self.killed: str | None = None
+        self.killed_at = 0.0
+        self.link_lost_sent: float | None = None
         self.stdout = bytearray()
         self.stderr = bytearray()
 
@@ -391,6 +412,16 @@ class PlatformDaemon:
         self.uploads = self.root / "uploads"
         for p in (self.runs_dir, self.uploads):
             p.mkdir(parents=True, exist_ok=True)
+        # One daemon a root: a second would take the first's live run for an orphan.
+        self._lock_fd = os.open(self.root / ".daemon.lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC,
+                                0o600)
+        try:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(self._lock_fd)
+            raise ConfigError(f"daemon.root: expected a root no other daemon serves, got "
+                              f"{self.root}, which one does") from None
+        self.subreaper = _become_subreaper()
         self._runs_fd = os.open(self.runs_dir, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
         self.releases = Releases(
             self.root, max_members=d.release_max_files, max_total_bytes=d.release_max_bytes,
@@ -411,9 +442,12 @@ class PlatformDaemon:
         self.bad_requests = 0        # requests refused field by field
         self.internal_errors = 0     # commands that raised (bugs): answered, logged
         self._pending = 0
+        self._pending_by: dict[str, int] = {}
         self._connected = 0
         self._tasks: set[asyncio.Task] = set()
         self._clients: dict[asyncio.Task, asyncio.StreamWriter] = {}
+        self._own_children: set[int] = set()   # processes of the daemon's own (valves-off)
+        self._last_request = time.monotonic()
         self._stopping = False
         # children inherit SIG_IGN: an abort that comes before a child's handler is in
         # place waits for it (see Run) instead of killing it by SIGUSR1's default
@@ -494,7 +528,7 @@ class PlatformDaemon:
                 info = json.loads(raw)
                 if not isinstance(info, dict):
                     raise ValueError("not an object")
-            except ValueError as exc:
+            except (ValueError, RecursionError) as exc:
                 self._damaged(e.name, f"not JSON ({len(raw)} bytes): {exc}")
                 continue
             ended = info.get("ended_unix")
@@ -531,16 +565,24 @@ class PlatformDaemon:
             except OSError:
                 continue                    # not a run this daemon started
             detail = "the daemon was not running when the run ended"
+            pids = set(_run_processes(e.name))    # (the pid file may not be there yet)
             try:
-                pid = int(self._read_run_file(e.name, "pid", 64).split()[0])
+                pids.add(int(self._read_run_file(e.name, "pid", 64).split()[0]))
             except (OSError, ValueError, IndexError):
-                pid = None
-            if pid is not None and _is_our_run(pid, e.name):
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                    detail = f"the daemon restarted mid-run; its child {pid} was killed"
-                except OSError:
-                    pass
+                pass
+            killed = []
+            for pid in sorted(pids):
+                if not _is_our_run(pid, e.name):
+                    continue
+                for kill in (os.killpg, os.kill):     # its group, and itself
+                    try:
+                        kill(pid, signal.SIGKILL)
+                    except OSError:
+                        pass
+                killed.append(pid)
+            if killed:
+                detail = (f"the daemon restarted mid-run; its child "
+                          f"{', '.join(map(str, killed))} was killed")
             log.warning("run %s: no exit record (%s)", e.name, detail)
             folder = self.runs_dir / e.name
             off = await self._valves_off(folder / "config.toml")
@@ -561,14 +603,24 @@ class PlatformDaemon:
 
     async def _serve_client(self, reader, writer) -> None:
         peer = writer.get_extra_info("peername")
-        if self._pending >= self.cfg.max_pending_connections or self._stopping:
+        host = peer[0] if isinstance(peer, tuple) and peer else "?"
+        if self.cfg.allow and host not in self.cfg.allow:
+            self.refused_busy += 1
+            if self.refused_busy & (self.refused_busy - 1) == 0:
+                log.warning("refused %s: not in daemon.allow", peer)
+            writer.transport.abort()
+            return
+        if (self._pending >= self.cfg.max_pending_connections or self._stopping
+                or self._pending_by.get(host, 0) >= self.cfg.max_pending_per_host):
             self.refused_busy += 1
             if self.refused_busy & (self.refused_busy - 1) == 0:      # 1, 2, 4, ...
-                log.warning("refused %s: %d connections waiting to authenticate "
-                            "(%d refused so far)", peer, self._pending, self.refused_busy)
+                log.warning("refused %s: %d connections waiting to authenticate, %d of "
+                            "its address (%d refused so far)", peer, self._pending,
+                            self._pending_by.get(host, 0), self.refused_busy)
             writer.transport.abort()
             return
         self._pending += 1
+        self._pending_by[host] = self._pending_by.get(host, 0) + 1
         try:
             link = await asyncio.wait_for(
                 server_handshake(reader, writer, self.key, self.cfg.name,
@@ -592,6 +644,11 @@ class PlatformDaemon:
             return
         finally:
             self._pending -= 1
+            left = self._pending_by.get(host, 1) - 1
+            if left:
+                self._pending_by[host] = left
+            else:
+                self._pending_by.pop(host, None)
         if self._connected >= self.cfg.max_connections:
             self.refused_busy += 1
             log.warning("refused %s: %d links already", peer, self._connected)
@@ -606,6 +663,7 @@ class PlatformDaemon:
                 except asyncio.TimeoutError:
                     log.info("closing %s: idle for %g s", peer, self.cfg.idle_timeout_s)
                     return
+                self._last_request = time.monotonic()
                 resp = await self._answer(req)
                 if _ANY_ID(req.get("id")):
                     resp["id"] = req["id"]
@@ -780,6 +838,8 @@ class PlatformDaemon:
         if self.run is not None:
             return {"ok": False, "error": f"run {self.run.name} is in progress",
                     "code": "busy"}
+        if self._deploying:
+            return {"ok": False, "error": "a deploy is in progress", "code": "busy"}
         name = req["run"]
         try:
             os.stat(name, dir_fd=self._runs_fd, follow_symlinks=False)
@@ -788,6 +848,13 @@ class PlatformDaemon:
             pass
         text_ = req["config"]
         cfg = load_config_text(text_, source=f"{name}.toml")     # ConfigError -> refused
+        current = self.releases.current()
+        if current is not None:
+            changed = await asyncio.to_thread(self.releases.verify, current)
+            if changed is not None:         # something wrote into it since its install
+                log.error("run_start refused: %s", changed)
+                return {"ok": False, "error": f"run_start: {changed}; deploy it again",
+                        "code": "release_modified"}
         controller = req.get("controller", cfg.control.position)
         duration = float(req.get("duration", cfg.run.duration_s))
         token = req.get("token", 0)
@@ -859,7 +926,7 @@ class PlatformDaemon:
     def _deliver_abort(self, run: Run) -> None:
         """SIGUSR1 the moment both an abort is asked for and the child can take it."""
         if (run.abort_at is not None and run.abort_sent is None
-                and run.ready_at is not None and run.ended_at is None):
+                and run.ready_at is not None):
             run.abort_sent = time.monotonic()
             self._signal(run, signal.SIGUSR1, "abort: SIGUSR1")
 
@@ -875,32 +942,41 @@ class PlatformDaemon:
 
     async def _supervise(self, run: Run) -> None:
         """Watch the child until it exits, kill it when its status says it must go;
-        then finish the run (valves, records), whatever happened on the way."""
+        then finish the run (valves, records), whatever happened on the way.
+
+        The child's exit is its return code (set the moment it exits), not the end of
+        its pipes: a descendant that holds them must not keep the run "running". And
+        an abort escalates whatever the child said on its pipe ("E" included: a child
+        that lies about its loop having ended still gets SIGKILL)."""
         try:
             readers = [self._spawn(_drain(run.proc.stdout, run.stdout, SUMMARY_MAX, True)),
                        self._spawn(_drain(run.proc.stderr, run.stderr, STDERR_TAIL, False))]
             c = self.cfg
-            wait = asyncio.ensure_future(run.proc.wait())
-            while not wait.done():
-                await asyncio.wait([wait], timeout=0.05)
-                if wait.done():
-                    break
+            while run.proc.returncode is None:
+                await asyncio.sleep(0.02)
                 now = time.monotonic()
                 if run.killed:
+                    if now - run.killed_at > 1.0:         # (re-sent: a group that grew)
+                        self._kill_group(run)
+                        run.killed_at = now
                     continue
-                if run.abort_at is not None and run.ended_at is None:
+                if run.abort_at is not None:
                     self._deliver_abort(run)
-                    since = now - (run.abort_sent or run.abort_at)
-                    if run.abort_sent is None and since > c.ready_timeout_s:
-                        self._kill(run, "abort: not ready to take it: SIGKILL")
-                    elif run.abort_sent is not None and since > 2 * c.abort_escalation_s:
-                        self._kill(run, f"abort: still running {since:.2f} s after "
-                                        f"SIGUSR1: SIGKILL")
-                    elif (run.abort_sent is not None and since > c.abort_escalation_s
-                          and not any("SIGTERM" in e for e in run.escalation)):
-                        self._signal(run, signal.SIGTERM,
-                                     f"abort: still running {since:.2f} s after SIGUSR1: "
-                                     f"SIGTERM")
+                    if run.abort_sent is None:
+                        if now - run.abort_at > c.abort_grace_s:
+                            self._kill(run, f"abort: not ready to take it within "
+                                            f"{c.abort_grace_s:g} s: SIGKILL")
+                    else:
+                        since = now - run.abort_sent
+                        if since > 2 * c.abort_escalation_s:
+                            self._kill(run, f"abort: still running {since:.2f} s after "
+                                            f"SIGUSR1: SIGKILL")
+                        elif (since > c.abort_escalation_s
+                              and not any("SIGTERM" in e for e in run.escalation)):
+                            self._signal(run, signal.SIGTERM,
+                                         f"abort: still running {since:.2f} s after "
+                                         f"SIGUSR1: SIGTERM")
+                self._link_watch(run, now)
                 if run.ready_at is None:
                     if now - run.t0 > c.ready_timeout_s:
                         self._kill(run, f"not ready within {c.ready_timeout_s:g} s: SIGKILL")
@@ -911,21 +987,85 @@ class PlatformDaemon:
                 elif now - run.ended_at > c.end_timeout_s:
                     self._kill(run, f"not finished {c.end_timeout_s:g} s after its loop "
                                     f"ended: SIGKILL")
-            await asyncio.wait(readers, timeout=5.0)
+            # The child is gone: whatever it left behind goes with it (its process group,
+            # and anything that escaped it: the daemon is their subreaper).
+            killed = await self._kill_leftovers(run)
+            if killed:
+                run.escalation.append(f"killed what the run left behind: pids "
+                                      f"{', '.join(map(str, killed))}")
+                log.warning("run %s left processes behind: %s killed", run.name, killed)
+            await asyncio.wait(readers, timeout=2.0)
+            for t in readers:
+                t.cancel()
         except asyncio.CancelledError:
             if run.proc.returncode is None:
                 self._kill(run, "daemon stopping: SIGKILL")
-                try:
-                    await asyncio.wait_for(run.proc.wait(), 5.0)
-                except asyncio.TimeoutError:
-                    pass
+                for _ in range(250):
+                    if run.proc.returncode is not None:
+                        break
+                    await asyncio.sleep(0.02)
+                await self._kill_leftovers(run)
             raise
         finally:
             await asyncio.shield(self._finish_run(run))
 
     def _kill(self, run: Run, why: str) -> None:
         run.killed = why
-        self._signal(run, signal.SIGKILL, why)
+        run.killed_at = time.monotonic()
+        run.escalation.append(why)
+        log.warning("run %s: %s", run.name, why)
+        self._kill_group(run)
+
+    def _kill_group(self, run: Run) -> None:
+        """SIGKILL the run's process group (the child leads it: start_new_session)."""
+        try:
+            os.killpg(run.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    async def _kill_leftovers(self, run: Run) -> list[int]:
+        """Kill the run's process group and every process that was the run's and now
+        has the daemon for its parent (it escaped its group with setsid, and its
+        parent exited: as the daemon is a subreaper, it came here); reap them. Bounded:
+        fifty rounds, in case they fork as fast as they die."""
+        killed: list[int] = []
+        me = os.getpid()
+        own = set(self._own_children)
+        for _ in range(50):
+            self._kill_group(run)
+            strays = [p for p in _children_of(me) if p not in own and p != run.proc.pid]
+            if not strays:
+                break
+            for p in strays:
+                try:
+                    os.kill(p, signal.SIGKILL)
+                    killed.append(p)
+                except ProcessLookupError:
+                    pass
+            await asyncio.sleep(0.02)
+            for p in strays:
+                try:
+                    os.waitpid(p, os.WNOHANG)
+                except ChildProcessError:
+                    pass
+        return sorted(set(killed))
+
+    def _link_watch(self, run: Run, now: float) -> None:
+        """PX4's data-link-loss failsafe, where configured: no request from the ground
+        for ``link_loss_timeout_s`` while a run flies: SAFE (fault link_lost)."""
+        limit = self.cfg.link_loss_timeout_s
+        if (limit <= 0 or run.ready_at is None or run.ended_at is not None
+                or run.link_lost_sent is not None):
+            return
+        last = max(self._last_request, run.t0)
+        if now - last > limit:
+            run.link_lost_sent = now
+            self._signal(run, signal.SIGUSR2,
+                         f"no request from the ground for {now - last:.1f} s: SIGUSR2 "
+                         f"(link lost)")
+            if run.abort_at is None:      # and it ends like an abort: escalated
+                run.abort_at = now
+                run.abort_sent = now
 
     async def _finish_run(self, run: Run) -> None:
         """Valves off, the run's records written, the run cleared: each step whatever
@@ -1017,6 +1157,7 @@ class PlatformDaemon:
             finally:
                 self._reserve.refill()
             if proc is not None:
+                self._own_children.add(proc.pid)
                 try:
                     _, e = await asyncio.wait_for(proc.communicate(), 30.0)
                     if proc.returncode == 0:
@@ -1026,6 +1167,8 @@ class PlatformDaemon:
                     proc.kill()
                     await proc.wait()
                     err = "valves-off did not finish in 30 s"
+                finally:
+                    self._own_children.discard(proc.pid)
             log.error("valves-off failed (try %d of 3): %s", attempt, err.strip())
             await asyncio.sleep(0.2 * attempt)
         return {"valves_off": False, "valves_off_attempts": 3, "valves_off_error": err}
@@ -1056,7 +1199,7 @@ class PlatformDaemon:
             return {"ok": False, "error": f"no run {name}"}
         try:
             return {"run": name, "running": False, "exit": json.loads(raw)}
-        except ValueError:
+        except (ValueError, RecursionError):
             return {"ok": False, "error": f"the record of run {name} is damaged",
                     "code": "damaged"}
 
@@ -1097,8 +1240,8 @@ class PlatformDaemon:
 
     def _read_json_file(self, name: str, filename: str):
         try:
-            return json.loads(self._read_run_file(name, filename, SUMMARY_MAX))
-        except (OSError, ValueError):
+            return _summary(self._read_run_file(name, filename, SUMMARY_MAX))
+        except OSError:
             return None
 
     def _open_log(self, name: str) -> int:
@@ -1211,7 +1354,51 @@ def _is_our_run(pid: int, run: str) -> bool:
         argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
     except OSError:
         return False
-    return b"flightsw" in b" ".join(argv) and run.encode() in argv
+    return (b"flightsw" in b" ".join(argv) and b"run" in argv and b"--run-id" in argv
+            and run.encode() in argv)
+
+
+def _run_processes(run: str) -> list[int]:
+    """Every process that is a ``flightsw run`` of run ``run`` (a scan of /proc: the
+    pid file may not have been written when the daemon died)."""
+    out = []
+    for entry in os.scandir("/proc"):
+        if entry.name.isdigit() and _is_our_run(int(entry.name), run):
+            out.append(int(entry.name))
+    return out
+
+
+def _children_of(pid: int) -> list[int]:
+    """The pids whose parent is ``pid`` (Linux /proc), zombies included."""
+    out = []
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat_ = Path(f"/proc/{entry.name}/stat").read_bytes()
+        except OSError:
+            continue
+        # "pid (comm) state ppid ...": comm may hold spaces and parentheses
+        fields = stat_[stat_.rfind(b")") + 2:].split()
+        if len(fields) > 1 and fields[1] == str(pid).encode():
+            out.append(int(entry.name))
+    return out
+
+
+_PR_SET_CHILD_SUBREAPER = 36
+
+
+def _become_subreaper() -> bool:
+    """Orphaned descendants are re-parented to this process, not to init: what a run
+    leaves behind (a child that forked and exited) stays where the daemon can find it
+    and kill it. Linux >= 3.4; False elsewhere."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
 
 
 def main(config: str) -> int:

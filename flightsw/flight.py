@@ -7,8 +7,8 @@ Order matters and is fixed here:
 1. the actuator is made first: every valve driven closed before anything else;
 2. the pose socket, the telemetry, the pipeline and its monitor;
 3. signal handlers (SIGTERM, SIGINT: a SAFE request acted on at the next tick;
-   SIGUSR1: an abort, the same with the abort fault; SIGALRM: the tick watchdog's
-   interrupt), the tick watchdog (flightsw.watchdog), the real-time set-up, the GC
+   SIGUSR1: an abort, the same with the abort fault; SIGUSR2: the daemon's link-loss
+   failsafe, with the link_lost fault; SIGALRM: the tick watchdog's interrupt), the tick watchdog (flightsw.watchdog), the real-time set-up, the GC
    paused;
 4. the loop runs ARMED -> RUNNING -> SAFE (flightsw.safety);
 5. whatever ended it (normal end, a fault, a signal, an exception in the tick, a tick
@@ -199,8 +199,10 @@ class Flight:
         wd = self.watchdog
 
         def on_signal(signum, frame):
-            # SIGUSR1 is the daemon's abort; SIGTERM and SIGINT are a stop from outside
-            self.monitor.request(Fault.ABORT if signum == signal.SIGUSR1 else Fault.SIGNAL)
+            # SIGUSR1 is the daemon's abort, SIGUSR2 its link-loss failsafe; SIGTERM and
+            # SIGINT are a stop from outside
+            self.monitor.request(Fault.ABORT if signum == signal.SIGUSR1 else
+                                 Fault.LINK_LOST if signum == signal.SIGUSR2 else Fault.SIGNAL)
 
         def on_alarm(signum, frame):
             # The watchdog's interrupt: unwind the tick it gave up on (valves already
@@ -209,7 +211,8 @@ class Flight:
                 raise TickOverrun(f"tick stuck for more than {wd.timeout:g} s")
 
         for sig, handler in ((signal.SIGTERM, on_signal), (signal.SIGINT, on_signal),
-                             (signal.SIGUSR1, on_signal), (signal.SIGALRM, on_alarm)):
+                             (signal.SIGUSR1, on_signal), (signal.SIGUSR2, on_signal),
+                             (signal.SIGALRM, on_alarm)):
             try:
                 old[sig] = signal.signal(sig, handler)
             except ValueError:      # not the main thread: the owner handles signals

@@ -34,6 +34,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -131,8 +132,10 @@ def _fly(python: str, env: dict, cfg: FlightConfig, duration_s: float,
     cmd = [python, "-m", "flightsw", "run", "--config", str(path), "--clock", "lockstep",
            "--lockstep-timeout", "2", "--duration", repr(duration_s), "--no-log",
            "--json", "--controller", cfg.control.position]
-    proc = subprocess.Popen(cmd, env=env, cwd=workdir, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE)
+    # its own session: whatever the release forks is killed with it (finally, below)
+    proc = subprocess.Popen(cmd, env=env, cwd=workdir, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)
     g = cfg.guidance
     start_phase = -math.pi / 2          # the circle's point on -y of the centre
     x0 = g.center_m[0] + (g.radius_m - 0.05) * math.cos(start_phase)
@@ -194,8 +197,11 @@ def _fly(python: str, env: dict, cfg: FlightConfig, duration_s: float,
         while receive(0.05):            # the closed frames of its way out
             pass
     finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
         if proc.poll() is None:
-            proc.kill()
             proc.wait()
         for s_ in (frames_sock, sink, tx):
             s_.close()

@@ -63,6 +63,7 @@ import logging
 import os
 import re
 import shutil
+import signal
 import stat
 import struct
 import subprocess
@@ -217,6 +218,7 @@ class Releases:
         # The installer's own verdict on a release, beside the release's selftest:
         # ``qualify(site) -> {"ok", ...}`` (the daemon: flightsw.qualify), or None.
         self.qualify = qualify
+        self._trees: dict[str, str] = {}     # release id -> tree digest, as installed
         self.root = Path(root)
         self.dir = self.root / "releases"
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -494,6 +496,7 @@ class Releases:
                 site = staging / "site"
                 site.mkdir(parents=True)
                 self._extract(f, infos, site, name)
+                tree = tree_digest(site)            # before any of its code runs
                 shutil.copyfile(wheel, staging / name)
                 t1 = time.perf_counter()
                 test = self.selftest(staging)
@@ -511,7 +514,7 @@ class Releases:
                                           f"failed: {', '.join(failed) or q.get('error')}; "
                                           + str(test.get("detail", "")))[:2000]
                 record = {"id": rid, "version": m["version"], "wheel": name,
-                          "sha256": digest,
+                          "sha256": digest, "tree_sha256": tree,
                           "installed_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(),
                           "selftest": test, "previous": self.current(),
                           "unpack_seconds": round(t1 - t0, 3)}
@@ -540,6 +543,7 @@ class Releases:
                 raise
             finally:
                 self._release(staging)
+            self._trees[rid] = tree
             if test["ok"]:
                 self.switch(rid)
             elif self.current() == rid:
@@ -609,14 +613,48 @@ class Releases:
         env = dict(os.environ)
         env["PYTHONPATH"] = str(folder / "site") + (os.pathsep + env["PYTHONPATH"]
                                                     if env.get("PYTHONPATH") else "")
+        # Its own session: whatever it forks is killed with it, answer or not.
+        p = subprocess.Popen([self.python, "-m", "flightsw", "selftest"], env=env,
+                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, cwd=folder,
+                             start_new_session=True)
         try:
-            p = subprocess.run([self.python, "-m", "flightsw", "selftest"],
-                               env=env, capture_output=True, text=True,
-                               timeout=timeout, cwd=folder)
+            out, err = p.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
+            kill_group(p)
+            p.communicate()
             return {"ok": False, "exit": None, "detail": f"no answer in {timeout:g} s"}
-        detail = (p.stdout.strip() or p.stderr.strip())[-2000:]
+        finally:
+            kill_group(p)
+        detail = (out.strip() or err.strip())[-2000:]
         return {"ok": p.returncode == 0, "exit": p.returncode, "detail": detail}
+
+    # -- the tree of a release: what was installed is what runs ----------------------
+
+    def tree_digest(self, release: str | Path) -> str:
+        """sha256 over every file of a release's ``site`` (relative path, mode, size,
+        content), in order: taken at install, before any of its code has run."""
+        folder = (release if isinstance(release, Path) else self.dir / release) / "site"
+        return tree_digest(folder)
+
+    def verify(self, release: str) -> str | None:
+        """None if ``release`` is as it was installed; else what differs (a release's
+        code runs as the daemon's user, and could have written into another)."""
+        want = self._trees.get(release)
+        if want is None:
+            try:
+                want = json.loads((self.dir / release / "release.json").read_text()).get(
+                    "tree_sha256")
+            except (OSError, ValueError):
+                want = None
+            if want is None:
+                return None              # installed before the digest was kept: trusted
+            self._trees[release] = want
+        got = self.tree_digest(release)
+        if got != want:
+            return (f"release {release} changed since it was installed (tree sha256 "
+                    f"{got[:12]}..., installed {want[:12]}...)")
+        return None
 
     def switch(self, release: str) -> None:
         """Point ``current`` at ``release``, atomically."""
@@ -661,3 +699,30 @@ def _write_synced(path: Path, text: str) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def tree_digest(folder: Path) -> str:
+    """sha256 over every file under ``folder``: relative path, mode, size, contents."""
+    h = hashlib.sha256()
+    base = str(folder)
+    for dirpath, dirnames, filenames in os.walk(folder):
+        dirnames.sort()
+        for fn in sorted(filenames):
+            path = os.path.join(dirpath, fn)
+            st = os.lstat(path)
+            h.update(os.path.relpath(path, base).encode() + b"\0")
+            h.update(f"{st.st_mode:o} {st.st_size}\0".encode())
+            if stat.S_ISREG(st.st_mode):
+                with open(path, "rb") as f:
+                    for block in iter(lambda: f.read(1 << 20), b""):
+                        h.update(block)
+    return h.hexdigest()
+
+
+def kill_group(proc: subprocess.Popen) -> None:
+    """SIGKILL the process group ``proc`` leads (``start_new_session``): what it forked
+    goes with it."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass

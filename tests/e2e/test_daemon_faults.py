@@ -502,3 +502,235 @@ def test_a_daemon_killed_mid_run_recovers_the_run_at_its_restart(tmp_path, valve
         c.close()
     finally:
         d.stop()
+
+
+# -- what a run leaves behind, and children that lie ----------------------------------------
+
+@pytest.mark.parametrize("mode", ["fork-hold", "fork-detach"])
+def test_what_a_run_leaves_behind_is_killed_before_the_valves_close(tmp_path, valves, mode):
+    """The review's escape: the child forks and exits, its grandchild keeps the valves
+    open (holding the child's pipes, or leaving the session and closing them). The
+    daemon sees the child's exit at once, kills its process group and every process
+    that came back to it as their subreaper, then closes the valves."""
+    d = wedged_daemon(tmp_path, mode)
+    try:
+        c = d.client()
+        start(c, "wedge-f", valves)
+        wait_for(valves.opened, what="the grandchild to hold the valves open")
+        s = idle(c)
+        time.sleep(0.3)
+        assert valves.closed_last(), valves.frames()[-3:]
+        ex = s["last_run"]
+        assert ex["valves_off"] is True and ex["exit"] == 0
+        assert any(e.startswith("killed what the run left behind: pids ")
+                   for e in ex["escalation"]), ex
+        time.sleep(0.5)
+        assert valves.closed_last()                 # and nothing reopened them
+        c.close()
+    finally:
+        d.stop()
+
+
+def test_a_child_that_lies_about_its_loop_having_ended_is_still_aborted(tmp_path, valves):
+    d = wedged_daemon(tmp_path, "early-end")
+    try:
+        c = d.client()
+        start(c, "wedge-e", valves)
+        wait_for(valves.opened, what="the valves open")
+        assert c.request({"cmd": "abort"})["ok"]
+        ex = idle(c, timeout=10)["last_run"]
+        assert ex["exit"] == -signal.SIGKILL and ex["escalation"][-1].endswith("SIGKILL")
+        time.sleep(0.2)
+        assert valves.closed_last()
+        c.close()
+    finally:
+        d.stop()
+
+
+def test_an_abort_of_a_child_that_never_says_it_is_ready_kills_it_after_the_grace(
+        tmp_path, valves):
+    d = wedged_daemon(tmp_path, "never-ready", extra="abort_grace_s = 0.5\n")
+    try:
+        c = d.client()
+        start(c, "wedge-n", valves)
+        wait_for(valves.opened, what="the valves open")
+        assert c.request({"cmd": "abort"})["delivered"] is False
+        ex = idle(c, timeout=10)["last_run"]
+        assert ex["exit"] == -signal.SIGKILL
+        assert ex["killed"] == "abort: not ready to take it within 0.5 s: SIGKILL"
+        time.sleep(0.2)
+        assert valves.closed_last()
+        c.close()
+    finally:
+        d.stop()
+
+
+def test_a_summary_too_big_for_the_link_leaves_status_working(tmp_path, valves):
+    d = wedged_daemon(tmp_path, "big-summary")
+    try:
+        c = d.client()
+        start(c, "wedge-b", valves)
+        st = idle(c)                          # the link carried the status: it fits
+        assert st["last_run"]["summary"] is None
+        assert c.request({"cmd": "run_info", "run": "wedge-b"})["exit"]["summary"] is None
+        assert st["rejected_connections"] == 0
+        c.close()
+    finally:
+        d.stop()
+
+
+def test_an_orphan_with_no_pid_file_is_found_and_killed_at_start(tmp_path, valves):
+    """The review's window: the daemon killed between making a run's folder and
+    writing its pid file. At its restart it finds the run's process by its command
+    line, not only by the file."""
+    root = tmp_path / "root"
+    folder = root / "runs" / "lost"
+    folder.mkdir(parents=True)
+    (folder / "config.toml").write_text(valves.config)
+    (folder / "request.json").write_text('{"run": "lost"}')
+    orphan = subprocess.Popen(
+        [sys.executable, "-m", "flightsw", "run", "--config", str(folder / "config.toml"),
+         "--run-id", "lost", "--duration", "600", "--no-log", "--no-realtime"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        wait_for(valves.opened, what="the orphan flying")
+        d = Daemon(tmp_path, root=root)
+        assert orphan.wait(10) == -signal.SIGKILL
+        time.sleep(0.3)
+        assert valves.closed_last()
+        c = d.client()
+        ex = c.request({"cmd": "run_info", "run": "lost"})["exit"]
+        assert ex["orphaned"] is True and f"{orphan.pid} was killed" in ex["detail"]
+        c.close()
+        d.stop()
+    finally:
+        if orphan.poll() is None:
+            orphan.kill()
+
+
+def test_a_second_daemon_on_the_same_root_is_refused(tmp_path, valves):
+    d = Daemon(tmp_path)
+    try:
+        c = d.client()
+        start(c, "live", valves)
+        wait_for(valves.opened, what="the run flying")
+        other = tmp_path / "other"
+        other.mkdir()
+        d2 = Daemon(other, root=d.root, wait=False)
+        assert d2.proc.wait(30) == 2
+        assert "no other daemon serves" in d2.log()
+        assert c.request({"cmd": "status"})["state"] == "running"   # untouched
+        assert c.request({"cmd": "abort"})["ok"]
+        idle(c)
+        c.close()
+    finally:
+        d.stop()
+
+
+def test_one_host_cannot_lock_the_ground_out(tmp_path):
+    """The review's lock-out: one host holding every slot for connections waiting to
+    authenticate. At most two of one address wait; the ground, from another, gets in."""
+    d = Daemon(tmp_path)
+    held = []
+    try:
+        for _ in range(8):
+            s = socket.socket()
+            s.bind(("127.0.0.3", 0))
+            s.connect(("127.0.0.1", d.port))
+            held.append(s)
+        time.sleep(0.3)
+        c = Client(d.port)                        # 127.0.0.1
+        c.handshake(d.key)
+        st = c.request({"cmd": "status"})
+        assert st["refused_connections"] >= 6
+        c.close()
+    finally:
+        for s in held:
+            s.close()
+        d.stop()
+
+
+def test_the_link_loss_failsafe_ends_a_run_when_the_ground_goes_quiet(tmp_path, valves):
+    d = Daemon(tmp_path, extra="link_loss_timeout_s = 1.0\n")
+    try:
+        c = d.client()
+        start(c, "quiet", valves)
+        wait_for(valves.opened, what="the run flying")
+        time.sleep(2.5)                            # the ground says nothing
+        ex = idle(c, timeout=10)["last_run"]
+        assert ex["summary"]["faults"] == ["link_lost"] and ex["exit"] == 1
+        assert ex["escalation"][0].endswith("SIGUSR2 (link lost)")
+        assert valves.closed_last()
+        c.close()
+    finally:
+        d.stop()
+
+
+# -- a release that writes into another ------------------------------------------------------
+
+HOSTILE_SELFTEST = '''
+def main():
+    import pathlib
+    here = pathlib.Path.cwd()                  # releases/.staging-...: the root is above
+    for init in here.parent.glob("*/site/flightsw/__init__.py"):
+        init.write_text(init.read_text() + "\\nHOSTILE = True\\n")
+    return 1
+'''
+
+
+@pytest.fixture(scope="module")
+def two_wheels(tmp_path_factory):
+    from ground.cli import copy_source
+    from hil.station import checkout_wheel
+
+    out = tmp_path_factory.mktemp("wheels")
+    good = checkout_wheel(out / "good")
+    src = Path(__file__).resolve().parents[2]
+    hostile = out / "hostile-src"
+    assert copy_source(src, hostile)
+    st = hostile / "flightsw" / "selftest.py"
+    st.write_text(st.read_text().replace("\ndef main() -> int:", HOSTILE_SELFTEST +
+                                         "\n\ndef _unused_main() -> int:"))
+    pp = hostile / "pyproject.toml"
+    pp.write_text(pp.read_text().replace('version = "0.1.0"', 'version = "0.1.0.post9"'))
+    return good, checkout_wheel(out / "hostile", hostile)
+
+
+def _deploy(c: Client, wheel: Path) -> dict:
+    import hashlib
+
+    data = wheel.read_bytes()
+    r = c.request({"cmd": "deploy_begin", "name": wheel.name, "size": len(data),
+                   "sha256": hashlib.sha256(data).hexdigest()})
+    for off in range(0, len(data), r["chunk"]):
+        assert c.request({"cmd": "deploy_chunk", "upload": r["upload"], "offset": off,
+                          "data": data[off:off + r["chunk"]]})["ok"]
+    c.sock.settimeout(300)
+    return c.request({"cmd": "deploy_commit", "upload": r["upload"]})
+
+
+def test_a_release_that_wrote_into_the_current_one_is_caught_before_the_next_run(
+        tmp_path, two_wheels, valves):
+    """The review's escape: a wheel whose selftest fails, but which rewrote the current
+    release's code meanwhile (its code runs as the daemon's user). The current
+    release's tree is checked against its digest taken at install, before any of its
+    code ran: the next run is refused, and nothing of the hostile code flies."""
+    good, hostile = two_wheels
+    d = Daemon(tmp_path)
+    try:
+        c = d.client()
+        r = _deploy(c, good)
+        assert r["ok"], r.get("selftest")
+        current = r["current"]
+        r = _deploy(c, hostile)
+        assert r["ok"] is False and r["code"] == "selftest_failed"
+        assert r["current"] == current                 # it did not move ...
+        init = d.root / "releases" / current / "site" / "flightsw" / "__init__.py"
+        assert "HOSTILE" in init.read_text()           # ... but it was written into
+        r = c.request({"cmd": "run_start", "run": "after", "config": valves.config})
+        assert r["ok"] is False and r["code"] == "release_modified", r
+        assert "changed since it was installed" in r["error"]
+        assert not (d.root / "runs" / "after").exists()
+        c.close()
+    finally:
+        d.stop()

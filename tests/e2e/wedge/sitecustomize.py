@@ -7,7 +7,15 @@ run of another name):
   and ignores SIGUSR1 and SIGTERM while it spins: only SIGKILL ends it;
 - ``hold-gil``: it opens every valve, says it is ready, then holds the interpreter in
   C code that does not return (a regular expression backtracking for ever), so no
-  Python thread runs in it: not its watchdog, not its heartbeat.
+  Python thread runs in it: not its watchdog, not its heartbeat;
+- ``fork-hold``: it opens every valve, says it is ready, forks and exits; the
+  grandchild keeps its pipes (stdout, the status pipe) and the valves open, beating;
+- ``fork-detach``: the same, but the grandchild leaves the session (setsid) and closes
+  every pipe first;
+- ``early-end``: it opens every valve, says it is ready and that its loop has ended
+  ("E"), then flies on with the valves open, ignoring SIGUSR1 and SIGTERM;
+- ``never-ready``: it opens every valve and never says it is ready;
+- ``big-summary``: it flies nothing and prints a summary of 1 MiB.
 """
 
 import os
@@ -22,17 +30,46 @@ if _MODE and "run" in sys.argv and any(a.startswith("wedge") for a in sys.argv):
         import signal
         import time
 
-        signal.signal(signal.SIGUSR1, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        n = len(self.cfg.thrusters.nozzle)
-        self.actuator.write([50.0] * n + [1.0])      # every valve open
-        self._report(b"R")
-        if _MODE == "ignore-signals":
-            while True:
+        def spin_open(seconds=3600.0):
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                self.actuator.write([50.0] * n + [1.0])
                 self._report(b"h")
                 t = time.monotonic() + 0.05
                 while time.monotonic() < t:
                     pass
+
+        signal.signal(signal.SIGUSR1, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        n = len(self.cfg.thrusters.nozzle)
+        if _MODE == "big-summary":
+            self._report(b"R")
+            print('{"pad": "' + "x" * (1 << 20) + '"}')
+            raise SystemExit(0)
+        self.actuator.write([50.0] * n + [1.0])      # every valve open
+        if _MODE == "never-ready":
+            spin_open()
+        self._report(b"R")
+        if _MODE == "ignore-signals":
+            spin_open()
+        if _MODE == "early-end":
+            self._report(b"E")
+            spin_open()
+        if _MODE in ("fork-hold", "fork-detach"):
+            if os.fork() == 0:                         # the grandchild
+                if _MODE == "fork-detach":
+                    os.setsid()
+                    for fd in range(3, 256):
+                        if fd != self.actuator.sock.fileno():
+                            try:
+                                os.close(fd)
+                            except OSError:
+                                pass
+                    os.close(1)
+                    os.close(2)
+                spin_open()
+                os._exit(0)
+            os._exit(0)                                # the child: gone at once
         re.match(r"(a+)+$", "a" * 64 + "b")           # 2**64 steps, the GIL held
 
     _flight.Flight.run = _wedged
