@@ -265,11 +265,16 @@ def qualify_release(site: Path | None, *, python: str | None = None,
     s = d.summary or {}
     check("dropout_safe", d.exit == 1 and s.get("faults") == ["pose_timeout"],
           f"exit {d.exit}, faults {s.get('faults')}")
-    limit = int(math.ceil((dropout_at_s + cfg.pose.timeout_s) / cfg.period_s)) + 2
-    late_open = [(k, dd) for k, dd, _ in d.frames if k > limit and any(dd)]
+    # In lockstep the tick that must go SAFE is known exactly: the first whose time is
+    # more than pose.timeout_s after the last tracked pose; its own frame, and every
+    # one after it, must be closed ("SAFE closes the valves in the same tick").
+    dt = cfg.period_s
+    last_tracked = int(math.ceil(dropout_at_s / dt - 1e-9)) - 1
+    k_safe = last_tracked + int(math.floor(cfg.pose.timeout_s / dt + 1e-9)) + 1
+    late_open = [(k, dd) for k, dd, _ in d.frames if k >= k_safe and any(dd)]
     check("dropout_valves_closed", not late_open and bool(d.frames),
-          f"every frame after tick {limit} closed" if not late_open
-          else f"{len(late_open)} frames after tick {limit} with a valve open")
+          f"every frame from tick {k_safe} (SAFE) on closed" if not late_open
+          else f"{len(late_open)} frames from tick {k_safe} (SAFE) on with a valve open")
     return {"ok": all(c["ok"] for c in checks.values()), "checks": checks,
             "wall_s": round(time.perf_counter() - t0, 3),
             "release_summary": {"nominal": nominal.summary, "dropout": dropout.summary}}
