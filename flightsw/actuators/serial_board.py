@@ -21,6 +21,7 @@ a second for room) and drained before the port closes.
 
 from __future__ import annotations
 
+import fcntl
 import os
 import select
 import termios
@@ -133,10 +134,18 @@ class SerialValves(FramedValves):
                 self.counters[0] = self.counters[0] + 1.0
             else:
                 self.counters[2] = self.counters[2] + 1.0
-        try:
-            self.port.flush()          # tcdrain: the bytes are on the wire
-        except Exception:
-            pass
+        # The bytes on the wire before the port closes, waiting at most until the
+        # deadline (tcdrain would wait for ever on a line held by flow control or a
+        # wedged adapter): the driver's output queue, polled until it is empty.
+        outq = bytearray(4)
+        while time.monotonic() < deadline:
+            try:
+                fcntl.ioctl(self._fd, termios.TIOCOUTQ, outq, True)
+            except OSError:
+                break
+            if outq == b"\0\0\0\0":
+                break
+            time.sleep(0.002)
         try:
             self.port.close()
         except Exception:
