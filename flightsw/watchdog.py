@@ -3,7 +3,16 @@
 The loop's thread marks the start and the end of every tick (:meth:`TickWatchdog.begin`
 and :meth:`TickWatchdog.end`: two attribute stores, nothing allocated). A thread of
 its own wakes every ``poll_s`` (a quarter of the timeout, 5 ms for the default 20 ms)
-and, when a tick has been running for longer than ``loop.watchdog_s``, trips once:
+and, when a tick has been running for longer than ``loop.watchdog_s`` and is *stuck*,
+trips once. Stuck means the loop's thread is computing (it used the CPU for more than
+half the time it has been watched in this tick: a loop that never ends) or waiting in
+the kernel (its state is sleeping: a call that blocks). A thread that is runnable but
+not running was preempted: on a loaded machine without the real-time set-up (a
+laptop, a CI machine, a lockstep HIL bench) another process took the CPU, which is
+not the flight code's fault and which the slips fault judges once the tick is over;
+the watchdog gives such a tick up to ``PREEMPTED_MAX_S`` before it trips anyway.
+Where the thread's CPU clock or state cannot be read, wall time alone decides. When
+it trips:
 
 1. it closes the actuator from its own thread (every valve shut; the actuators'
    ``close`` is thread-safe: a write in flight finishes first, none starts after);
@@ -42,7 +51,9 @@ import sys
 import threading
 import time
 
-__all__ = ["TickWatchdog", "TickOverrun"]
+__all__ = ["TickWatchdog", "TickOverrun", "PREEMPTED_MAX_S"]
+
+PREEMPTED_MAX_S = 1.0       # a tick runnable but not run this long trips all the same
 
 
 class TickOverrun(Exception):
@@ -111,6 +122,13 @@ class TickWatchdog:
     def start(self) -> None:
         """Start watching; the calling thread is the loop's."""
         self._loop_ident = threading.get_ident()
+        try:
+            self._cpu_clock = time.pthread_getcpuclockid(self._loop_ident)
+            self._stat_path = f"/proc/self/task/{threading.get_native_id()}/stat"
+            time.clock_gettime(self._cpu_clock)
+        except (AttributeError, OSError):
+            self._cpu_clock = None            # wall time alone, then
+            self._stat_path = None
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="flightsw-watchdog",
                                         daemon=True)
@@ -137,20 +155,47 @@ class TickWatchdog:
         timeout = self.timeout
         beat_every = self._hb_every
         next_beat = 0.0
+        seen = 0.0                  # the tick first seen in progress ...
+        seen_t = seen_cpu = 0.0     # ... when, and the loop thread's CPU time then
         while not self._stop:
             sleep(poll)
             began = self._began
             t = now()
+            if began != 0.0 and began != seen:
+                seen, seen_t, seen_cpu = began, t, self._loop_cpu()
             if began != 0.0 and t - began > timeout:
-                if not self.tripped:
+                if not self.tripped and self._stuck(t - began, t - seen_t, seen_cpu):
                     self._trip(t - began)
-                continue            # stuck: no heartbeat, whatever else happens
+                continue            # overrunning: no heartbeat, whatever else happens
             # A beat says "no tick has been running for long": a tick in progress for
             # longer than a beat's interval withholds it, whatever the timeout.
             if self._hb_fd >= 0 and t >= next_beat and (
                     began == 0.0 or t - began <= beat_every):
                 next_beat = t + beat_every
                 self._beat()
+
+    def _loop_cpu(self) -> float:
+        if self._cpu_clock is None:
+            return 0.0
+        try:
+            return time.clock_gettime(self._cpu_clock)
+        except OSError:
+            return 0.0
+
+    def _stuck(self, running: float, watched: float, cpu0: float) -> bool:
+        """Whether a tick ``running`` s long is stuck, not preempted (see the module
+        docstring); ``watched`` s of it seen from here, from the CPU time ``cpu0``."""
+        if self._cpu_clock is None or running > PREEMPTED_MAX_S:
+            return True
+        if watched > 0.0 and self._loop_cpu() - cpu0 > 0.5 * watched:
+            return True             # computing: a loop that does not end
+        try:
+            with open(self._stat_path, "rb") as f:
+                stat_ = f.read()
+        except OSError:
+            return True
+        state = stat_[stat_.rfind(b")") + 2:stat_.rfind(b")") + 3]
+        return state != b"R"        # sleeping in the kernel: a call that blocks
 
     def _beat(self) -> None:
         try:

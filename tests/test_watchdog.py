@@ -189,3 +189,36 @@ def test_the_watchdog_alone_trips_once_and_stops():
         wd.stop()
     assert wd.tripped and len(closed) == 1 and closed[0] - t0 > 0.01
     assert wd.ticks == 1.0
+
+
+def test_a_preempted_tick_is_told_from_a_stuck_one(tmp_path, monkeypatch):
+    """On a loaded machine another process can hold the CPU for longer than the
+    timeout while a tick is in progress: runnable, not running, not stuck. The
+    watchdog trips on a thread that computes (its CPU time grows with the wall time)
+    or sleeps in the kernel (a blocking call), and on any tick past PREEMPTED_MAX_S;
+    not on one that is only waiting for the CPU."""
+    from flightsw import watchdog as wdm
+
+    wd = TickWatchdog(0.02, lambda: None)
+    stat = tmp_path / "stat"
+    wd._stat_path = str(stat)
+    wd._cpu_clock = 0
+    cpu = {"now": 10.0}
+    monkeypatch.setattr(wd, "_loop_cpu", lambda: cpu["now"])
+
+    def state(letter):
+        stat.write_bytes(b"1234 (python3 (x) y) " + letter + b" 1 2 3")
+
+    state(b"R")
+    cpu["now"] = 10.001                           # 1 ms of CPU in 30 ms watched
+    assert wd._stuck(0.03, 0.03, 10.0) is False   # preempted
+    cpu["now"] = 10.025                           # 25 ms of CPU in 30 ms: computing
+    assert wd._stuck(0.03, 0.03, 10.0) is True
+    cpu["now"] = 10.001
+    for letter in (b"S", b"D"):                   # sleeping in the kernel: blocked
+        state(letter)
+        assert wd._stuck(0.03, 0.03, 10.0) is True
+    state(b"R")
+    assert wd._stuck(wdm.PREEMPTED_MAX_S + 0.01, 0.03, 10.0) is True   # long enough
+    wd._cpu_clock = None                          # no CPU clock: wall time decides
+    assert wd._stuck(0.03, 0.03, 10.0) is True

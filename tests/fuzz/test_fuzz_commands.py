@@ -872,8 +872,8 @@ class Case:
         if b.swapped:
             b.swap_b()
         assert snapshot(b.base, skip=b.root) == b.before, "something outside the root changed"
-        assert sorted(p.name for p in b.root.iterdir()) == ["current", "releases", "runs",
-                                                            "uploads"]
+        assert sorted(p.name for p in b.root.iterdir()) == [".daemon.lock", "current",
+                                                            "releases", "runs", "uploads"]
         for n in LOGS:
             assert (b.runs / n / f"{n}.fswlog").read_bytes() == b.logs[n]
         assert (b.outside / "secret.txt").read_text() == "the lab's wifi password\n"
