@@ -734,3 +734,141 @@ def test_a_release_that_wrote_into_the_current_one_is_caught_before_the_next_run
         c.close()
     finally:
         d.stop()
+
+
+# -- every limit of the supervision and of the connections ------------------------------
+
+def test_a_child_that_never_says_it_is_ready_is_killed_at_the_ready_timeout(tmp_path, valves):
+    d = wedged_daemon(tmp_path, "never-ready", extra="ready_timeout_s = 1.0\n")
+    try:
+        c = d.client()
+        start(c, "wedge-r", valves)
+        wait_for(valves.opened, what="the valves open")
+        ex = idle(c, timeout=15)["last_run"]
+        assert ex["killed"] == "not ready within 1 s: SIGKILL" and ex["valves_off"] is True
+        time.sleep(0.2)
+        assert valves.closed_last()
+        c.close()
+    finally:
+        d.stop()
+
+
+def test_a_child_that_does_not_finish_after_its_loop_ended_is_killed(tmp_path, valves):
+    d = wedged_daemon(tmp_path, "early-end", extra="end_timeout_s = 1.0\n")
+    try:
+        c = d.client()
+        start(c, "wedge-t", valves)
+        wait_for(valves.opened, what="the valves open")
+        ex = idle(c, timeout=15)["last_run"]
+        assert ex["killed"] == "not finished 1 s after its loop ended: SIGKILL"
+        assert ex["valves_off"] is True
+        time.sleep(0.2)
+        assert valves.closed_last()
+        c.close()
+    finally:
+        d.stop()
+
+
+def test_a_valves_off_that_fails_is_tried_again(tmp_path, valves):
+    marker = tmp_path / "failed-once"
+    d = wedged_daemon(tmp_path, "hold-gil")
+    d.stop()
+    d = Daemon(tmp_path, env={"PYTHONPATH": f"{WEDGE}", "FSW_TEST_WEDGE": "hold-gil",
+                              "FSW_TEST_VALVES_OFF_FAIL_ONCE": str(marker)})
+    try:
+        c = d.client()
+        start(c, "wedge-v", valves)
+        wait_for(valves.opened, what="the valves open")
+        ex = idle(c, timeout=20)["last_run"]
+        assert marker.exists()
+        assert ex["valves_off"] is True and ex["valves_off_attempts"] == 2
+        time.sleep(0.2)
+        assert valves.closed_last()
+        c.close()
+    finally:
+        d.stop()
+
+
+def test_valves_off_has_its_descriptors_when_idle_connections_fill_the_table(tmp_path, valves):
+    """With no cap on waiting connections (256) and a long hand-shake timeout, 300 idle
+    connections fill a 64-descriptor table; the run's end still starts valves-off,
+    from the descriptors the daemon holds in reserve."""
+    d = Daemon(tmp_path, wrap=[sys.executable, "-c", LIMIT],
+               extra="max_pending_connections = 256\nmax_pending_per_host = 256\n"
+                     "handshake_timeout_s = 60.0\n")
+    held = []
+    try:
+        c = d.client()
+        start(c, "full-table", valves)
+        wait_for(valves.opened, what="the run flying")
+        for _ in range(300):
+            s = socket.socket()
+            s.setblocking(False)
+            s.connect_ex(("127.0.0.1", d.port))
+            held.append(s)
+        time.sleep(1.0)
+        assert len(os.listdir(f"/proc/{d.proc.pid}/fd")) >= 56     # (nearly) full
+        assert c.request({"cmd": "abort"})["ok"]
+        ex = idle(c)["last_run"]
+        assert ex["valves_off"] is True, ex
+        time.sleep(0.2)
+        assert valves.closed_last()
+        c.close()
+    finally:
+        for s in held:
+            s.close()
+        d.stop()
+
+
+def test_a_third_link_is_refused_at_max_connections(tmp_path):
+    d = Daemon(tmp_path, extra="max_connections = 2\n")
+    try:
+        a, b = d.client(), d.client()
+        c = Client(d.port)
+        c.handshake(d.key)                       # authenticated, then closed at once
+        assert c.closed_by_peer()
+        st = a.request({"cmd": "status"})
+        assert st["refused_connections"] == 1
+        assert b.request({"cmd": "ping"}) == {"ok": True, "platform": "red"}
+        for x in (a, b, c):
+            x.close()
+    finally:
+        d.stop()
+
+
+def test_hand_shake_and_idle_timeouts_close_the_connection(tmp_path):
+    d = Daemon(tmp_path, extra="handshake_timeout_s = 0.5\nidle_timeout_s = 1.0\n")
+    try:
+        silent = Client(d.port)
+        silent.read_frame()                      # the hello, then nothing
+        assert silent.closed_by_peer(timeout=5.0)
+        wait_for(lambda: "no authentication within 0.5 s" in d.log(), timeout=5,
+                 what="the hand-shake timeout logged")
+        silent.close()
+        idle_link = d.client()
+        assert idle_link.request({"cmd": "ping"})["ok"]
+        assert idle_link.closed_by_peer(timeout=5.0)
+        wait_for(lambda: "idle for 1 s" in d.log(), timeout=5, what="the idle timeout")
+        idle_link.close()
+    finally:
+        d.stop()
+
+
+def test_sigusr1_does_not_touch_the_daemon_and_its_children_ignore_it(tmp_path, valves):
+    d = wedged_daemon(tmp_path, "never-ready", extra="ready_timeout_s = 30.0\n")
+    try:
+        os.kill(d.proc.pid, signal.SIGUSR1)
+        time.sleep(0.3)
+        assert d.proc.poll() is None
+        c = d.client()
+        r = start(c, "wedge-u", valves)
+        wait_for(valves.opened, what="the child started")
+        status = Path(f"/proc/{r['pid']}/status").read_text()
+        ignored = int(next(line.split()[1] for line in status.splitlines()
+                           if line.startswith("SigIgn:")), 16)
+        assert ignored & (1 << (signal.SIGUSR1 - 1)), status    # SIG_IGN, inherited
+        assert c.request({"cmd": "abort"})["ok"]
+        idle(c, timeout=15)
+        c.close()
+    finally:
+        d.stop()

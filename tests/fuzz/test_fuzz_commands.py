@@ -630,8 +630,8 @@ class Case:
         bad0, int0, sig0, spawn0 = d.bad_requests, d.internal_errors, len(b.signals), \
             len(b.spawns)
         run0 = d.run
-        ready0 = run0 is not None and run0.ready_at is not None and run0.ended_at is None \
-            and run0.abort_at is None
+        # (an abort escalates whatever the child said on its pipe: "E" included)
+        ready0 = run0 is not None and run0.ready_at is not None and run0.abort_at is None
         committing = b.uploads.get(req.get("upload")) if kind == "ok" and \
             cmd == "deploy_commit" else None
         existed = {n: os.path.lexists(b.runs / n) for n in (req.get("run"),)

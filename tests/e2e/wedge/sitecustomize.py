@@ -95,3 +95,11 @@ if _STUCK and "run" in sys.argv:
         _real(self, t)
 
     _guidance.CircleGuidance.update = _stuck
+
+# ``FSW_TEST_VALVES_OFF_FAIL_ONCE=PATH``: the first ``flightsw valves-off`` fails (exit
+# 1, PATH created); later ones run as they are. The daemon must try again.
+_FAIL_ONCE = os.environ.get("FSW_TEST_VALVES_OFF_FAIL_ONCE")
+if _FAIL_ONCE and "valves-off" in sys.argv and not os.path.exists(_FAIL_ONCE):
+    open(_FAIL_ONCE, "w").close()
+    print("valves-off: the board is not answering (a stand-in failure)", file=sys.stderr)
+    raise SystemExit(1)
