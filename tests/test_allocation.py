@@ -736,3 +736,70 @@ def test_kernel_writes_into_caller_buffers():
     assert rec[3:6].tolist() == [0.1, 0.0, 0.0]
     assert rec[10:12].tolist() == pytest.approx([0.05, 0.05], abs=1e-15)
     assert rec[18:20].tolist() == pytest.approx([20.0, 20.0], abs=1e-12)
+
+
+# ----------------------------------------------------------------------------------
+# Huge and non-finite wrenches
+
+
+@pytest.mark.parametrize("w", [
+    (1e30, 0.0, 0.0), (-1e30, 1e30, 0.0), (0.0, 0.0, 1e30), (1e30, 1e30, 1e30),
+    (1e30, -1e30, -1e30), (-1e30, -1e30, 1e30), (1e30, 0.0, 0.01),
+])
+def test_huge_wrench_clamped_to_the_nozzles_capacity(w):
+    """1e30 N (a diverged gain): every thrust in [0, cap], the most loaded nozzle at
+    its cap (0.25 N, 100 %), and what is reported is what the nozzles give."""
+    rig = Rig(LAYOUT)
+    thrust, duty, ach = rig.run(*w)
+    assert all(0.0 <= f <= 0.25 for f in thrust), thrust
+    assert all(0.0 <= d <= 100.0 for d in duty), duty
+    assert thrust.max() == pytest.approx(0.25, rel=0, abs=1e-15)
+    np.testing.assert_allclose(LAYOUT.B @ thrust, ach[:3], rtol=0, atol=1e-15)
+    assert np.isfinite(ach).all()
+
+
+def test_huge_wrench_thrust_rounding_past_the_cap_is_clamped():
+    """On the hexagon, 1e30 N along x with a small torque sums to one nozzle at
+    0.24000000000000002 N before the final clamp: it is written as the cap exactly,
+    0.24 N (80 % of 0.3 N), never above."""
+    rig = Rig(HEX)
+    thrust, duty, ach = rig.run(1e30, 0.0, 0.003)
+    assert max(rig.alloc._f) > 0.24                     # what the clamp is for
+    assert thrust.max() == 0.24 and (thrust <= 0.24).all() and (thrust >= 0.0).all()
+    assert duty.max() == 80.0 and (duty <= 80.0).all()
+    assert ach[ACH_TAU] == 0.003 and ach[TORQUE_SCALE] == 1.0
+
+
+@pytest.mark.parametrize("w", [
+    (math.nan, 0.0, 0.0), (0.0, math.nan, 0.0), (0.0, 0.0, math.nan),
+    (math.nan, math.nan, math.nan), (math.inf, 0.0, 0.0), (0.0, -math.inf, 0.0),
+    (0.0, 0.0, math.inf), (math.nan, 0.1, 0.01), (0.1, 0.0, -math.inf),
+])
+def test_non_finite_wrench_allocates_nothing(w):
+    """A NaN or infinite component: every thrust and duty 0, the achieved wrench 0 with
+    both scales 1 (nothing asked, nothing scaled), the saturation counts unchanged;
+    the outputs of the tick before (a saturated one) are overwritten."""
+    rig = Rig(LAYOUT)
+    thrust, duty, ach = rig.run(1e6, -3e5, 0.01)
+    assert thrust.max() == pytest.approx(0.25, abs=1e-12) and ach[SAT_FORCE] == 1.0
+    thrust, duty, ach = rig.run(*w)
+    assert thrust.tolist() == [0.0] * 8
+    assert duty.tolist() == [0.0] * 8
+    assert ach.tolist() == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0]
+    # and the next finite wrench is allocated as usual
+    thrust, duty, ach = rig.run(0.1, 0.0, 0.0)
+    np.testing.assert_allclose(thrust, [0.05, 0.05] + [0.0] * 6, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("w", [
+    (1.7e308, 0.0, 1.7e308), (1.7e308, -1.7e308, -1.7e308), (-1.7e308, 1.7e308, 1.7e308),
+])
+def test_overflowing_wrench_gives_no_nan_or_negative_thrust(w):
+    """Near the largest float the split overflows (inf - inf: NaN thrusts inside the
+    kernel); what is written is still a thrust in [0, cap] and a duty in [0, 100] %."""
+    rig = Rig(LAYOUT)
+    with np.errstate(all="ignore"):
+        thrust, duty, ach = rig.run(*w)
+    assert any(not f >= 0.0 for f in rig.alloc._f)    # what the clamp is for
+    assert all(0.0 <= f <= 0.25 for f in thrust), thrust
+    assert all(0.0 <= d <= 100.0 for d in duty), duty

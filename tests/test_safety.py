@@ -150,3 +150,56 @@ def test_tracking_error_statistics(cfg):
             errs.append((r.k * DT, r.p.values[r.i["track_err"]]))
     assert r.m.err_steady_max == pytest.approx(0.01, abs=1e-9)
     assert r.m.err_steady_n > 0
+
+
+@pytest.mark.parametrize("field,value", [
+    ("cmd_fx", float("nan")), ("cmd_fy", float("inf")), ("cmd_tau", -float("inf")),
+    ("est_x", float("nan")), ("est_y", -float("inf")),
+])
+def test_a_non_finite_command_or_estimate_sets_only_the_non_finite_fault(cfg, field, value):
+    """A value no check caught (a diverged gain): SAFE that very tick, the fault word
+    exactly NON_FINITE (512), no other bit, the valves closed."""
+    r = Rig(cfg)
+    for _ in range(20):
+        r.tick()
+    assert r.m.state == State.RUNNING and np.any(r.valves() > 0.0)
+    i = r.i[field]
+    real = r.p._s_monitor
+
+    def poisoned(t):              # that one value, just before the monitor reads it
+        r.p.values[i] = value
+        real(t)
+
+    r.p._s_monitor = poisoned
+    r.tick()
+    assert r.m.state == State.SAFE and r.state() == State.SAFE
+    assert r.m.faults == 512 and Fault(r.m.faults) is Fault.NON_FINITE
+    assert r.p.values[r.i["faults"]] == 512.0
+    assert Fault.names(r.m.faults) == ["non_finite"]
+    assert np.all(r.valves() == 0.0) and r.air() == 0.0
+    r.p._s_monitor = real
+    for _ in range(5):                    # latched: nothing added, nothing cleared
+        r.tick()
+    assert r.m.faults == 512 and r.p.values[r.i["faults"]] == 512.0
+
+
+def test_a_nan_torque_from_its_stage_ends_the_run_in_the_same_tick(cfg):
+    """End to end: the attitude stage writes NaN; allocation fires nothing on it, and
+    the monitor ends the run with NON_FINITE alone before the valves stage."""
+    r = Rig(cfg)
+    for _ in range(20):
+        r.tick()
+    real = r.p._s_attitude
+    i = r.i["cmd_tau"]
+
+    def diverged(t):
+        real(t)
+        r.p.values[i] = float("nan")
+
+    r.p._s_attitude = diverged
+    r.tick()
+    assert r.m.state == State.SAFE and r.m.faults == 512
+    assert r.p.values[r.i["faults"]] == 512.0
+    assert np.all(r.valves() == 0.0)
+    i0 = r.i["thrust_0"]
+    assert r.p.values[i0:i0 + 8].tolist() == [0.0] * 8

@@ -89,3 +89,68 @@ def test_clamped_and_disabled():
 def test_buffer_sizes_are_named():
     with pytest.raises(ValueError, match=r"^ValveCommand: valves_out: expected 3 values, got 2$"):
         ValveCommand(2, 5.0, 0.0, 100.0, buf(2), buf(2))
+
+
+def test_a_nan_duty_closes_that_valve_for_the_period():
+    vc, d, out = make(pwm_hz=100.0)          # 10 ms: five ticks
+    d[0], d[1] = 60.0, 40.0
+    vc.update(0.0)
+    assert (out[0], out[1], out[2]) == (60.0, 40.0, 1.0)
+    d[0] = float("nan")                       # asked while the period runs: not taken yet
+    vc.update(DT)
+    assert (out[0], out[1]) == (60.0, 40.0)
+    for k in range(5, 10):                    # the next period: NaN is "nothing"
+        vc.update(k * DT)
+        assert (out[0], out[1], out[2]) == (0.0, 40.0, 1.0)
+        d[0] = 70.0                           # held off until the period after
+    vc.update(10 * DT)
+    assert (out[0], out[1]) == (70.0, 40.0)
+
+
+def test_a_nan_duty_fires_nothing_and_keeps_the_carry_finite():
+    # 50 Hz (20 ms), 5 ms minimum on-time: 10 % is 2 ms, carried; a NaN period adds
+    # nothing to it (and does not replace it with NaN); 20 % then fires 4 + 2 ms.
+    vc, d, out = make(pwm_hz=50.0, min_on=0.005)
+    scale = 0.02 / 100.0
+    d[0] = 10.0
+    vc.update(0.0)
+    assert out[0] == 0.0 and vc._carry[0] == 10.0 * scale
+    d[0] = float("nan")
+    vc.update(0.02)
+    assert out[0] == 0.0 and vc._carry[0] == 10.0 * scale
+    d[0] = 20.0
+    vc.update(0.04)
+    assert out[0] == (20.0 * scale + 10.0 * scale) / scale and vc._carry[0] == 0.0
+
+
+def test_a_jump_in_time_starts_the_period_it_lands_in_by_arithmetic():
+    # 4 Hz: 0.25 s periods from t = 0 (exact in binary). The clock jumps to 1000.125 s,
+    # 3999.5 periods on: the period taken there is the one that started at 1000 s (the
+    # grid from the first update), and the next starts at 1000.25 s.
+    vc, d, out = make(pwm_hz=4.0)
+    d[0] = 10.0
+    vc.update(0.0)
+    assert vc._next == 0.25
+    d[0] = 20.0
+    vc.update(1000.125)
+    assert out[0] == 20.0 and vc._next == 1000.25
+    d[0] = 30.0
+    vc.update(1000.125 + DT)                  # inside that period: held
+    vc.update(1000.25 - DT)
+    assert out[0] == 20.0 and vc._next == 1000.25
+    vc.update(1000.25)
+    assert out[0] == 30.0 and vc._next == 1000.5
+
+
+@pytest.mark.timeout(10, method="signal")    # a loop over 4e15 periods never ends
+def test_a_jump_of_4e15_periods_costs_one_step():
+    vc, d, out = make(pwm_hz=4.0)
+    vc.update(0.0)
+    d[0] = 50.0
+    vc.update(1e15)                           # 4e15 periods on, exactly on the grid
+    assert out[0] == 50.0 and vc._next == 1e15 + 0.25
+    d[0] = 60.0
+    vc.update(1e15 + 0.125)
+    assert out[0] == 50.0
+    vc.update(1e15 + 0.25)
+    assert out[0] == 60.0 and vc._next == 1e15 + 0.5

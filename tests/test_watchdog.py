@@ -13,6 +13,7 @@ import math
 import os
 import threading
 import time
+from types import SimpleNamespace
 
 import pytest
 
@@ -222,3 +223,62 @@ def test_a_preempted_tick_is_told_from_a_stuck_one(tmp_path, monkeypatch):
     assert wd._stuck(wdm.PREEMPTED_MAX_S + 0.01, 0.03, 10.0) is True   # long enough
     wd._cpu_clock = None                          # no CPU clock: wall time decides
     assert wd._stuck(0.03, 0.03, 10.0) is True
+
+
+class ScriptedClock:
+    """The watchdog thread's time, run in the test's own thread: each ``sleep`` moves
+    the clock on by exactly the poll interval (binary fractions: every sum is exact),
+    runs what the script does at that poll, and stops the watchdog after the last.
+    No wall clock is read."""
+
+    def __init__(self, wd, t0, polls, script):
+        self.wd = wd
+        self.now = t0
+        self.n = 0
+        self.polls = polls
+        self.script = script
+
+    def __call__(self):
+        return self.now
+
+    def sleep(self, s):
+        assert s == self.wd.poll
+        self.n += 1
+        self.now += s
+        action = self.script.get(self.n)
+        if action is not None:
+            action()
+        if self.n == self.polls:
+            self.wd._stop = True
+
+
+def test_no_heartbeat_is_written_while_a_tripped_tick_is_stuck(monkeypatch):
+    """Beats every 32 polls while no tick runs; a tick begins at poll 60 and is still
+    running at the last poll (300). It trips at poll 65 (5 polls > the 4-poll timeout),
+    and from then on nothing reaches the status fd, though a beat falls due at poll 65
+    (33 + 32) and every 32 polls after: the fd holds exactly b"hh"."""
+    from flightsw import watchdog as wdm
+
+    p = 2.0 ** -8                        # poll: 3.90625 ms
+    closed, tripped = [], []
+    r, w = os.pipe()
+    try:
+        wd = TickWatchdog(4 * p, lambda: closed.append(clock.n),
+                          lambda: tripped.append(clock.n),
+                          heartbeat_fd=w, heartbeat_s=32 * p, poll_s=p)
+        clock = ScriptedClock(wd, 1024.0, 300, {60: wd.begin})
+        wd._now = clock
+        wd._cpu_clock = None             # wall time (here: the script's) decides
+        wd.interrupt = False
+        monkeypatch.setattr(wdm, "time", SimpleNamespace(sleep=clock.sleep))
+        wd._run()                        # the watchdog's loop, in this thread
+        os.set_blocking(r, False)
+        got = os.read(r, 1 << 16)
+    finally:
+        os.close(r)
+        os.close(w)
+    assert got == b"hh"                  # polls 1 and 33; none from 65 to 300
+    assert wd.heartbeats == 2
+    assert wd.tripped and closed == [65] and tripped == [65]
+    assert wd.stuck_s == 5 * p
+    assert wd.in_tick and wd.ticks == 0.0
