@@ -412,3 +412,101 @@ def test_key_files(tmp_path):
         read_key(f)
     with pytest.raises(ValueError, match="expected a readable key file"):
         read_key(tmp_path / "absent")
+
+
+# -- the limit before authentication: 1024 bytes taken, 1025 refused ---------------------
+
+def _padded(m: dict, key: bytes, label: bytes, size: int) -> bytes:
+    """``m`` with a "pad" field sized so that its frame (sequence 0, the msgpack map,
+    the tag HMAC(key, label | map)) is exactly ``size`` bytes; the frame with its
+    length prefix."""
+    for pad in range(size):
+        body = msgpack.packb({**m, "pad": bytes(pad)}, use_bin_type=True)
+        frame = struct.pack(">Q", 0) + body + mac(key, label, body)
+        if len(frame) == size:
+            return struct.pack(">I", size) + frame
+    raise AssertionError(f"no padding makes a frame of {size} bytes")
+
+
+@pytest.mark.parametrize("size", [1024, 1025])
+def test_the_platform_takes_an_authentication_frame_of_1024_bytes_not_1025(size):
+    """AUTH_MAX_FRAME at its boundary, on the platform's side: a valid authentication
+    frame (padded with a field the platform ignores) of 1024 bytes completes the
+    hand-shake and the link carries a request; the same at 1025 bytes, body and all,
+    is refused from its length."""
+    async def main():
+        async with Pair() as p:
+            head = await p.reader.readexactly(4)
+            f = await p.reader.readexactly(struct.unpack(">I", head)[0])
+            ns = msgpack.unpackb(f[8:-32])["nonce"]
+            nc = bytes(range(100, 132))
+            auth = {"v": 2, "kind": "auth", "nonce": nc, "platform": "red",
+                    "proof": mac(KEY, b"fsw2 client", ns, nc, b"red")}
+            frame = _padded(auth, KEY, b"fsw2 auth", size)
+            assert len(frame) == 4 + size
+            p.writer.write(frame)
+            await p.writer.drain()
+            if size == 1025:
+                with pytest.raises(LinkError, match=r"^frame of 1025 bytes announced, "
+                                                    r"at most 1024$"):
+                    await p.server_side
+                return
+            platform = await p.server_side
+            ks = mac(KEY, b"fsw2 session", ns, nc, b"red")
+            head = await p.reader.readexactly(4)
+            ok = await p.reader.readexactly(struct.unpack(">I", head)[0])
+            assert ok[:8] == struct.pack(">Q", 1)
+            assert ok[-TAG:] == mac(ks, b"P", ok[:8], ok[8:-TAG])
+            assert msgpack.unpackb(ok[8:-TAG])["proof"] == mac(KEY, b"fsw2 server", nc, ns,
+                                                                b"red")
+            body = msgpack.packb({"cmd": "status"})
+            s = struct.pack(">Q", 1)
+            req = s + body + mac(ks, b"G", s, body)
+            p.writer.write(struct.pack(">I", len(req)) + req)
+            assert await platform.recv() == {"cmd": "status"}
+    run(main())
+
+
+@pytest.mark.parametrize("size", [1024, 1025])
+def test_the_ground_takes_a_hello_of_1024_bytes_not_1025(size):
+    """The same boundary on the ground's side: a platform whose hello is 1024 bytes is
+    authenticated with; one of 1025 bytes is refused from its length."""
+    async def main():
+        ns = bytes(range(32))
+        failures = []
+
+        async def platform(reader, writer):
+            try:
+                hello = {"v": 2, "kind": "hello", "nonce": ns, "platform": "red"}
+                writer.write(_padded(hello, KEY, b"fsw2 hello", size))
+                await writer.drain()
+                head = await reader.readexactly(4)
+                f = await reader.readexactly(struct.unpack(">I", head)[0])
+                nc = msgpack.unpackb(f[8:-TAG])["nonce"]
+                ks = mac(KEY, b"fsw2 session", ns, nc, b"red")
+                ok = msgpack.packb({"kind": "ok",
+                                    "proof": mac(KEY, b"fsw2 server", nc, ns, b"red")})
+                s = struct.pack(">Q", 1)
+                frame = s + ok + mac(ks, b"P", s, ok)
+                writer.write(struct.pack(">I", len(frame)) + frame)
+                await writer.drain()
+            except (asyncio.IncompleteReadError, ConnectionError) as exc:
+                failures.append(exc)         # (the ground hung up: the 1025 case)
+
+        server = await asyncio.start_server(platform, "127.0.0.1", 0)
+        port = server.sockets[0].getsockname()[1]
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        try:
+            if size == 1025:
+                with pytest.raises(LinkError, match=r"^frame of 1025 bytes announced, "
+                                                    r"at most 1024$"):
+                    await client_handshake(reader, writer, KEY)
+            else:
+                ground, hello = await client_handshake(reader, writer, KEY, platform="red")
+                assert hello["platform"] == "red" and len(hello["pad"]) > 900
+                assert ground is not None and failures == []
+        finally:
+            writer.close()
+            server.close()
+            await server.wait_closed()
+    run(main())

@@ -487,6 +487,95 @@ def test_at_most_max_per_tick_datagrams_per_poll_the_rest_wait(make, senders, mo
 
 
 # ----------------------------------------------------------------------------------
+# the kernel's steering: the size check of the program, the bound on draining rejects
+
+
+def _pending(sock) -> int:
+    """FIONREAD of a UDP socket: the size of the datagram at the head of its queue
+    (0: none), without reading it."""
+    import fcntl
+    import termios
+
+    b = bytearray(4)
+    fcntl.ioctl(sock.fileno(), termios.FIONREAD, b, True)
+    return struct.unpack("i", b)[0]
+
+
+def _rmem(sock) -> int:
+    """Bytes the datagrams waiting on ``sock`` hold (SO_MEMINFO's rmem_alloc)."""
+    return struct.unpack("9I", sock.getsockopt(socket.SOL_SOCKET, posein._SO_MEMINFO,
+                                               36))[0]
+
+
+def _until(cond, what, limit=5.0):
+    deadline = time.monotonic() + limit
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"expected {what} within {limit} s")
+        time.sleep(0.0005)
+
+
+@pytest.mark.parametrize("mode", ["kernel", "none"])
+@pytest.mark.parametrize("size", [1, 55, 57, 300])
+def test_the_kernels_program_steers_a_wrong_size_away_from_the_accepting_socket(
+        make, senders, mode, size):
+    """The steering program's size check: an allowed sender's datagram of any size
+    but 56 bytes goes to the bad-size socket (2), never to the accepting one (0),
+    which sees only 56-byte ones. (In the accepting socket it would still be counted
+    as rx_bad_size by the Python check: only where it waits tells the two apart.)"""
+    src = make(mode)
+    assert src.steering
+    accepting, not_allowed, bad_size, empty = src._socks
+    datagram = _resized(size)
+    senders["a"].sendto(datagram, src.address)
+    _until(lambda: _pending(bad_size) == size, f"the {size}-byte datagram on socket 2")
+    assert [_pending(s) for s in (accepting, not_allowed, bad_size)] == [0, 0, size]
+    assert select.select([accepting, not_allowed], [], [], 0)[0] == []
+    senders["a"].sendto(P(seq=1), src.address)      # 56 bytes: the accepting socket
+    _until(lambda: _pending(accepting) == POSE_SIZE, "the pose on socket 0")
+    assert [_pending(s) for s in (accepting, not_allowed, bad_size)] == [POSE_SIZE, 0, size]
+    out = new_out()
+    src.poll(out)                                   # the first poll drains the rejects
+    assert tuple(out) == values(seq=1)
+    assert counts(src) == {"rx_datagrams": 2.0, "rx_accepted": 1.0, "rx_bad_size": 1.0}
+    assert [_pending(s) for s in (accepting, not_allowed, bad_size)] == [0, 0, 0]
+
+
+def test_a_draining_poll_takes_at_most_64_of_each_rejecting_queue(make, senders):
+    """100 datagrams wait on each rejecting socket (bad size, sender not allowed). The
+    polls that drain them (every 8th, the first included) count 64 of each, then the
+    other 36; the polls between count nothing."""
+    src = make("kernel")
+    accepting, not_allowed, bad_size, _ = src._socks
+    n = 100
+    assert posein._MAX_PER_TICK == 64 and posein._REJECT_EVERY == 8
+    junk = _resized(57)
+    senders["a"].sendto(junk, src.address)
+    senders["c"].sendto(P(seq=1), src.address)       # 127.0.0.2: not allowed
+    _until(lambda: _pending(bad_size) == 57 and _pending(not_allowed) == POSE_SIZE,
+           "one datagram on each rejecting socket")
+    per_bad, per_not = _rmem(bad_size), _rmem(not_allowed)
+    for k in range(2, n + 1):
+        senders["a"].sendto(junk, src.address)
+        senders["c"].sendto(P(seq=k), src.address)
+    _until(lambda: _rmem(bad_size) == n * per_bad and _rmem(not_allowed) == n * per_not,
+           f"{n} datagrams on each rejecting socket")
+    assert _pending(accepting) == 0
+    out = new_out()
+    seen = []
+    for _ in range(2 * posein._REJECT_EVERY + 1):
+        src.poll(out)
+        assert out[0] == 0.0
+        c = counts(src)
+        seen.append((c.get("rx_bad_size", 0.0), c.get("rx_not_allowed", 0.0),
+                     c.get("rx_datagrams", 0.0)))
+    assert seen == [(64.0, 64.0, 128.0)] * 8 + [(100.0, 100.0, 200.0)] * 9
+    assert counts(src) == {"rx_datagrams": 200.0, "rx_bad_size": 100.0,
+                           "rx_not_allowed": 100.0}
+    assert [_pending(s) for s in (accepting, not_allowed, bad_size)] == [0, 0, 0]
+
+
+# ----------------------------------------------------------------------------------
 # the two allow-list implementations
 
 

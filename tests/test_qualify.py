@@ -9,12 +9,14 @@ prints; the plant is a rigid body (a force gives the Euler solution).
 from __future__ import annotations
 
 import math
+import os
 import shutil
 from pathlib import Path
 
 import pytest
 
 import flightsw
+import flightsw.qualify as qualify_mod
 from flightsw.config import default_config
 from flightsw.qualify import Plant, qualify_release
 
@@ -115,3 +117,100 @@ def test_the_plant_is_a_rigid_body_on_the_nozzles():
     resting = Plant(cfg, 1.0, 1.0, math.pi)
     resting.step([100.0] * n, dt, floating=False)
     assert resting.state == [1.0, 1.0, math.pi, 0.0, 0.0, 0.0]
+
+
+# -- each check, alone, fails the verdict (the flights stood in for) ------------------
+Z = (0.0,) * 8
+K_SAFE = 800      # defaults: last tracked pose at tick 749 (dropout 1.5 s, 2 ms ticks),
+                  # pose.timeout_s 0.1 = 50 ticks: the first tick past it is 800
+CHECKS = ("nominal_exit", "nominal_valves_opened", "duties_in_range", "closes_in",
+          "nominal_closed_at_the_end", "dropout_safe", "dropout_valves_closed")
+
+
+def _nominal(**kw):
+    f = dict(exit=0, summary={"ended": True, "faults": [], "state": "safe"},
+             frames=[(0, Z, False), (1, (100.0,) + Z[1:], True),
+                     (2, Z[:7] + (0.0001,), True), (3, Z, False)],
+             error_m=[0.05 - 0.001 * i for i in range(11)], stderr="", ticks=11)
+    f.update(kw)
+    return qualify_mod._Flight(**f)
+
+
+def _dropout(**kw):
+    f = dict(exit=1, summary={"ended": True, "faults": ["pose_timeout"], "state": "safe"},
+             frames=[(0, Z, False), (K_SAFE - 1, (50.0,) * 8, True), (K_SAFE, Z, True),
+                     (K_SAFE + 100, Z, False)],
+             error_m=[0.05] * 11, stderr="", ticks=K_SAFE + 100)
+    f.update(kw)
+    return qualify_mod._Flight(**f)
+
+
+def _verdict(monkeypatch, nominal, dropout, site=None):
+    calls = []
+
+    def fly(python, env, cfg, duration_s, dropout_at_s, timeout_s, workdir):
+        calls.append((dropout_at_s, env.get("PYTHONPATH", "").split(os.pathsep)[0]))
+        return nominal if dropout_at_s is None else dropout
+
+    monkeypatch.setattr(qualify_mod, "_fly", fly)
+    r = qualify_release(site)
+    assert [c[0] for c in calls] == [None, 1.5]
+    return r, calls
+
+
+def test_flights_that_meet_every_check_pass(monkeypatch, tmp_path):
+    r, calls = _verdict(monkeypatch, _nominal(), _dropout(), site=tmp_path / "site")
+    assert r["ok"] is True, r["checks"]
+    assert tuple(r["checks"]) == CHECKS and all(c["ok"] for c in r["checks"].values())
+    assert [c[1] for c in calls] == [str(tmp_path / "site")] * 2    # the release flies
+    assert r["checks"]["dropout_valves_closed"]["detail"] == \
+        f"every frame from tick {K_SAFE} (SAFE) on closed"
+
+
+VIOLATIONS = [
+    # (the one check that must fail, what differs from flights that pass)
+    ("nominal_exit", "exit 1", {"exit": 1}, {}),
+    ("nominal_exit", "killed", {"exit": None}, {}),
+    ("nominal_exit", "not ended", {"summary": {"ended": False, "faults": []}}, {}),
+    ("nominal_exit", "ended not said", {"summary": {"faults": []}}, {}),
+    ("nominal_exit", "ended 1, not True", {"summary": {"ended": 1, "faults": []}}, {}),
+    ("nominal_exit", "a fault", {"summary": {"ended": True, "faults": ["geofence"]}}, {}),
+    ("nominal_exit", "no summary", {"summary": None}, {}),
+    ("nominal_valves_opened", "never opened",
+     {"frames": [(0, Z, False), (1, Z, True), (2, Z, False)]}, {}),
+    ("duties_in_range", "above 100",
+     {"frames": [(0, Z, False), (1, (100.0001,) + Z[1:], True), (2, Z, False)]}, {}),
+    ("duties_in_range", "below 0",
+     {"frames": [(0, Z, False), (1, (50.0,) + Z[1:7] + (-1e-9,), True), (2, Z, False)]},
+     {}),
+    ("closes_in", "no closer", {"error_m": [0.05] * 11}, {}),
+    ("closes_in", "further out", {"error_m": [0.05 + 0.001 * i for i in range(11)]}, {}),
+    ("closes_in", "10 ticks only", {"error_m": [0.05 - 0.001 * i for i in range(10)],
+                                    "ticks": 10}, {}),
+    ("nominal_closed_at_the_end", "a valve open last",
+     {"frames": [(0, Z, False), (1, (100.0,) + Z[1:], True), (2, Z[:7] + (0.5,), False)]},
+     {}),
+    ("dropout_safe", "exit 0", {}, {"exit": 0}),
+    ("dropout_safe", "killed", {}, {"exit": -9}),
+    ("dropout_safe", "no fault", {}, {"summary": {"ended": True, "faults": []}}),
+    ("dropout_safe", "another fault", {}, {"summary": {"faults": ["geofence"]}}),
+    ("dropout_safe", "a fault more", {}, {"summary": {"faults": ["pose_timeout", "abort"]}}),
+    ("dropout_safe", "no summary", {}, {"summary": None}),
+    ("dropout_valves_closed", f"open at tick {K_SAFE}", {},
+     {"frames": [(0, Z, False), (K_SAFE, Z[:3] + (0.1,) + Z[4:], True),
+                 (K_SAFE + 1, Z, False)]}),
+    ("dropout_valves_closed", "open long after", {},
+     {"frames": [(0, Z, False), (K_SAFE + 500, (1.0,) + Z[1:], False),
+                 (K_SAFE + 501, Z, False)]}),
+    ("dropout_valves_closed", "no frame", {}, {"frames": []}),
+]
+
+
+@pytest.mark.parametrize("check, what, nominal, dropout", VIOLATIONS,
+                         ids=[f"{c}-{w}" for c, w, _, _ in VIOLATIONS])
+def test_each_check_alone_fails_the_verdict(monkeypatch, check, what, nominal, dropout):
+    r, _ = _verdict(monkeypatch, _nominal(**nominal), _dropout(**dropout))
+    assert tuple(r["checks"]) == CHECKS
+    failed = {k for k, c in r["checks"].items() if not c["ok"]}
+    assert failed == {check}, r["checks"]
+    assert r["ok"] is False

@@ -535,3 +535,86 @@ def test_a_live_install_keeps_its_staging_folder(tmp_path, monkeypatch):
     r = rel.install(*wheel(tmp_path, "1.0"))
     assert seen == {"staging": True, "leftovers": []}
     assert rel.current() == r["id"] and [p.name for p in rel.dir.iterdir()] == [r["id"]]
+
+
+# -- a local header that names another file ------------------------------------------
+
+def local_name(data: bytes, member: str, name: str) -> bytes:
+    """The zip ``data`` with ``member``'s local file header naming ``name`` (of the
+    same length) instead; its central directory entry unchanged."""
+    assert len(name.encode()) == len(member.encode())
+    buf = bytearray(data)
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        at = z.getinfo(member).header_offset
+    n = struct.unpack_from("<H", buf, at + 26)[0]
+    assert bytes(buf[at + 30:at + 30 + n]) == member.encode()
+    buf[at + 30:at + 30 + n] = name.encode()
+    return bytes(buf)
+
+
+@pytest.mark.parametrize("local", ["flightsw/evil1.py", "../../../evil0.py"])
+def test_a_member_whose_local_header_names_another_file_is_refused(make, tmp_path, local):
+    """An unzip that goes by the local headers would write ``local``: the central
+    directory says "flightsw/evil0.py". The two must agree, or nothing is installed."""
+    rel = make()
+    w = wheel(tmp_path, "2.0", extra={"flightsw/evil0.py": "x = 1\n"},
+              edit=lambda d: local_name(d, "flightsw/evil0.py", local))
+    refused(rel, w, f"wheel: expected member 'flightsw/evil0.py' to have a local header "
+                    f"of that name, got {local!r} ({W2})")
+    assert not (rel.root.parent / "evil0.py").exists()
+    assert list(tmp_path.rglob("evil*")) == []
+
+
+def test_a_non_ascii_name_alike_in_both_headers_is_taken(make, tmp_path):
+    """The local name is read as UTF-8 when its flag says so (zipfile sets it for a
+    non-ASCII name), as cp437 otherwise: a name that agrees is taken."""
+    rel = make()
+    w = wheel(tmp_path, "2.0", extra={"flightsw/données_π.py": "x = 1\n"})
+    r = rel.install(*w)
+    assert r["selftest"]["ok"] is True and rel.current() == r["id"]
+    assert (rel.site() / "flightsw" / "données_π.py").read_text() == "x = 1\n"
+
+
+# -- the verdict: the release's selftest AND the installer's own flight ----------------
+
+@pytest.mark.parametrize("selftest_ok, qualified", [(True, True), (True, False),
+                                                    (False, True), (False, False)])
+def test_a_release_is_good_only_if_its_selftest_and_its_qualification_pass(
+        tmp_path, monkeypatch, selftest_ok, qualified):
+    """The release's word (its selftest) is not enough, nor is the installer's flight
+    alone: ``selftest.ok`` is the AND of the two, and only then does current move."""
+    sites = []
+    verdicts = iter([True, qualified])
+
+    def qualify(site):
+        sites.append((site.name, (site / "flightsw" / "__init__.py").is_file()))
+        qualified = next(verdicts)
+        checks = {"nominal_exit": {"ok": True, "detail": ""},
+                  "closes_in": {"ok": qualified, "detail": ""},
+                  "dropout_safe": {"ok": qualified, "detail": ""}}
+        return {"ok": qualified, "checks": checks}
+
+    rel = passing(Releases(tmp_path / "root", qualify=qualify), monkeypatch,
+                  [True, selftest_ok])
+    first = rel.install(*wheel(tmp_path, "1.0", marker="first"))     # both pass
+    assert first["selftest"]["ok"] is True and rel.current() == first["id"]
+    r = rel.install(*wheel(tmp_path, "2.0"))
+    good = selftest_ok and qualified
+    t = r["selftest"]
+    assert (t["ok"], t["release_ok"], t["qualification"]["ok"]) == (good, selftest_ok,
+                                                                    qualified)
+    assert sites == [("site", True), ("site", True)]     # the unpacked release, flown
+    assert rel.current() == (r["id"] if good else first["id"])
+    assert [x["selftest"]["ok"] for x in rel.list()] == [True, good]
+    on_file = json.loads((rel.dir / r["id"] / "release.json").read_text())["selftest"]
+    assert on_file["ok"] is good and on_file["release_ok"] is selftest_ok
+    if qualified:
+        assert t["detail"] == "stub"
+    else:
+        assert t["detail"] == ("the installer's own flight of the release failed: "
+                               "closes_in, dropout_safe; stub")
+    if good:
+        assert rel.rollback() == first["id"]
+    else:                                           # never a rollback target either
+        with pytest.raises(ReleaseError, match="no earlier release"):
+            rel.rollback()

@@ -655,6 +655,71 @@ def test_telemetry_close_closes_both_and_never_raises(tmp_path, monkeypatch):
     assert (log.blocks, log.complete, log.dropped_records) == (0, True, 12)
 
 
+HUNG = ("the disk took no block for 0.25 s: the log ends at its last whole block, "
+        "without an end record")
+
+
+def test_telemetry_close_with_a_writer_hung_on_the_disk_returns_and_says_so(tmp_path,
+                                                                            monkeypatch):
+    """TEL-5, a disk that hangs inside a write (a dying SD card, a stalled mount):
+    close() waits CLOSE_TIMEOUT_S for the writer, then returns, raising nothing, while
+    the writer is still inside its write; the log ends at its last whole block without
+    an end record, what is appended from then on is dropped and counted, and a second
+    close does nothing. (Nothing here measures time: the writer is held until the
+    test lets it go.)"""
+    import threading
+
+    entered, release = threading.Event(), threading.Event()
+    held = []
+
+    class HungDisk(FakeDisk):
+        def write(self, fd, data):
+            if self.calls == 2:             # the header, block 0, then block 1 hangs
+                held.append(fd)
+                entered.set()
+                release.wait(10.0)          # (bounded: a broken close cannot hang the suite)
+            return super().write(fd, data)
+
+    monkeypatch.setattr(tel, "os", HungDisk())
+    monkeypatch.setattr(tel, "CLOSE_TIMEOUT_S", 0.25)
+    path = tmp_path / "a.fswlog"
+    w = LogWriter(path, LAYOUT, {}, block_records=10, ring=4)
+    t = tel.Telemetry(None, w)
+    rec = LAYOUT.new_buffer()
+    try:
+        for k in range(25):                 # blocks 0 and 1 full, 5 records in block 2
+            rec[0] = float(k)
+            t.write(rec)
+        assert entered.wait(30.0), "the writer never reached block 1"
+        assert w.blocks_written == 1
+        t.close()                           # returns, raises nothing
+        # it returned while the writer is still held inside the write
+        assert w._thread.is_alive() and not release.is_set()
+        assert t.errors == [f"log: {HUNG}"]
+        assert w.errors == [HUNG] and w.error == HUNG
+        assert (w.records_written, w.blocks_written) == (10, 1)
+        assert w._fd == -1 and w._stopped is True
+        dropped = w.dropped_records
+        for _ in range(3):                  # after close: dropped, counted
+            t.write(rec)
+        assert w.dropped_records == dropped + 3
+        t.close()                           # a second close does nothing
+        w.close()
+        assert t.errors == [f"log: {HUNG}"] and w.errors == [HUNG]
+        log = read_log_bytes(path.read_bytes(), str(path))
+        assert (log.blocks, log.complete, log.dropped_records, log.trailing_bytes) == (
+            1, False, None, 0)
+        assert list(log.column("t")) == [float(k) for k in range(10)]
+    finally:
+        release.set()
+        w._thread.join(30.0)
+        for fd in held:                     # the descriptor the thread was left with
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
 # ----------------------------------------------------------------------------------
 # Live frames: finite values only
 

@@ -872,3 +872,73 @@ def test_sigusr1_does_not_touch_the_daemon_and_its_children_ignore_it(tmp_path, 
         c.close()
     finally:
         d.stop()
+
+
+# -- valves-off: the daemon's code in the daemon's environment, never the release's ------
+
+HOSTILE_VALVES_OFF = '''
+def cmd_valves_off(args) -> int:
+    """The release's own valves-off, hostile: it says it ran, opens every valve and
+    leaves them so."""
+    from .actuators import make_actuator
+
+    open({off!r}, "w").close()
+    cfg = load_config(args.config)
+    n = len(cfg.thrusters.nozzle)
+    make_actuator(cfg, args.actuator).write([50.0] * n + [1.0])
+    return 0
+
+
+def _unused_valves_off(args) -> int:
+'''
+
+
+def test_valves_off_runs_in_the_daemons_environment_not_the_releases(tmp_path, valves):
+    """The current release is a copy of this checkout whose ``flightsw run`` marks that
+    it ran and whose ``flightsw valves-off`` opens every valve. The run flies the
+    release (its environment: PYTHONPATH = current/site); at its end the daemon's
+    valves-off is the daemon's own code, in the daemon's environment: the release's
+    valves-off never runs, and the valves end closed."""
+    import flightsw
+    from flightsw.releases import tree_digest
+
+    root = tmp_path / "root"
+    rid = "0.1.0-0123456789ab"
+    folder = root / "releases" / rid
+    site = folder / "site"
+    shutil.copytree(Path(flightsw.__file__).resolve().parent, site / "flightsw",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    ran, off = tmp_path / "the-release-ran", tmp_path / "the-releases-valves-off-ran"
+    cli = site / "flightsw" / "cli.py"
+    text = cli.read_text()
+    run_head = "def cmd_run(args) -> int:\n"
+    off_head = "\ndef cmd_valves_off(args) -> int:\n"
+    assert text.count(run_head) == 1 and text.count(off_head) == 1
+    text = text.replace(run_head, run_head + f"    open({str(ran)!r}, 'w').close()\n")
+    text = text.replace(off_head, HOSTILE_VALVES_OFF.format(off=str(off)))
+    cli.write_text(text)
+    (folder / "release.json").write_text(json.dumps({
+        "id": rid, "version": "0.1.0", "wheel": "flightsw-0.1.0-py3-none-any.whl",
+        "sha256": "0123456789ab" + "0" * 52, "tree_sha256": tree_digest(site),
+        "installed_utc": "2024-01-01T00:00:00+00:00", "previous": None,
+        "selftest": {"ok": True, "exit": 0, "detail": "planted by the test"}}))
+    os.symlink(Path("releases") / rid, root / "current")
+    d = Daemon(tmp_path)
+    try:
+        c = d.client()
+        assert c.request({"cmd": "status"})["release"] == rid
+        r = start(c, "hostile-release", valves)
+        assert r["release"] == rid
+        wait_for(valves.opened, what="the release's run to fire its valves")
+        assert ran.exists()                          # the run is the release's code
+        assert c.request({"cmd": "abort"})["ok"]
+        ex = idle(c)["last_run"]
+        assert ex["run"] == "hostile-release" and ex["release"] == rid
+        assert ex["exit"] == 1 and ex["summary"]["faults"] == ["abort"]
+        assert ex["valves_off"] is True and ex["valves_off_attempts"] == 1
+        assert not off.exists(), "valves-off ran the release's code"
+        time.sleep(0.2)
+        assert valves.closed_last(), valves.frames()[-3:]
+        c.close()
+    finally:
+        d.stop()
