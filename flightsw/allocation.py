@@ -200,6 +200,12 @@ def unreachable_direction(B: np.ndarray) -> np.ndarray | None:
     return None
 
 
+# The largest force component (N) and torque (N m) the allocation takes as given: a million times
+# any nozzle's capacity, small enough that no product or difference inside overflows.
+WRENCH_BOUND = 1e9
+_WRENCH_LOW = -WRENCH_BOUND
+
+
 class ThrusterAllocator:
     """The per-tick allocation kernel, allocation-free (Python floats in lists).
 
@@ -272,6 +278,24 @@ class ThrusterAllocator:
             fx = 0.0
             fy = 0.0
             tau = 0.0
+        # A finite wrench near the largest float overflows inside the allocation (inf -
+        # inf is NaN, and a NaN scale passes every check). The force is scaled, its
+        # direction kept, and the torque clamped, each to WRENCH_BOUND, first: torque
+        # and force are allocated one after the other (torque first), so bounding them
+        # apart keeps that priority. A wrench that large saturates the nozzles anyway;
+        # the scales in ``ach`` are then relative to the bounded wrench.
+        if fx > WRENCH_BOUND or fx < _WRENCH_LOW or fy > WRENCH_BOUND or fy < _WRENCH_LOW:
+            m = fx if fx > 0.0 else -fx        # (only here: no float made otherwise)
+            a = fy if fy > 0.0 else -fy
+            if a > m:
+                m = a
+            m = WRENCH_BOUND / m
+            fx = fx * m
+            fy = fy * m
+        if tau > WRENCH_BOUND:
+            tau = WRENCH_BOUND
+        elif tau < _WRENCH_LOW:
+            tau = _WRENCH_LOW
         self.allocate(fx, fy, tau)
 
     def _balance(self, f: list) -> None:

@@ -312,6 +312,7 @@ class LogWriter:
         self._dropped = 0.0       # by the loop (a float: += allocates nothing)
         self._lost = 0            # in blocks never written (counted at close)
         self._stopped = False     # True once writing failed or the log is closed
+        self._abandoned = False   # True once close() stopped waiting for the writer
         self.blocks_written = 0
         self.records_written = 0
         self.errors: list[str] = []
@@ -403,13 +404,13 @@ class LogWriter:
 
     # -- the writer thread -----------------------------------------------------------
 
-    def _write_block(self, i: int) -> None:
+    def _write_block(self, i: int, fd: int) -> None:
         blk = self._blocks[i]
         n = self._count[i]
         end = BLOCK_HEADER.size + n * self.record_bytes
         payload = memoryview(blk)[BLOCK_HEADER.size:end]
         BLOCK_HEADER.pack_into(blk, 0, BLOCK_MAGIC, self._block_no, n, binascii.crc32(payload))
-        _write_all(self._fd, memoryview(blk)[:end])
+        _write_all(fd, memoryview(blk)[:end])
         self._good += end
         self._block_no += 1
         self.blocks_written += 1
@@ -428,11 +429,17 @@ class LogWriter:
             self.errors.append(_describe(exc2))
 
     def _run(self) -> None:
+        fd = self._fd              # its own copy: close() may give up on this thread
         try:
             while True:
                 i = self._next_write
                 if self._state[i] == _FULL:
-                    self._write_block(i)
+                    self._write_block(i, fd)
+                    if self._abandoned:
+                        # close() gave up waiting on this write (a hung disk): write
+                        # nothing more, and give the descriptor back.
+                        os.close(fd)
+                        return
                     self._state[i] = _FREE
                     self._next_write = (i + 1) % self._ring
                     continue
@@ -440,6 +447,9 @@ class LogWriter:
                     return
                 time.sleep(0.02)
         except BaseException as exc:   # disk full, I/O error: blocks from here are lost
+            if self._abandoned:        # already given up on and counted: just let go
+                os.close(fd)
+                return
             self._fail(exc)
 
     def close(self) -> None:
@@ -456,7 +466,12 @@ class LogWriter:
             # A disk that hangs inside a write (a dying SD card, a stalled network
             # mount): the run's end is not held up by it. The file is left as it is
             # (its blocks so far are readable); its descriptor stays with the thread.
+            # Every record not yet written is counted lost (the block in the hung
+            # write too: whether it lands is the disk's affair).
             self._stopped = True
+            self._abandoned = True
+            self._lost = sum(self._count[i] for i in range(self._ring)
+                             if self._state[i] == _FULL)
             self.errors.append(f"the disk took no block for {CLOSE_TIMEOUT_S:g} s: the "
                                f"log ends at its last whole block, without an end record")
             self._fd = -1
@@ -466,7 +481,7 @@ class LogWriter:
                 # Blocks the thread had not reached yet (it stops once caught up).
                 i = self._next_write
                 while self._state[i] == _FULL:
-                    self._write_block(i)
+                    self._write_block(i, self._fd)
                     self._state[i] = _FREE
                     i = (i + 1) % self._ring
             except Exception as exc:

@@ -364,10 +364,10 @@ def test_tick_with_udp_poses_and_real_valves_allocates_nothing(cfg, tmp_path):
         gate, waiting = threading.Event(), threading.Event()
         real = log._write_block
 
-        def gated(i, real=real, gate=gate, waiting=waiting):
+        def gated(i, fd, real=real, gate=gate, waiting=waiting):
             waiting.set()
             gate.wait(60.0)       # the writer thread waits here while we measure (bounded)
-            real(i)
+            real(i, fd)
 
         log._write_block = gated
         telemetry = Telemetry(LiveStream(layout, "127.0.0.1", sink.getsockname()[1], 50.0,

@@ -124,6 +124,12 @@ def twin_balance(layout: ThrusterLayout, f: np.ndarray) -> np.ndarray:
 
 def twin_allocate(layout: ThrusterLayout, fx: float, fy: float, tau: float):
     """Returns (thrust, duty, achieved (fx, fy, tau), beta, tscale)."""
+    from flightsw.allocation import WRENCH_BOUND
+
+    m = max(abs(fx), abs(fy))              # the wrench taken as given is bounded first
+    if m > WRENCH_BOUND:
+        fx, fy = fx * (WRENCH_BOUND / m), fy * (WRENCH_BOUND / m)
+    tau = min(max(tau, -WRENCH_BOUND), WRENCH_BOUND)
     cap = layout.cap
     f_tau = twin_balance(layout, layout.P @ np.array([0.0, 0.0, tau]))
     worst = float(np.max(f_tau / cap))
@@ -163,7 +169,8 @@ def check_against_twin(rig: Rig, fx: float, fy: float, tau: float) -> None:
 
 
 # Wrench strategies: a broad spread of magnitudes, signs and special values.
-special = st.sampled_from([0.0, -0.0, 1e-300, -1e-300, 1e-12, -1e-12, 1e6, -1e6, 1e12])
+special = st.sampled_from([0.0, -0.0, 1e-300, -1e-300, 1e-12, -1e-12, 1e6, -1e6, 1e12,
+                           1e300, -1.7e308])
 mag = st.one_of(special,
                 st.floats(-1.0, 1.0, allow_nan=False),
                 st.floats(-1e6, 1e6, allow_nan=False))
@@ -759,11 +766,11 @@ def test_huge_wrench_clamped_to_the_nozzles_capacity(w):
 
 
 def test_huge_wrench_thrust_rounding_past_the_cap_is_clamped():
-    """On the hexagon, 1e30 N along x with a small torque sums to one nozzle at
+    """On the hexagon, 3e8 N along x with a small torque sums to one nozzle at
     0.24000000000000002 N before the final clamp: it is written as the cap exactly,
     0.24 N (80 % of 0.3 N), never above."""
     rig = Rig(HEX)
-    thrust, duty, ach = rig.run(1e30, 0.0, 0.003)
+    thrust, duty, ach = rig.run(3e8, 0.0, 0.003)
     assert max(rig.alloc._f) > 0.24                     # what the clamp is for
     assert thrust.max() == 0.24 and (thrust <= 0.24).all() and (thrust >= 0.0).all()
     assert duty.max() == 80.0 and (duty <= 80.0).all()
@@ -795,11 +802,22 @@ def test_non_finite_wrench_allocates_nothing(w):
     (1.7e308, 0.0, 1.7e308), (1.7e308, -1.7e308, -1.7e308), (-1.7e308, 1.7e308, 1.7e308),
 ])
 def test_overflowing_wrench_gives_no_nan_or_negative_thrust(w):
-    """Near the largest float the split overflows (inf - inf: NaN thrusts inside the
-    kernel); what is written is still a thrust in [0, cap] and a duty in [0, 100] %."""
+    """Near the largest float the split would overflow (inf - inf: NaN thrusts, and a
+    NaN scale that passes every check, so the achieved wrench claimed 1.7e308 N). The
+    force is first scaled, direction kept, and the torque clamped, to WRENCH_BOUND:
+    nothing inside is NaN, the
+    thrusts are within [0, cap] and are exactly those of the bounded wrench, and the
+    achieved wrench reported is what they push."""
+    from flightsw.allocation import WRENCH_BOUND
+
     rig = Rig(LAYOUT)
-    with np.errstate(all="ignore"):
-        thrust, duty, ach = rig.run(*w)
-    assert any(not f >= 0.0 for f in rig.alloc._f)    # what the clamp is for
+    thrust, duty, ach = rig.run(*w)
+    assert all(f >= 0.0 for f in rig.alloc._f), rig.alloc._f
     assert all(0.0 <= f <= 0.25 for f in thrust), thrust
     assert all(0.0 <= d <= 100.0 for d in duty), duty
+    assert all(math.isfinite(v) for v in ach), ach
+    s = WRENCH_BOUND / 1.7e308
+    ref = Rig(LAYOUT)
+    thrust2, duty2, ach2 = ref.run(w[0] * s, w[1] * s, math.copysign(WRENCH_BOUND, w[2]))
+    assert thrust.tolist() == thrust2.tolist() and ach.tolist() == ach2.tolist()
+    assert abs(ach[ACH_FX]) < 10.0 and abs(ach[ACH_TAU]) < 10.0   # not 1.7e308 N

@@ -189,10 +189,10 @@ def test_no_allocation_per_tick(tmp_path):
     gate, waiting = threading.Event(), threading.Event()
     real = w._write_block
 
-    def gated(i):
+    def gated(i, fd):
         waiting.set()
         gate.wait(60.0)           # (bounded: a failed test must not hang the suite)
-        real(i)
+        real(i, fd)
 
     w._write_block = gated
     t = tel.Telemetry(live, w)
@@ -710,6 +710,18 @@ def test_telemetry_close_with_a_writer_hung_on_the_disk_returns_and_says_so(tmp_
         assert (log.blocks, log.complete, log.dropped_records, log.trailing_bytes) == (
             1, False, None, 0)
         assert list(log.column("t")) == [float(k) for k in range(10)]
+        # Every record not in the file is counted: block 1 (in the hung write) and the
+        # 5 of block 2, then the 3 appended after close.
+        assert w.dropped_records == 15 + 3
+        # Let the hung write end: the writer writes nothing more, reports nothing
+        # (the run's errors are already taken) and gives its descriptor back.
+        release.set()
+        w._thread.join(30.0)
+        assert not w._thread.is_alive()
+        assert w.errors == [HUNG]
+        with pytest.raises(OSError):
+            os.fstat(held[0])               # closed by the writer
+        held.clear()
     finally:
         release.set()
         w._thread.join(30.0)
