@@ -21,8 +21,8 @@ import json
 import sys
 from pathlib import Path
 
-from . import __version__
-from .config import ConfigError, default_config_text, load_config
+from flightsw import __version__
+from flightsw.config import ConfigError, default_config_text, load_config
 
 __all__ = ["main"]
 
@@ -97,8 +97,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def cmd_run(args) -> int:
-    from .config import check_duration, with_overrides
-    from .flight import Flight, format_summary
+    from flightsw.config import check_duration, with_overrides
+    from flightsw.host.flight import Flight, format_summary
 
     if args.duration is not None:     # the bound of run.duration_s
         args.duration = check_duration(args.duration, "--duration")
@@ -110,7 +110,7 @@ def cmd_run(args) -> int:
         cfg = with_overrides(cfg, **{"actuator.kind": args.actuator})
     text = args.config.read_text(encoding="utf-8")
     lockstep = args.clock == "lockstep"
-    from .telemetry import LogError
+    from flightsw.io.telemetry import LogError
 
     try:
         flight = Flight(cfg, controller=args.controller, duration_s=args.duration,
@@ -129,10 +129,10 @@ def cmd_run(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import format_bench, run_bench
+    from flightsw.host.bench import format_bench, run_bench
 
     if args.watchdog:
-        from .bench import format_watchdog_bench, run_watchdog_bench
+        from flightsw.host.bench import format_watchdog_bench, run_watchdog_bench
 
         if not 1 <= args.trips <= 1000:
             raise ConfigError(f"--trips: expected an integer in [1, 1000], got {args.trips}")
@@ -140,7 +140,7 @@ def cmd_bench(args) -> int:
         print(json.dumps(result, indent=2) if args.json else format_watchdog_bench(result))
         return 0
     if args.loop:
-        from .bench import format_loop_bench, run_loop_bench
+        from flightsw.host.bench import format_loop_bench, run_loop_bench
 
         if not args.seconds > 0:
             raise ConfigError(f"--seconds: expected a number > 0, got {args.seconds!r}")
@@ -157,19 +157,19 @@ def cmd_bench(args) -> int:
 
 
 def cmd_daemon(args) -> int:
-    from .daemon import main as daemon_main
+    from flightsw.service.daemon import main as daemon_main
 
     return daemon_main(args.config)
 
 
 def cmd_selftest(args) -> int:
-    from .selftest import main as selftest_main
+    from flightsw.service.selftest import main as selftest_main
 
     return selftest_main()
 
 
 def cmd_valves_off(args) -> int:
-    from .actuators import make_actuator
+    from flightsw.io.actuators import make_actuator
 
     cfg = load_config(args.config)
     act = make_actuator(cfg, args.actuator)   # made with every output closed
@@ -181,7 +181,7 @@ def cmd_valves_off(args) -> int:
 def cmd_log(args) -> int:
     """``log show`` / ``log csv``. A file that cannot be read or is not a log: one line
     on stderr (the file and the reason) and exit status 2, through ConfigError."""
-    from .telemetry import LogFormatError, read_log
+    from flightsw.io.telemetry import LogFormatError, read_log
 
     try:
         log = read_log(args.file)

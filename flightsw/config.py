@@ -23,7 +23,7 @@ Every number has a range that makes physical sense for this platform (17 kg on a
 and narrow enough that no accepted value can overflow, divide by a subnormal or make
 a stage of the tick raise; each bound is justified next to its field.
 
-Requirements (checked in tests/test_config.py):
+Requirements (checked in tests/flightsw/test_config.py):
 
 - CFG-1 unknown keys, wrong types, missing values and non-physical values are
   rejected with the key, the expected and the actual value;
@@ -299,7 +299,7 @@ class LoopConfig:
     cpu: int = integer(ge=-1, le=1023, doc="CPU to pin the loop to, -1: any")
     lock_memory: bool = flag()
     # A tick still running after this long is stuck: a watchdog thread closes every
-    # valve and the run ends in SAFE with the "watchdog" fault (flightsw.watchdog).
+    # valve and the run ends in SAFE with the "watchdog" fault (flightsw.host.watchdog).
     # (at most 0.1 s: a watchdog that lets a stuck tick hold the valves for seconds
     # guards nothing)
     watchdog_s: float = number("s", ge=0.002, le=0.1, default=0.02)
@@ -423,7 +423,7 @@ class PoseConfig:
     # No accepted pose for this long after arming: SAFE. An hour to start the motion
     # capture; the valves stay closed meanwhile.
     start_timeout_s: float = number("s", gt=0, le=3600)
-    # Plausibility, checked on every packet before it is used (flightsw.posein): a
+    # Plausibility, checked on every packet before it is used (flightsw.io.posein): a
     # position further than this outside the table's extent is rejected ...
     table_margin_m: float = number("m", ge=0, le=100, default=0.5)
     # ... so is an attitude beyond +-this (relays send (-pi, pi]; unwrapped ones
@@ -603,7 +603,7 @@ def _resolve_hints(cls) -> dict[str, Any]:
 def _layout_problem(thrusters: "ThrustersConfig") -> str | None:
     """Why the nozzles cannot push the body in every direction, or None (cached: the
     same layout is checked again on every load and override)."""
-    from .allocation import LayoutError, ThrusterLayout  # geometry lives with allocation
+    from flightsw.tick.allocation import LayoutError, ThrusterLayout  # geometry lives with allocation
 
     try:
         ThrusterLayout.from_config(thrusters)
@@ -953,7 +953,7 @@ def _check_io(cfg: FlightConfig, source: str, errs: _Errors | None = None,
                     bad("actuator.serial.framing", f"expected 'checked' for {n} nozzles "
                         f"(the spot framing carries 8), got 'spot'")
             with _skip():
-                from .wire import SPOT_FRAME_SIZE, checked_frame_size
+                from flightsw.wire import SPOT_FRAME_SIZE, checked_frame_size
 
                 if ser.framing == "spot":
                     size = SPOT_FRAME_SIZE

@@ -391,10 +391,10 @@ class SpotReader(_Reader):
 # small int): up to 34 valves (LIVE_MAX_VALVES).
 #
 # Every value in "d" is finite: float32 holds neither NaN nor what lies beyond its
-# range, so the sender (flightsw.telemetry.LiveStream) sends NaN as 0.0 and anything
+# range, so the sender (flightsw.io.telemetry.LiveStream) sends NaN as 0.0 and anything
 # beyond +-F32_MAX (3.4028234663852886e38, the largest float32), infinities included,
 # as +-F32_MAX. A NaN in the estimate or a command is not hidden by this: it is a
-# fault, and the frame's "faults" carries the NON_FINITE bit (flightsw.safety.Fault).
+# fault, and the frame's "faults" carries the NON_FINITE bit (flightsw.tick.safety.Fault).
 #
 # A receiver (decode_live) accepts a datagram only if it is a msgpack fixmap (0x85) of
 # exactly the keys v, q, r, n, d (a duplicated or extra key is not a frame), v is 1,
@@ -406,7 +406,7 @@ LIVE_VERSION = 1
 LIVE_FIELDS = (
     "t",            # s, tick time since the run started
     "state",        # 0 idle, 1 armed, 2 running, 3 safe
-    "faults",       # bit field, see flightsw.safety.Fault
+    "faults",       # bit field, see flightsw.tick.safety.Fault
     "x", "y", "theta",            # estimate, m, rad
     "vx", "vy", "omega",          # m/s, rad/s
     "des_x", "des_y", "des_theta",
@@ -544,7 +544,7 @@ def decode_live(data: bytes) -> dict | None:
 # process killed (SIGKILL, power cut) before it closed the log leaves no end record. A
 # log written before the end record existed reads the same, as incomplete (that is
 # why the version stays 1: old readers stop at b"END1" as at any damaged tail).
-# flightsw.telemetry.read_log is the reader.
+# flightsw.io.telemetry.read_log is the reader.
 
 LOG_MAGIC = b"FSWLOG1\n"
 LOG_VERSION = 1

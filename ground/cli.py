@@ -92,7 +92,7 @@ def _parser() -> argparse.ArgumentParser:
 # -- talking to the daemon ------------------------------------------------------------
 
 def _ground_config(args):
-    from .config import load_ground_config
+    from ground.config import load_ground_config
 
     return load_ground_config(args.config)
 
@@ -139,7 +139,7 @@ def _out(args, obj, text: str) -> None:
 # -- commands ---------------------------------------------------------------------------
 
 def cmd_keygen(args) -> int:
-    from flightsw.link import new_key
+    from flightsw.service import new_key
 
     key = new_key().hex()
     if args.out is None:
@@ -324,7 +324,7 @@ def _watch_line(r: dict) -> str:
     if not f:
         return "no live telemetry yet"
     states = {0: "idle", 1: "armed", 2: "running", 3: "safe"}
-    from flightsw.safety import Fault
+    from flightsw.tick import Fault
 
     valves = " ".join(f"{v:5.1f}" for v in f["valves"])
     live = r.get("live") or {}
@@ -368,18 +368,18 @@ def cmd_logs(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report import report
+    from ground.report import report
 
     cfg = _ground_config(args)
     r = report(Path(cfg.ground.runs_dir) / args.run, figures=args.figures)
-    from .report import format_report
+    from ground.report import format_report
 
     _out(args, r, format_report(r))
     return 0
 
 
 def cmd_daemon(args) -> int:
-    from .daemon import main as daemon_main
+    from ground.daemon import main as daemon_main
 
     return daemon_main(str(args.config))
 

@@ -1,6 +1,6 @@
 """``ground daemon``: the ground station's service.
 
-- holds a command link (flightsw.link) to every platform of its configuration,
+- holds a command link (flightsw.service.link) to every platform of its configuration,
   reconnecting with backoff (0.5 s doubling to 10 s);
 - receives the live telemetry of every platform on one UDP port, telling runs apart
   by the token each run was given, and counts the gaps in their sequence numbers;
@@ -42,11 +42,11 @@ import time
 from pathlib import Path
 
 from flightsw.config import ConfigError, dumps, load_config, load_config_text, with_overrides
-from flightsw.link import LinkError, client_handshake, read_key
-from flightsw.sdnotify import until_stopped
+from flightsw.service import LinkError, client_handshake, read_key
+from flightsw.service import until_stopped
 from flightsw.wire import decode_live
 
-from .config import GroundConfig, PlatformEntry, load_ground_config
+from ground.config import GroundConfig, PlatformEntry, load_ground_config
 
 __all__ = ["GroundDaemon", "main"]
 
@@ -90,7 +90,7 @@ class PlatformLink:
             asyncio.open_connection(self.entry.address, self.entry.port), 5.0)
         try:
             # the name it must answer under: a wrong address, or a key shared by two
-            # platforms, is refused at the hello (flightsw.link, LINK-5)
+            # platforms, is refused at the hello (flightsw.service.link, LINK-5)
             self.link, self.hello = await client_handshake(reader, writer, self.key,
                                                            platform=self.entry.name)
         except BaseException:

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from flightsw.config import ConfigError, load_config_text
-from flightsw.safety import Fault
-from flightsw.telemetry import read_log
+from flightsw.tick import Fault
+from flightsw.io import read_log
 
 __all__ = ["report", "format_report"]
 

@@ -26,9 +26,9 @@ from pathlib import Path
 from flightsw import __version__
 from flightsw.config import ConfigError, load_config
 
-from . import figures
-from .results import format_table, summary, write_csv, write_json
-from .scenario import PoseNoise, builtin_scenarios, get_scenario
+from hil.study import figures
+from hil.study.results import format_table, summary, write_csv, write_json
+from hil.model.scenario import PoseNoise, builtin_scenarios, get_scenario
 
 __all__ = ["main"]
 
@@ -130,7 +130,7 @@ def _positive(name: str, value, minimum=0.0, strict=True):
 
 
 def cmd_thesis(args) -> int:
-    from .thesis import run_thesis, stderr_progress
+    from hil.study.thesis import run_thesis, stderr_progress
 
     _positive("jobs", args.jobs)
     _positive("csv-every", args.csv_every)
@@ -149,7 +149,7 @@ def cmd_thesis(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from .runner import run_scenario
+    from hil.lockstep.runner import run_scenario
 
     _positive("duration", args.duration)
     _positive("noise-m", args.noise_m, strict=False)
@@ -208,7 +208,7 @@ def _wire_common(args):
 
 
 def cmd_bench_run(args) -> int:
-    from .benchrun import bench_run
+    from hil.bench.wire import bench_run
 
     cfg, scen, noise, dropouts = _wire_common(args)
     out = args.out or Path("hil-results/bench-run") / (
@@ -238,7 +238,7 @@ def cmd_bench_run(args) -> int:
 
 
 def cmd_bench_ground(args) -> int:
-    from .groundbench import bench_ground, format_bench
+    from hil.bench.ground import bench_ground, format_bench
 
     try:
         rates = tuple(float(x) for x in args.rates.split(","))
@@ -261,8 +261,8 @@ def cmd_bench_ground(args) -> int:
 def cmd_serve(args) -> int:
     import signal
 
-    from .board import Board
-    from .serve import Shim
+    from hil.wire.board import Board
+    from hil.wire.serve import Shim
 
     cfg, scen, noise, dropouts = _wire_common(args)
     host, _, port = args.platform.rpartition(":")

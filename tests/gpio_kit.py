@@ -1,4 +1,4 @@
-"""What tests/test_gpio.py and tests/e2e/test_gpio_signals.py share: the wiring of the
+"""What tests/flightsw/io/test_gpio.py and tests/e2e/test_gpio_signals.py share: the wiring of the
 shipped configuration in BCM numbers, the stand-in lgpio (tests/fake_lgpio), and
 readers of the calls it records (in memory, or one line per call in FAKE_LGPIO_LOG).
 

@@ -40,7 +40,7 @@ def test_the_platform_unit():
     # room for every connection the daemon admits, its reserve and a run, many times over
     import dataclasses
 
-    from flightsw.daemon import DaemonSection, _RESERVE_FDS
+    from flightsw.service.daemon import DaemonSection, _RESERVE_FDS
 
     caps = {f.name: f.default for f in dataclasses.fields(DaemonSection)}
     admitted = caps["max_pending_connections"] + caps["max_connections"] + _RESERVE_FDS

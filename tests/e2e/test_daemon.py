@@ -1,6 +1,6 @@
 """`flightsw daemon` as a process, attacked and commanded over real TCP on loopback.
 
-The client here is written from the protocol in flightsw/link.py's docstring (and
+The client here is written from the protocol in flightsw/service/link.py's docstring (and
 docs/interfaces.md), not from its code, so that it can build the frames a hostile or
 broken peer would send: forged tags, a wrong key, replays within and across
 connections, truncated, oversized and non-map frames. Each must close the connection
@@ -25,10 +25,10 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from flightsw.link import new_key
+from flightsw.service.link import new_key
 from flightsw.wire import CheckedReader
 
-from hil.station import free_port, wait_for
+from hil.bench.station import free_port, wait_for
 from test_run_udp import Bench
 
 pytestmark = pytest.mark.slow

@@ -28,7 +28,7 @@ import pytest
 
 from flightsw.wire import CheckedReader
 
-from hil.station import wait_for
+from hil.bench.station import wait_for
 from test_daemon import Client, Daemon, frame, mac, snapshot
 from test_run_udp import Bench
 
@@ -681,14 +681,14 @@ def main():
 @pytest.fixture(scope="module")
 def two_wheels(tmp_path_factory):
     from ground.cli import copy_source
-    from hil.station import checkout_wheel
+    from hil.bench.station import checkout_wheel
 
     out = tmp_path_factory.mktemp("wheels")
     good = checkout_wheel(out / "good")
     src = Path(__file__).resolve().parents[2]
     hostile = out / "hostile-src"
     assert copy_source(src, hostile)
-    st = hostile / "flightsw" / "selftest.py"
+    st = hostile / "flightsw" / "service" / "selftest.py"
     st.write_text(st.read_text().replace("\ndef main() -> int:", HOSTILE_SELFTEST +
                                          "\n\ndef _unused_main() -> int:"))
     pp = hostile / "pyproject.toml"
@@ -900,7 +900,7 @@ def test_valves_off_runs_in_the_daemons_environment_not_the_releases(tmp_path, v
     valves-off is the daemon's own code, in the daemon's environment: the release's
     valves-off never runs, and the valves end closed."""
     import flightsw
-    from flightsw.releases import tree_digest
+    from flightsw.service.releases import tree_digest
 
     root = tmp_path / "root"
     rid = "0.1.0-0123456789ab"

@@ -17,11 +17,11 @@ import pytest
 from flightsw.config import default_config
 from ground.cli import _source_files, copy_source
 from ground.daemon import RunRecord, refused_for
-from flightsw.telemetry import read_log
-from hil.runner import run_scenario
-from hil.scenario import builtin_scenarios
+from flightsw.io.telemetry import read_log
+from hil.lockstep.runner import run_scenario
+from hil.model.scenario import builtin_scenarios
 
-from hil.station import Station, checkout_wheel, wait_for
+from hil.bench.station import Station, checkout_wheel, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -173,8 +173,8 @@ def test_abort_closes_the_valves_within_50_ms(station, wheels):
     """The shim runs here, in a thread, so that the moment its board sees the valves
     closed can be compared with the moment the command went out."""
     from flightsw.config import load_config
-    from hil.board import Board
-    from hil.serve import Shim
+    from hil.wire.board import Board
+    from hil.wire.serve import Shim
 
     station.ground("deploy", "red", str(wheels[0]))
     p = station.platforms["red"]

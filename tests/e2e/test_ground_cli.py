@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from hil.station import Station, wait_for
+from hil.bench.station import Station, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -174,7 +174,7 @@ def test_the_ground_daemon_notifies_systemd(tmp_path):
     import signal
     import socket
 
-    from hil.station import free_port
+    from hil.bench.station import free_port
 
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(tmp_path / "notify"))

@@ -1,4 +1,4 @@
-"""The HIL shim over the wire with an unmodified `flightsw run` process (hil.benchrun).
+"""The HIL shim over the wire with an unmodified `flightsw run` process (hil.bench.wire).
 
 Each test starts the shim in this process and the flight code as a subprocess, and
 looks at what crossed the wire: the true state the shim scored, the frames its board
@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 
 from flightsw.config import default_config, with_overrides
-from flightsw.telemetry import read_log
-from hil.benchrun import bench_run
-from hil.runner import run_scenario
-from hil.scenario import PoseNoise, builtin_scenarios
-from hil.station import readline_within
+from flightsw.io.telemetry import read_log
+from hil.bench.wire import bench_run
+from hil.lockstep.runner import run_scenario
+from hil.model.scenario import PoseNoise, builtin_scenarios
+from hil.bench.station import readline_within
 
 pytestmark = pytest.mark.slow
 
@@ -55,7 +55,7 @@ def _sha(path):
 
 
 def test_the_same_seed_gives_the_same_bytes(tmp_path):
-    from hil.benchrun import free_port
+    from hil.bench.wire import free_port
 
     noise = PoseNoise(position_m=(1e-4, 1e-4), attitude_rad=5e-4, seed=7)
     ports = (free_port(), free_port(), free_port())   # the configuration is in the log
@@ -205,7 +205,7 @@ def test_hil_serve_and_flightsw_run_as_two_commands(tmp_path):
     import sys
 
     from flightsw.config import dumps
-    from hil.benchrun import free_port
+    from hil.bench.wire import free_port
 
     pose_port, board_port, tel_port = free_port(), free_port(), free_port()
     cfg = with_overrides(default_config(), **{

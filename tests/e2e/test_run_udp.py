@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from flightsw.config import default_config_text
-from flightsw.telemetry import read_log
+from flightsw.io.telemetry import read_log
 from flightsw.wire import CheckedReader, decode_live, pack_pose
 
 

@@ -1,4 +1,4 @@
-"""Fuzz: every command of the platform daemon (flightsw.daemon: REQUESTS, check_request,
+"""Fuzz: every command of the platform daemon (flightsw.service.daemon: REQUESTS, check_request,
 PlatformDaemon._answer), in-process, ``fuzz_n`` requests per command (``--fuzz N``),
 and as many unknown commands.
 
@@ -74,12 +74,12 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from flightsw import daemon as daemon_module
+from flightsw.service import daemon as daemon_module
 from flightsw.config import default_config_text
-from flightsw.daemon import (CHUNK, REQUESTS, BadRequest, PlatformDaemon, Run, check_request,
+from flightsw.service.daemon import (CHUNK, REQUESTS, BadRequest, PlatformDaemon, Run, check_request,
                              load_daemon_config)
-from flightsw.link import Link, new_key
-from flightsw.releases import ReleaseError
+from flightsw.service.link import Link, new_key
+from flightsw.service.releases import ReleaseError
 
 SEED = 20240615
 UNKNOWN = "(unknown)"
@@ -104,7 +104,7 @@ HELPERS = {
     "status": ["run_start", "abort"],
 }
 BUGS = {
-    "unsendable": "flightsw/daemon.py: _finish_run keeps the child's JSON summary as it is "
+    "unsendable": "flightsw/service/daemon.py: _finish_run keeps the child's JSON summary as it is "
                   "(exit.json, last_run); an integer in it past 64 bits (JSON has no limit) "
                   "makes every later status, and run_info of that run, an answer msgpack "
                   "cannot pack: Link.send raises OverflowError, which _serve_client (line "

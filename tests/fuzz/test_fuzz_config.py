@@ -36,9 +36,9 @@ import pytest
 
 from flightsw import config as config_module
 from flightsw.config import ConfigError, FlightConfig, default_config_text, load_config_text
-from flightsw.pipeline import Pipeline
-from flightsw.ports import LockstepPoses
-from flightsw.safety import SafetyMonitor
+from flightsw.tick.pipeline import Pipeline
+from flightsw.tick.ports import LockstepPoses
+from flightsw.tick.safety import SafetyMonitor
 
 SEED = 20240613
 SOURCE = "fuzz"

@@ -1,11 +1,11 @@
-"""Fuzz: the command link's hand-shake (both sides) and Link.recv (flightsw.link,
+"""Fuzz: the command link's hand-shake (both sides) and Link.recv (flightsw.service.link,
 protocol version 2) on ``fuzz_n`` inputs each (``--fuzz N``), without sockets: an
 ``asyncio.StreamReader`` fed the bytes (then EOF) and a writer stub that keeps what
 is written.
 
 Inputs (each made by ``random.Random(SEED * 1_000_003 + i)``, so input i reproduces
 alone; the link's nonces come from that generator too, through a stand-in for
-``flightsw.link.secrets``): real hand-shake frames built here from the module's
+``flightsw.service.link.secrets``): real hand-shake frames built here from the module's
 docstring with the key (hello, auth, ok), then mutated: fields replaced by values of
 every msgpack type (nil, bools, ints of every width, floats with 2.0 and NaN, str,
 bin of 31/32/33 bytes, arrays, maps, ext, timestamps), removed or added; the same
@@ -44,8 +44,8 @@ import struct
 import msgpack
 import pytest
 
-from flightsw import link as link_module
-from flightsw.link import AUTH_MAX_FRAME, MAX_FRAME, Link, LinkError, client_handshake, \
+from flightsw.service import link as link_module
+from flightsw.service.link import AUTH_MAX_FRAME, MAX_FRAME, Link, LinkError, client_handshake, \
     server_handshake
 
 SEED = 20240614
@@ -54,10 +54,10 @@ NAME = "red"
 FIELDS_AUTH = ("v", "kind", "nonce", "platform", "proof")
 FIELDS_HELLO = ("v", "kind", "nonce", "platform")
 BUGS = {
-    "version-float": "flightsw/link.py server_handshake/client_handshake: `version != "
+    "version-float": "flightsw/service/link.py server_handshake/client_handshake: `version != "
                      "VERSION` lets the float 2.0 through as version 2 (a hand-shake field "
                      "of the wrong type must be a LinkError)",
-    "ok-kind": "flightsw/link.py client_handshake: the platform's answer is taken without "
+    "ok-kind": "flightsw/service/link.py client_handshake: the platform's answer is taken without "
                "checking its \"kind\" is \"ok\" (missing or any value passes)",
 }
 
@@ -92,7 +92,7 @@ class Writer:
 
 
 class Nonces:
-    """Stands in for ``flightsw.link.secrets``: the nonces the test chose, in order."""
+    """Stands in for ``flightsw.service.link.secrets``: the nonces the test chose, in order."""
 
     def __init__(self):
         self.queue: list[bytes] = []

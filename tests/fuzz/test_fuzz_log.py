@@ -1,4 +1,4 @@
-"""Fuzz: flightsw.telemetry.read_log_bytes on ``fuzz_n`` inputs (``--fuzz N``).
+"""Fuzz: flightsw.io.telemetry.read_log_bytes on ``fuzz_n`` inputs (``--fuzz N``).
 
 Inputs: real logs written by LogWriter (a few blocks, a complete one, one without
 its end record, an empty one), mutated by seeded byte flips, truncations,
@@ -27,8 +27,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from flightsw.record import Field, RecordLayout
-from flightsw.telemetry import LogData, LogFormatError, LogWriter, read_log_bytes
+from flightsw.tick.record import Field, RecordLayout
+from flightsw.io.telemetry import LogData, LogFormatError, LogWriter, read_log_bytes
 from flightsw.wire import BLOCK_HEADER, END_RECORD, LOG_MAGIC, LOG_MAX_BLOCK_RECORDS
 
 SEED = 20240611

@@ -5,8 +5,8 @@ on as many.
 The source's ``poll`` runs for real, on a stand-in for its socket that holds the
 datagrams of one poll (so that the split of datagrams into polls is the test's, not
 the network's; the sockets themselves, the kernel's steering and its dropping of
-zero-length datagrams are tested in tests/test_posein.py). The model below is written from the
-module docstring of flightsw.posein, not from its code: every counter after every
+zero-length datagrams are tested in tests/flightsw/io/test_posein.py). The model below is written from the
+module docstring of flightsw.io.posein, not from its code: every counter after every
 poll, and every pose delivered, must agree.
 """
 
@@ -19,7 +19,7 @@ import random
 import struct
 
 from flightsw.config import JUMP_SLACK_M, JUMP_SLACK_RAD, PoseLimits, default_config
-from flightsw.posein import RESYNC_AFTER, RESYNC_SILENCE, RX_FIELDS, UdpPoseSource
+from flightsw.io.posein import RESYNC_AFTER, RESYNC_SILENCE, RX_FIELDS, UdpPoseSource
 from flightsw.wire import POSE_MAGIC, POSE_SIZE, pack_pose, unpack_pose
 
 BODY = 1
@@ -28,7 +28,7 @@ _POSE = struct.Struct("<4sBBHII5d")
 
 
 class Model:
-    """The rules of flightsw.posein, plainly: state-free checks, then continuity with
+    """The rules of flightsw.io.posein, plainly: state-free checks, then continuity with
     the accepted stream (sequence, time and motion), a new stream followed after
     RESYNC_AFTER consistent packets once the accepted one has been silent for
     RESYNC_SILENCE polls, the newest of a poll delivered."""

@@ -1,5 +1,5 @@
 """The review's hang, as a fuzz test: streams of finite but absurd poses delivered
-straight to the tick (flightsw.ports.LockstepPoses: no pose source at the door to
+straight to the tick (flightsw.tick.ports.LockstepPoses: no pose source at the door to
 refuse them), ``fuzz_n`` ticks in all (tests/conftest.py: ``--fuzz N``).
 
 The review found that 1,122 of 9,000 such streams hung a tick for over 0.1 s (theta
@@ -16,9 +16,9 @@ import math
 import random
 import signal
 
-from flightsw.pipeline import Pipeline
-from flightsw.ports import LockstepPoses
-from flightsw.safety import SafetyMonitor
+from flightsw.tick.pipeline import Pipeline
+from flightsw.tick.ports import LockstepPoses
+from flightsw.tick.safety import SafetyMonitor
 
 NASTY = [1e17, -1e17, 1e308, -1e308, 5e-324, -5e-324, 1e8, -1e8, 1e3, 3.0e38, 0.0,
          math.pi, -math.pi, 2.2250738585072014e-308]

@@ -23,7 +23,7 @@ import sys
 
 _MODE = os.environ.get("FSW_TEST_WEDGE")
 if _MODE and "run" in sys.argv and any(a.startswith("wedge") for a in sys.argv):
-    import flightsw.flight as _flight
+    import flightsw.host.flight as _flight
 
     def _wedged(self):
         import re
@@ -81,7 +81,7 @@ _STUCK = os.environ.get("FSW_TEST_STUCK_AFTER")
 if _STUCK and "run" in sys.argv:
     import math
 
-    import flightsw.guidance as _guidance
+    import flightsw.tick.guidance as _guidance
 
     _real = _guidance.CircleGuidance.update
     _calls = [0]

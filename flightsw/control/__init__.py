@@ -1,9 +1,0 @@
-"""Position and attitude controllers of the thesis: PD (eq. 4.1), SAC (eqs. 3.4-3.32),
-attitude PD (eq. 4.2). Each is a small class that reads the record slices it is given
-and writes its output slice; none allocates per tick."""
-
-from .attitude import AttitudePD
-from .pd import PositionPD
-from .sac import SAC
-
-__all__ = ["AttitudePD", "PositionPD", "SAC"]

@@ -1,0 +1,341 @@
+"""``flightsw run``: the platform's real-time host, and the one place its real ports are
+wired: the clock, the UDP pose source, the valves, the telemetry (live stream and
+onboard log), the pipeline, its safety monitor and the fixed-rate loop.
+
+Order matters and is fixed here:
+
+1. the actuator is made first: every valve driven closed before anything else;
+2. the pose socket, the telemetry, the pipeline and its monitor;
+3. signal handlers (SIGTERM, SIGINT: a SAFE request acted on at the next tick;
+   SIGUSR1: an abort, the same with the abort fault; SIGUSR2: the daemon's link-loss
+   failsafe, with the link_lost fault; SIGALRM: the tick watchdog's interrupt), the tick watchdog (flightsw.host.watchdog), the real-time set-up, the GC
+   paused;
+4. the loop runs ARMED -> RUNNING -> SAFE (flightsw.tick.safety);
+5. whatever ended it (normal end, a fault, a signal, an exception in the tick, a tick
+   the watchdog gave up on), the valves are closed, the log is flushed and fsynced,
+   and a summary is returned. Each step of the way out runs whatever the one before
+   it raised, and what went wrong is in the summary (``cleanup_errors``): a full disk
+   or a failing socket never costs the summary.
+
+With ``status_fd`` (the platform daemon's pipe) the run reports on it, one byte each:
+``R`` once its signal handlers are in place (an abort can be delivered), ``h`` every
+0.1 s from the watchdog thread while no tick is stuck (the daemon's heartbeat), ``E``
+when the loop has ended and the valves are closed (the log is being closed).
+
+Past a SIGKILL, the daemon (and systemd's ExecStopPost) run ``flightsw valves-off``,
+and the PWM board's own 2 s watchdog closes the valves.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+from flightsw import __version__
+from flightsw.io.actuators import make_actuator
+from flightsw.io.clock import LockstepClock, MonotonicClock
+from flightsw.config import FlightConfig
+from flightsw.tick.pipeline import Pipeline
+from flightsw.io.posein import RX_FIELDS, UdpPoseSource
+from flightsw.tick.record import RecordLayout
+from flightsw.host.rt import gc_paused
+from flightsw.host.rtsetup import restore, setup_realtime, summary as rt_summary
+from flightsw.tick.safety import Fault, SafetyMonitor, State
+from flightsw.host.scheduler import RateLoop
+from flightsw.io.telemetry import LiveStream, LogWriter, Telemetry
+from flightsw.host.watchdog import TickOverrun, TickWatchdog
+
+__all__ = ["Flight", "new_run_id"]
+
+
+def new_run_id(controller: str) -> str:
+    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + f"-{controller}"
+
+
+class Flight:
+    """One run of the platform.
+
+    Args:
+        cfg: the validated configuration.
+        controller: "pd" or "sac" (default: ``control.position``).
+        duration_s: run length once RUNNING (default ``run.duration_s``); None with
+            ``until_stopped=True`` runs until a signal or a fault.
+        clock, actuator, poses: ports to use instead of the real ones (tests, HIL).
+            ``clock="lockstep"``: simulated time from the simulator's pose packets
+            (flightsw.io.clock.LockstepClock); the log then holds no wall-clock time, so
+            that the same simulation gives the same bytes.
+        lockstep_timeout_s: with the lockstep clock, how long (real time) to wait for
+            the simulator before ending the run in SAFE.
+        log_dir: where the onboard log goes (default ``telemetry.log_dir``); False: no log.
+        live: False: no live stream.
+        realtime: apply the real-time set-up (SCHED_FIFO, mlockall, affinity).
+        config_text: the configuration file's text, stored in the log header.
+        status_fd: a pipe to report on (see the module docstring), or -1.
+    """
+
+    def __init__(self, cfg: FlightConfig, *, controller: str | None = None,
+                 duration_s: float | None = None, until_stopped: bool = False,
+                 clock=None, actuator=None, poses=None, log_dir=None, live: bool = True,
+                 realtime: bool = True, run_id: str | None = None,
+                 config_text: str | None = None, lockstep_timeout_s: float = 5.0,
+                 telemetry_token: int = 0, status_fd: int = -1):
+        self.cfg = cfg
+        # 1. Valves closed before anything else happens.
+        self.actuator = actuator if actuator is not None else make_actuator(cfg)
+        try:
+            self.controller = controller or cfg.control.position
+            self.run_id = run_id or new_run_id(self.controller)
+            self.lockstep = clock == "lockstep"
+            if self.lockstep:
+                self.poses = poses if poses is not None else UdpPoseSource(
+                    cfg.pose, None, limits=cfg.pose_limits)
+                self.clock = LockstepClock(self.poses.sock, cfg.period_s, lockstep_timeout_s,
+                                           jump_s=cfg.pose.timeout_s + cfg.period_s,
+                                           source=self.poses)
+                self.poses.set_capture_clock(self.clock.capture_time)
+            else:
+                self.clock = clock if clock is not None else MonotonicClock()
+                self.poses = poses if poses is not None else UdpPoseSource(
+                    cfg.pose, self.clock.capture_time, limits=cfg.pose_limits)
+            layout = RecordLayout(len(cfg.thrusters.nozzle))
+            live_stream = (LiveStream(layout, cfg.telemetry.host, cfg.telemetry.port,
+                                      cfg.telemetry.rate_hz, cfg.loop.rate_hz,
+                                      telemetry_token) if live else None)
+            self.log_path = None
+            log = None
+            if log_dir is not False:
+                folder = Path(log_dir if log_dir is not None else cfg.telemetry.log_dir)
+                self.log_path = folder / f"{self.run_id}.fswlog"
+                header = {"run": self.run_id, "release": __version__,
+                          "controller": self.controller, "rate_hz": cfg.loop.rate_hz,
+                          "clock": "lockstep" if self.lockstep else "monotonic",
+                          "config": config_text or ""}
+                if self.lockstep:
+                    header["started_utc"] = None
+                log = LogWriter(self.log_path, layout, header,
+                                block_records=cfg.telemetry.block_records)
+            self.telemetry = Telemetry(live_stream, log)
+            self.pipeline = Pipeline(cfg, self.poses, self.actuator, self.telemetry,
+                                     controller=self.controller)
+            if duration_s is None and not until_stopped:
+                duration_s = cfg.run.duration_s
+            self.duration = duration_s
+            self.monitor = SafetyMonitor(cfg, self.pipeline, duration_s)
+            self.pipeline.set_monitor(self.monitor)
+            capacity = (int(duration_s * cfg.loop.rate_hz + cfg.pose.start_timeout_s
+                            * cfg.loop.rate_hz) + 1000 if duration_s is not None else 1 << 18)
+            self.loop = RateLoop(self.clock, cfg.loop.rate_hz,
+                                 cfg.loop.busy_wait_us * 1e-6, min(capacity, 1 << 22))
+        except BaseException:
+            self.actuator.close()
+            raise
+        self.realtime = realtime
+        self.status_fd = status_fd
+        if status_fd >= 0:
+            os.set_blocking(status_fd, False)     # a report never stops the loop
+        # The watchdog's thread runs above the loop's SCHED_FIFO priority, when the loop
+        # asks for one (and is allowed it): it must preempt a stuck loop on one CPU.
+        wd_priority = min(99, cfg.loop.priority + 1) if realtime and cfg.loop.priority else 0
+        self.watchdog = TickWatchdog(cfg.loop.watchdog_s, self.actuator.close,
+                                     self._on_watchdog, heartbeat_fd=status_fd,
+                                     priority=wd_priority)
+        self._wd_begin = self.watchdog.begin
+        self._wd_end = self.watchdog.end
+        idx = self.pipeline.layout.index
+        self._mv = self.pipeline._mv
+        self._i_late = idx["late"]
+        self._i_cprev = idx["compute_prev"]
+        self._i_cmax = idx["compute_max"]
+        self._i_slips = idx["slips"]
+        self._tick_pipeline = self.pipeline.tick
+        self.rt_steps = []
+        self.error: BaseException | None = None
+        self.cleanup_errors: list[str] = []
+        self.pose_kernel_drops: dict | None = None
+
+    def abort(self) -> None:
+        """Ask for SAFE (an abort command); acted on at the next tick."""
+        self.monitor.request(Fault.ABORT)
+
+    def _on_watchdog(self) -> None:
+        # From the watchdog thread, after it closed the valves: SAFE at the next tick
+        # the loop reaches (or at once, when the interrupt unwinds the stuck one).
+        self.monitor.request(Fault.WATCHDOG)
+
+    def _tick(self, t: float, late: float) -> bool:
+        self._wd_begin()
+        try:
+            mv = self._mv
+            loop = self.loop
+            mv[self._i_late] = late
+            mv[self._i_cprev] = loop.last_compute
+            mv[self._i_cmax] = loop.longest
+            mv[self._i_slips] = loop.slips
+            self.monitor.consecutive_slips = loop.consecutive_slips
+            self._tick_pipeline(t)
+            return self.monitor.state != State.SAFE
+        finally:
+            self._wd_end()
+
+    def _report(self, byte: bytes) -> None:
+        if self.status_fd >= 0:
+            try:
+                os.write(self.status_fd, byte)
+            except OSError:
+                pass                # the daemon is gone or behind: never the loop's problem
+
+    def _step(self, what: str, fn, *args) -> None:
+        """One step of the way out: whatever it raises is noted, and the next runs."""
+        try:
+            fn(*args)
+        except BaseException as exc:     # noqa: BLE001 - every way out must go on
+            self.cleanup_errors.append(f"{what}: {type(exc).__name__}: {exc}")
+
+    def run(self) -> dict:
+        """Fly; returns the summary (also when the run ends in SAFE by a fault)."""
+        old = {}
+        wd = self.watchdog
+
+        def on_signal(signum, frame):
+            # SIGUSR1 is the daemon's abort, SIGUSR2 its link-loss failsafe; SIGTERM and
+            # SIGINT are a stop from outside
+            self.monitor.request(Fault.ABORT if signum == signal.SIGUSR1 else
+                                 Fault.LINK_LOST if signum == signal.SIGUSR2 else Fault.SIGNAL)
+
+        def on_alarm(signum, frame):
+            # The watchdog's interrupt: unwind the tick it gave up on (valves already
+            # closed by its thread). Outside a stuck tick it means nothing.
+            if wd.tripped and wd.in_tick:
+                raise TickOverrun(f"tick stuck for more than {wd.timeout:g} s")
+
+        for sig, handler in ((signal.SIGTERM, on_signal), (signal.SIGINT, on_signal),
+                             (signal.SIGUSR1, on_signal), (signal.SIGUSR2, on_signal),
+                             (signal.SIGALRM, on_alarm)):
+            try:
+                old[sig] = signal.signal(sig, handler)
+            except ValueError:      # not the main thread: the owner handles signals
+                pass
+        # Without our SIGALRM handler an interrupt would kill the process: the
+        # watchdog then only closes the valves and asks for SAFE.
+        wd.interrupt = signal.SIGALRM in old
+        self._report(b"R")
+        try:
+            wd.start()
+            if self.realtime:
+                self.rt_steps = setup_realtime(self.cfg.loop)
+            with gc_paused():
+                self.loop.run(self._tick)
+        except TickOverrun:                 # the watchdog's: its fault is requested
+            self.monitor.update(float(self.pipeline.values[0]))
+        except BaseException as exc:        # an exception in the tick
+            self.error = exc
+            self.monitor.request(Fault.EXCEPTION)
+            self.monitor.update(float(self.pipeline.values[0]))
+        finally:
+            # every way out: valves closed first, then each step whatever the last did
+            self._step("watchdog", wd.stop)
+            self._step("actuator", self.actuator.close)
+            self._report(b"E")
+            self._step("telemetry", self.telemetry.close)
+            # (a full disk: the log kept what fitted and counted the rest; say so)
+            self.cleanup_errors.extend(f"telemetry: {e}" for e in self.telemetry.errors)
+            kernel_drops = getattr(self.poses, "kernel_drops", None)
+            if kernel_drops is not None:
+                self._step("pose source", self._read_kernel_drops, kernel_drops)
+            close = getattr(self.poses, "close", None)
+            if close is not None:
+                self._step("pose source", close)
+            if self.lockstep:
+                self._step("clock", self.clock.close)
+            if self.realtime:
+                self._step("real-time set-up", restore)
+            for sig, handler in old.items():
+                self._step("signals", signal.signal, sig, handler)
+        return self.summary()
+
+    def _read_kernel_drops(self, fn) -> None:
+        self.pose_kernel_drops = fn()
+
+    def summary(self) -> dict:
+        m = self.monitor
+        v = self.pipeline.values
+        idx = self.pipeline.layout.index
+        stats = self.loop.stats()
+        out = {
+            "run": self.run_id,
+            "controller": self.controller,
+            "state": State(m.state).name.lower(),
+            "ended": m.ended,
+            "faults": Fault.names(m.faults),
+            "error": repr(self.error) if self.error is not None else None,
+            "running_s": (round(m.t_safe - m.t_running, 3)
+                          if m.t_running is not None and m.t_safe is not None else 0.0),
+            **stats,
+            "pose": {name[3:]: int(v[idx[name]]) for name in RX_FIELDS},
+            "pose_missing_ticks": int(v[idx["pose_missing"]]),
+            "force_saturated_ticks": int(v[idx["sat_force"]]),
+            "tracking_error_max_mm": round(m.err_max * 1000.0, 3),
+            "steady_max_mm": round(m.err_steady_max * 1000.0, 3) if m.err_steady_n else None,
+            "steady_rms_mm": (round((m.err_steady_sq / m.err_steady_n) ** 0.5 * 1000.0, 3)
+                              if m.err_steady_n else None),
+            "log": str(self.log_path) if self.log_path else None,
+            "log_dropped_records": (int(self.telemetry.log.dropped_records)
+                                    if self.telemetry.log else 0),
+            "log_error": self.telemetry.log.error if self.telemetry.log else None,
+            "live_frames": int(self.telemetry.live.sent) if self.telemetry.live else 0,
+            "actuator": {"sent": int(self.actuator.counters[0]),
+                         "dropped": int(self.actuator.counters[1]),
+                         "errors": int(self.actuator.counters[2])}
+            if hasattr(self.actuator, "counters") else None,
+            "realtime": rt_summary(self.rt_steps),
+            "pose_filtering": getattr(self.poses, "filtering", None),
+            "pose_kernel_drops": self.pose_kernel_drops,
+            "clock": "lockstep" if self.lockstep else type(self.clock).__name__,
+            "watchdog": self.watchdog.summary(),
+            "cleanup_errors": list(self.cleanup_errors),
+        }
+        return out
+
+
+def format_summary(s: dict) -> str:
+    faults = ", ".join(s["faults"]) or "none"
+    lines = [
+        f"run {s['run']} ({s['controller']}): {s['state']}"
+        + (" at the end of the run" if s["ended"] else "") + f", faults: {faults}",
+        f"  ran {s['running_s']:.1f} s, {s['ticks']} ticks, {s['slips']} slips, longest tick "
+        f"{s['longest_tick_us']:.0f} us",
+    ]
+    if "lateness_p50_us" in s:
+        lines.append(f"  lateness p50 {s['lateness_p50_us']:.1f} us, p99 {s['lateness_p99_us']:.1f}"
+                     f" us, p99.9 {s['lateness_p999_us']:.1f} us, max {s['lateness_max_us']:.1f} us")
+        lines.append(f"  compute  p50 {s['compute_p50_us']:.1f} us, p99 {s['compute_p99_us']:.1f}"
+                     f" us, max {s['compute_max_us']:.1f} us")
+    p = s["pose"]
+    rejected = sum(v for k, v in p.items() if k not in ("datagrams", "accepted", "superseded"))
+    lines.append(f"  poses: {p['accepted']} accepted of {p['datagrams']} datagrams, "
+                 f"{rejected} rejected, {s['pose_missing_ticks']} ticks without a new pose")
+    if s["steady_max_mm"] is not None:
+        lines.append(f"  tracking error (from 30 s): max {s['steady_max_mm']:.2f} mm, "
+                     f"RMS {s['steady_rms_mm']:.2f} mm")
+    elif s["running_s"]:
+        lines.append(f"  tracking error: max {s['tracking_error_max_mm']:.2f} mm "
+                     f"(the run was shorter than 30 s)")
+    if s["log"]:
+        lines.append(f"  log: {s['log']}" + (f" ({s['log_dropped_records']} records dropped)"
+                                             if s["log_dropped_records"] else ""))
+    rt = [f"{k} {'on' if v['ok'] else 'off'}" for k, v in s["realtime"].items()]
+    if rt:
+        lines.append("  real-time: " + ", ".join(rt))
+    wd = s.get("watchdog") or {}
+    if wd.get("tripped"):
+        lines.append(f"  watchdog: a tick stuck for {wd['stuck_s'] * 1000:.1f} ms"
+                     + (f" in {wd['where']}" if wd.get("where") else "")
+                     + f"; valves closed by the watchdog in {wd['close_s'] * 1000:.2f} ms")
+    if s["error"]:
+        lines.append(f"  error: {s['error']}")
+    for e in s.get("cleanup_errors") or ():
+        lines.append(f"  on the way out: {e}")
+    return "\n".join(lines)
+

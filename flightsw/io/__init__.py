@@ -1,0 +1,21 @@
+"""I/O: the ports of the tick made real, and the bytes on disk.
+
+- :mod:`.clock`: the clocks (monotonic for real time, virtual and lockstep for the
+  simulator), behind the tick's ``Clock`` port.
+- :mod:`.posein`: motion-capture poses over UDP (kernel-filtered, bounded, counted).
+- :mod:`.actuators`: the valves: GPIO PWM through rpi-lgpio, a PWM board over serial
+  (pyserial), or UDP frames to the simulator.
+- :mod:`.telemetry`: the live msgpack stream and the onboard log (writer and reader).
+
+Byte layouts are not here but in :mod:`flightsw.wire` (one module, documented in
+docs/interfaces.md). Nothing here imports :mod:`flightsw.host` or
+:mod:`flightsw.service` (import-linter).
+"""
+
+from flightsw.io.clock import ClockError, LockstepClock, MonotonicClock, VirtualClock
+from flightsw.io.telemetry import (LiveStream, LogData, LogError, LogFormatError, LogWriter,
+                                   Telemetry, read_log, read_log_bytes)
+
+__all__ = ["MonotonicClock", "VirtualClock", "LockstepClock", "ClockError", "LiveStream",
+           "LogWriter", "LogError", "LogData", "LogFormatError", "Telemetry", "read_log",
+           "read_log_bytes"]

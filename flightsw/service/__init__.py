@@ -1,0 +1,15 @@
+"""Services: what manages flights on the platform, around the host.
+
+- :mod:`.daemon`: ``flightsw daemon``, the platform's command link to the ground; each
+  run a child process it supervises.
+- :mod:`.link`: the authenticated command link (msgpack frames, HMAC hand-shake), both
+  ends.
+- :mod:`.releases`: deployed builds, their install, digest and rollback.
+- :mod:`.selftest`, :mod:`.qualify`: what a release must pass before it may fly.
+- :mod:`.sdnotify`: systemd's notify protocol and watchdog.
+"""
+
+from flightsw.service.link import LinkError, client_handshake, new_key, read_key
+from flightsw.service.sdnotify import until_stopped
+
+__all__ = ["LinkError", "client_handshake", "new_key", "read_key", "until_stopped"]

@@ -1,0 +1,246 @@
+"""The tick, and the one place where its stages are wired together.
+
+One tick, at tick time ``t`` (s since the run started):
+
+    clock     the tick time into the record
+    pose      newest pose from the PoseSource into the record
+    estimate  velocity and rate from successive poses (flightsw.tick.estimator)
+    guidance  desired pose and rate on the circle (flightsw.tick.guidance)
+    position  PD or SAC force, table frame (flightsw.tick.control)
+    attitude  attitude PD torque (flightsw.tick.control.attitude)
+    frame     table-frame force into the body frame, with the estimated attitude
+    allocate  body force and torque to thrusts and duty cycles (flightsw.tick.allocation)
+    monitor   the safety monitor, if one is set (flightsw.tick.safety): opens or closes
+              the valves for this very tick
+    valves    duty cycles held per PWM period, minimum on-time (flightsw.tick.valves)
+    actuate   valve commands and the air bearing to the Actuator
+    telemetry the record to the TelemetrySink
+
+Until the first valid pose of a run, only clock, pose, estimate, monitor, valves,
+actuate and telemetry run, and the duties stay zero. The safety monitor opens and
+closes the valves (:attr:`Pipeline.valve_command` ``.enabled``); without one
+(in-process simulation) they stay open. The first valid pose starts the run: the guidance takes
+its bearing, SAC starts its ideal model there.
+
+Every stage reads and writes memoryview slices of one tick record
+(:mod:`flightsw.tick.record`), made here once. After construction a tick allocates
+nothing (tests/flightsw/tick/test_hot_path.py) and raises nothing for any input a port can deliver.
+
+Requirements: PIPE-1 duties are zero until the first valid pose; PIPE-2 calling the
+stages of :attr:`Pipeline.stages` in order is the same as :meth:`Pipeline.tick`
+(the benchmark times exactly the tick); PIPE-3 no allocation per tick.
+"""
+
+from __future__ import annotations
+
+import math
+
+from flightsw.tick.allocation import ThrusterAllocator, ThrusterLayout
+from flightsw.config import FlightConfig
+from flightsw.tick.control.attitude import AttitudePD
+from flightsw.tick.control.pd import PositionPD
+from flightsw.tick.control.sac import SAC
+from flightsw.tick.estimator import Estimator
+from flightsw.tick.guidance import CircleGuidance
+from flightsw.tick.ports import NullActuator, NullTelemetry
+from flightsw.tick.record import RecordLayout
+from flightsw.tick.valves import ValveCommand
+
+__all__ = ["Pipeline", "TableToBody"]
+
+
+class TableToBody:
+    """Rotate the commanded force from the table frame into the body frame.
+
+    Reads ``est`` (6 values; theta at offset 2, rad) and ``cmd`` (fx N, fy N, tau N m,
+    table frame), writes ``body`` (fx, fy, tau, body frame):
+    ``f_body = R(theta)^T f_table``.
+    """
+
+    def __init__(self, est, cmd, body):
+        self._est = est
+        self._cmd = cmd
+        self._body = body
+        self._cos = math.cos
+        self._sin = math.sin
+        self._isfinite = math.isfinite
+
+    def update(self, t: float) -> None:
+        th = self._est[2]
+        if not self._isfinite(th):      # cos raises on inf; the monitor ends the run
+            th = 0.0
+        c = self._cos(th)
+        s = self._sin(th)
+        cmd = self._cmd
+        b = self._body
+        fx = cmd[0]
+        fy = cmd[1]
+        b[0] = c * fx + s * fy
+        b[1] = c * fy - s * fx
+        b[2] = cmd[2]
+
+
+class Pipeline:
+    """The flight tick for one configuration and one set of ports.
+
+    Attributes:
+        cfg: the :class:`~flightsw.config.FlightConfig`
+        layout: the :class:`~flightsw.tick.record.RecordLayout` of :attr:`record`
+        record: the tick record, ``array('d')`` of ``layout.size`` doubles
+        values: the record as a numpy float64 view, shape (layout.size,)
+        thruster_layout: the nozzle geometry
+        position: the position controller (PositionPD or SAC)
+        stages: ((name, callable(t)), ...) in tick order, for the benchmark
+    """
+
+    def __init__(self, cfg: FlightConfig, poses, actuator=None, telemetry=None,
+                 controller: str | None = None):
+        self.cfg = cfg
+        self.thruster_layout = ThrusterLayout.from_config(cfg.thrusters)
+        self.layout = RecordLayout(self.thruster_layout.n)
+        self.record = self.layout.new_buffer()
+        self.values = self.layout.as_numpy(self.record)
+        mv = memoryview(self.record)
+        self._mv = mv
+        g = self.layout.group
+        self._pose = g(mv, "pose")
+        est_group = g(mv, "est")
+        est = est_group[1:7]   # x, y, theta, vx, vy, omega
+        des_group = g(mv, "des")
+        des = des_group[0:6]   # x, y, theta, vx, vy, omega (then the tracking error)
+        cmd = g(mv, "cmd")
+        self.duties = g(mv, "duty")
+        self.thrusts = g(mv, "thrust")
+        n = self.thruster_layout.n
+        first_valve = self.layout.index["valve_0"]
+        self.valves = mv[first_valve:first_valve + n + 1]   # n valves, then the air bearing
+
+        self._poses = poses
+        attach = getattr(poses, "attach", None)
+        if attach is not None:          # a source that counts its rejections
+            attach(g(mv, "rx"))
+        self._actuator = actuator if actuator is not None else NullActuator()
+        self._telemetry = telemetry if telemetry is not None else NullTelemetry()
+
+        unit = cfg.control.gain_length_unit_m
+        which = controller or cfg.control.position
+        self.estimator = Estimator(cfg.estimator, self._pose, est_group, cfg.pose_limits)
+        self.guidance = CircleGuidance(cfg.guidance, des_group, est)
+        if which == "pd":
+            self.position = PositionPD(cfg.control.pd, unit, est, des, cmd[0:2])
+        elif which == "sac":
+            self.position = SAC(cfg.control.sac, unit, est, des, cmd[0:2], g(mv, "sac"))
+        else:
+            raise ValueError(f"Pipeline: controller: expected 'pd' or 'sac', got {which!r}")
+        self.attitude = AttitudePD(cfg.control.attitude, est, des, cmd[2:3])
+        self.frame = TableToBody(est, cmd, g(mv, "body"))
+        self.allocator = ThrusterAllocator(self.thruster_layout, g(mv, "body"),
+                                           g(mv, "alloc"), self.thrusts, self.duties)
+        act = cfg.actuator
+        self.valve_command = ValveCommand(n, act.pwm_hz, act.min_on_time_s,
+                                          cfg.thrusters.duty_max_percent, self.duties,
+                                          self.valves)
+
+        # Bound methods, looked up once.
+        self._s_estimate = self.estimator.update
+        self._s_guidance = self.guidance.update
+        self._s_position = self.position.update
+        self._s_attitude = self.attitude.update
+        self._s_frame = self.frame.update
+        self._s_allocate = self.allocator.update
+        self._s_valves = self.valve_command.update
+        self.monitor = None
+        self._s_monitor = self._no_monitor
+        self._poll = self._poses.poll
+        self._write_valves = self._actuator.write
+        self._write_telemetry = self._telemetry.write
+        self.stages = (
+            ("clock", self._s_clock),
+            ("pose", self._s_pose),
+            ("estimate", self._s_estimate),
+            ("guidance", self._s_guidance),
+            ("position", self._s_position),
+            ("attitude", self._s_attitude),
+            ("frame", self._s_frame),
+            ("allocate", self._s_allocate),
+            ("monitor", self._call_monitor),
+            ("valves", self._s_valves),
+            ("actuate", self._s_actuate),
+            ("telemetry", self._s_telemetry),
+        )
+        self.reset()
+
+    @property
+    def controller(self) -> str:
+        return self.position.name
+
+    def reset(self) -> None:
+        """Prepare a new run: zero the record, forget the last pose."""
+        v = self.values
+        v[:] = 0.0
+        reset = getattr(self._poses, "reset", None)
+        if reset is not None:
+            reset()
+        self.estimator.reset()
+        self.guidance.reset()
+        self.position.reset()
+        self.attitude.reset()
+        self.allocator.reset()
+        self.valve_command.reset()
+        self.started = False
+
+    def _start(self, t: float) -> None:
+        est = self.values
+        i = self.layout.index
+        x0 = float(est[i["est_x"]])
+        y0 = float(est[i["est_y"]])
+        self.guidance.start(t, x0, y0)
+        self.position.start(t, x0, y0)
+        self.started = True
+
+    def set_monitor(self, monitor) -> None:
+        """Watch the run with ``monitor`` (``update(t)`` every tick, before valves)."""
+        self.monitor = monitor
+        self._s_monitor = monitor.update if monitor is not None else self._no_monitor
+
+    def _no_monitor(self, t: float) -> None:
+        pass
+
+    def _call_monitor(self, t: float) -> None:
+        self._s_monitor(t)
+
+    # Stages of the pipeline itself, and those that talk to ports.
+    def _s_clock(self, t: float) -> None:
+        self._mv[0] = t
+
+    def _s_pose(self, t: float) -> None:
+        self._poll(self._pose)
+
+    def _s_actuate(self, t: float) -> None:
+        self._write_valves(self.valves)
+
+    def _s_telemetry(self, t: float) -> None:
+        self._write_telemetry(self.record)
+
+    def tick(self, t: float) -> None:
+        """Run one tick at tick time ``t`` (s since the run started)."""
+        self._s_clock(t)
+        self._s_pose(t)
+        self._s_estimate(t)
+        if not self.started:
+            if not self.estimator.ready:
+                self._s_monitor(t)
+                self._s_valves(t)
+                self._s_actuate(t)
+                self._s_telemetry(t)
+                return
+            self._start(t)
+        self._s_guidance(t)
+        self._s_position(t)
+        self._s_attitude(t)
+        self._s_frame(t)
+        self._s_allocate(t)
+        self._s_monitor(t)
+        self._s_valves(t)
+        self._s_actuate(t)
+        self._s_telemetry(t)

@@ -1,0 +1,226 @@
+"""The tick record: every value one tick reads or produces, in one flat float64 buffer.
+
+The record is the pipeline's blackboard. It is made once (an :class:`array.array` of
+C doubles); each stage is handed memoryview slices of it at construction, reads its
+inputs from them and writes its outputs into them, so a tick moves no objects. The
+same bytes, viewed through numpy, are the row that the simulator records and that
+telemetry and the onboard log carry.
+
+Fields are SI (m, rad, s, N, N m, %) except where the unit column says otherwise.
+Counters are cumulative since the run started and are stored as floats (exact to
+2**53) so that incrementing them allocates nothing.
+
+The layout depends on the number of nozzles: ``thrust_<i>``, ``duty_<i>`` (what
+allocation asked for) and ``valve_<i>`` (what the valves were commanded, after the
+minimum on-time and the PWM period) come last, one per nozzle, in the order of the
+configuration, then ``air_bearing``.
+"""
+
+from __future__ import annotations
+
+import array
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["GROUPS", "FIELDS", "RecordLayout", "Field", "offsets"]
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    unit: str
+    doc: str
+
+
+def _f(name: str, unit: str, doc: str) -> Field:
+    return Field(name, unit, doc)
+
+
+# The fixed part of the record, in groups. A group is contiguous, and each stage is
+# handed the slices of the groups it reads and writes; the offsets its code uses are
+# the positions within these tuples.
+GROUPS: dict[str, tuple[Field, ...]] = {
+    "time": (
+        _f("t", "s", "tick time since the run started"),
+    ),
+    "pose": (  # pose input, as the pose source delivered it this tick
+        _f("pose_fresh", "1", "1 if a new pose arrived this tick, else 0"),
+        _f("pose_seq", "1", "sequence number of the newest pose"),
+        _f("pose_time", "s", "capture time of the newest pose (sender's clock)"),
+        _f("pose_x", "m", "measured position, table frame"),
+        _f("pose_y", "m", "measured position, table frame"),
+        _f("pose_theta", "rad", "measured attitude, as sent"),
+        _f("pose_quality", "1", "quality reported by the motion capture"),
+    ),
+    "est": (  # estimator
+        _f("est_valid", "1", "1 once a valid pose has been accepted this run"),
+        _f("est_x", "m", "estimated position, table frame"),
+        _f("est_y", "m", "estimated position, table frame"),
+        _f("est_theta", "rad", "estimated attitude, unwrapped (continuous)"),
+        _f("est_vx", "m/s", "estimated velocity, table frame"),
+        _f("est_vy", "m/s", "estimated velocity, table frame"),
+        _f("est_omega", "rad/s", "estimated angular rate"),
+        _f("pose_accepted", "count", "poses accepted"),
+        _f("pose_repeated", "count", "poses rejected: sequence not newer than the last"),
+        _f("pose_missing", "count", "ticks without a new pose (estimate extrapolated)"),
+        _f("pose_invalid", "count",
+           "poses rejected: non-finite or implausible value, or capture time not "
+           "increasing"),
+    ),
+    "des": (  # guidance
+        _f("des_x", "m", "desired position, table frame"),
+        _f("des_y", "m", "desired position, table frame"),
+        _f("des_theta", "rad", "desired attitude (camera on the target), unwrapped"),
+        _f("des_vx", "m/s", "desired velocity"),
+        _f("des_vy", "m/s", "desired velocity"),
+        _f("des_omega", "rad/s", "desired angular rate"),
+        _f("track_err", "m", "distance of the estimate from the circle, eq. (4.4)"),
+    ),
+    "cmd": (  # controller outputs
+        _f("cmd_fx", "N", "commanded force, table frame"),
+        _f("cmd_fy", "N", "commanded force, table frame"),
+        _f("cmd_tau", "N m", "commanded torque"),
+    ),
+    "sac": (  # SAC internals (zero while the PD flies); K = [K_e K_x K_u], row-major
+        _f("sac_xm_x", "m", "ideal-model position"),
+        _f("sac_xm_y", "m", "ideal-model position"),
+        _f("sac_xm_vx", "m/s", "ideal-model velocity"),
+        _f("sac_xm_vy", "m/s", "ideal-model velocity"),
+        _f("sac_ym_x", "m", "ideal-model output alpha_m x_m + dx_m/dt (eq. 3.1; m and m/s summed)"),
+        _f("sac_ym_y", "m", "ideal-model output"),
+        _f("sac_ey_x", "m", "output error y_m - y (eq. 3.6)"),
+        _f("sac_ey_y", "m", "output error y_m - y"),
+        _f("sac_ke_xx", "N/unit", "K_e(t) row x, column e_x; unit = gain length unit"),
+        _f("sac_ke_xy", "N/unit", "K_e(t) row x, column e_y"),
+        _f("sac_kx_x_x", "N/unit", "K_x(t) row x, column x_m"),
+        _f("sac_kx_x_y", "N/unit", "K_x(t) row x, column y_m"),
+        _f("sac_kx_x_vx", "N s/unit", "K_x(t) row x, column dx_m/dt"),
+        _f("sac_kx_x_vy", "N s/unit", "K_x(t) row x, column dy_m/dt"),
+        _f("sac_ku_xx", "N/unit", "K_u(t) row x, column u_x"),
+        _f("sac_ku_xy", "N/unit", "K_u(t) row x, column u_y"),
+        _f("sac_ke_yx", "N/unit", "K_e(t) row y, column e_x"),
+        _f("sac_ke_yy", "N/unit", "K_e(t) row y, column e_y"),
+        _f("sac_kx_y_x", "N/unit", "K_x(t) row y, column x_m"),
+        _f("sac_kx_y_y", "N/unit", "K_x(t) row y, column y_m"),
+        _f("sac_kx_y_vx", "N s/unit", "K_x(t) row y, column dx_m/dt"),
+        _f("sac_kx_y_vy", "N s/unit", "K_x(t) row y, column dy_m/dt"),
+        _f("sac_ku_yx", "N/unit", "K_u(t) row y, column u_x"),
+        _f("sac_ku_yy", "N/unit", "K_u(t) row y, column u_y"),
+        _f("sac_kie_trace", "N/unit", "trace of the integral part K_Ie(t) (sigma-modification)"),
+    ),
+    "body": (  # the command in the body frame, as allocation receives it
+        _f("body_fx", "N", "commanded force, body frame"),
+        _f("body_fy", "N", "commanded force, body frame"),
+        _f("body_tau", "N m", "commanded torque"),
+    ),
+    "alloc": (  # what allocation made of it
+        _f("ach_fx", "N", "force the nozzles produce, body frame, after saturation"),
+        _f("ach_fy", "N", "force the nozzles produce, body frame, after saturation"),
+        _f("ach_tau", "N m", "torque the nozzles produce, after saturation"),
+        _f("alloc_force_scale", "1", "factor the force was scaled by to fit the nozzles (1: none)"),
+        _f("alloc_torque_scale", "1", "factor the torque was scaled by (1: none)"),
+        _f("sat_force", "count", "ticks whose force was scaled down"),
+        _f("sat_torque", "count", "ticks whose torque was scaled down"),
+    ),
+    "rx": (  # the pose source's datagram counts (zero when poses arrive in-process)
+        _f("rx_datagrams", "count", "datagrams read from the pose socket"),
+        _f("rx_accepted", "count", "pose packets passed on to the estimator"),
+        _f("rx_superseded", "count", "valid packets replaced by a newer one in the same tick"),
+        _f("rx_bad_size", "count", "rejected: not the pose packet's size"),
+        _f("rx_bad_magic", "count", "rejected: wrong magic"),
+        _f("rx_bad_version", "count", "rejected: unknown version"),
+        _f("rx_other_body", "count", "rejected: another body id"),
+        _f("rx_untracked", "count", "rejected: the motion capture lost the body"),
+        _f("rx_non_finite", "count", "rejected: NaN or infinite value"),
+        _f("rx_old_sequence", "count", "rejected: duplicate or out-of-order sequence"),
+        _f("rx_stale", "count", "rejected: capture time older (or newer) than pose.max_age_s"),
+        _f("rx_low_quality", "count", "rejected: quality below pose.min_quality"),
+        _f("rx_not_allowed", "count", "rejected: sender not in pose.allow"),
+        _f("rx_off_table", "count",
+           "rejected: position further than pose.table_margin_m outside the table"),
+        _f("rx_theta_range", "count", "rejected: theta beyond +-pose.max_abs_theta_rad"),
+        _f("rx_time_step", "count", "rejected: capture time less than pose.min_time_step_s "
+           "or more than pose.max_time_step_s after the last accepted, or outside "
+           "[0, 1e10] s"),
+        _f("rx_sequence_jump", "count",
+           "rejected: sequence more than pose.max_sequence_gap past the last accepted"),
+        _f("rx_resynced", "count", "times a new stream (sender restarted, clock stepped) "
+           "was followed after consistent packets"),
+        _f("rx_jump", "count", "rejected: further from the last accepted than "
+           "pose.max_speed_mps and pose.max_rate_radps allow over the time step"),
+    ),
+    "loop": (  # the real-time loop and the safety monitor
+        _f("state", "1", "0 idle, 1 armed, 2 running, 3 safe"),
+        _f("faults", "1", "fault bits (flightsw.tick.safety.Fault), latched for the run"),
+        _f("slips", "count", "deadlines missed (ticks skipped)"),
+        _f("late", "s", "wake-up lateness of this tick"),
+        _f("compute_prev", "s", "compute time of the previous tick"),
+        _f("compute_max", "s", "longest tick so far"),
+    ),
+}
+
+FIELDS: tuple[Field, ...] = tuple(f for group in GROUPS.values() for f in group)
+
+
+def offsets(group: str, *names: str) -> tuple[int, ...]:
+    """The offsets of ``names`` within group ``group``: a stage binds them at import
+    (``_X, _Y = offsets("est", "est_x", "est_y")``), so that its code reads
+    ``o[_X]``, not ``o[1]``, and a layout change that drops a field it uses fails at
+    import, not in flight."""
+    fields = [f.name for f in GROUPS[group]]
+    missing = [n for n in names if n not in fields]
+    if missing:
+        raise KeyError(f"offsets: {', '.join(missing)}: not in the record's {group!r} group "
+                       f"({', '.join(fields)})")
+    return tuple(fields.index(n) for n in names)
+
+
+class RecordLayout:
+    """Names, units and offsets of a tick record for ``n_nozzles`` nozzles.
+
+    ``layout.index["est_x"]`` is the offset of a field; ``layout.slice(mv, "est_x", 6)``
+    the memoryview of six consecutive fields.
+    """
+
+    def __init__(self, n_nozzles: int):
+        fields = list(FIELDS)
+        fields += [_f(f"thrust_{i}", "N", f"thrust of nozzle {i}") for i in range(n_nozzles)]
+        fields += [_f(f"duty_{i}", "%", f"duty cycle allocation asked of nozzle {i}")
+                   for i in range(n_nozzles)]
+        fields += [_f(f"valve_{i}", "%", f"duty cycle commanded to valve {i}")
+                   for i in range(n_nozzles)]
+        fields.append(_f("air_bearing", "1", "1 when the air bearing is commanded on"))
+        self.fields: tuple[Field, ...] = tuple(fields)
+        self.names: tuple[str, ...] = tuple(f.name for f in fields)
+        self.index: dict[str, int] = {n: i for i, n in enumerate(self.names)}
+        self.n_nozzles = n_nozzles
+        self.size = len(fields)
+
+    def new_buffer(self) -> array.array:
+        """A zeroed record: ``array('d')`` of :attr:`size` doubles."""
+        return array.array("d", bytes(8 * self.size))
+
+    def group(self, mv: memoryview, name: str) -> memoryview:
+        """The memoryview of group ``name`` (see :data:`GROUPS`; also "thrust", "duty",
+        "valve")."""
+        if name in ("thrust", "duty", "valve"):
+            return self.slice(mv, f"{name}_0", self.n_nozzles)
+        fields = GROUPS[name]
+        return self.slice(mv, fields[0].name, len(fields))
+
+    def slice(self, mv: memoryview, first: str, count: int = 1) -> memoryview:
+        """The memoryview of ``count`` fields starting at ``first``."""
+        i = self.index[first]
+        if i + count > self.size:
+            raise ValueError(f"slice: {first!r} + {count} fields runs past the record "
+                             f"({self.size} fields)")
+        return mv[i:i + count]
+
+    def as_numpy(self, buf: array.array) -> np.ndarray:
+        """A float64 view of the record (shares memory, shape (size,))."""
+        return np.frombuffer(buf, dtype=np.float64)
+
+    def dtype(self) -> np.dtype:
+        """A structured dtype with one float64 per field, for reading logs."""
+        return np.dtype([(n, "<f8") for n in self.names])

@@ -1,0 +1,197 @@
+"""Safety: the states of a run, and the monitor that moves between them every tick.
+
+    IDLE -> ARMED (air bearing on, valves closed, waiting for the first pose)
+         -> RUNNING (valves follow the controllers)
+         -> SAFE (every valve closed; the air bearing as safety.air_bearing_in_safe)
+
+Every way out of RUNNING goes through SAFE, and SAFE closes the valves in the same
+tick it is entered: the monitor runs in the tick after allocation and before the
+valves stage, so the command of that very tick is already zero. Ways out:
+
+- normal end (``run.duration_s`` reached): no fault;
+- pose timeout: no accepted pose for ``pose.timeout_s`` (``Fault.POSE_TIMEOUT``);
+- no pose within ``pose.start_timeout_s`` of arming (``Fault.NO_POSE``);
+- geofence: the estimate closer than ``safety.geofence_margin_m`` to a table edge;
+- ``safety.max_consecutive_slips`` missed deadlines in a row (``Fault.SLIPS``);
+- a commanded force or torque, or the estimate, NaN or infinite
+  (``Fault.NON_FINITE``: an adaptive gain that diverged, a value no check caught);
+- a tick stuck for longer than ``loop.watchdog_s`` (``Fault.WATCHDOG``, requested by
+  the watchdog thread of flightsw.host.watchdog, which has closed the valves itself);
+- a stop requested from outside the tick: SIGTERM/SIGINT (``Fault.SIGNAL``), an abort
+  (``Fault.ABORT``), an exception in the tick (``Fault.EXCEPTION``, set by the loop
+  before it closes the valves itself).
+
+SAFE is left only by a new run (a new monitor) or an explicit :meth:`rearm`.
+Faults are latched for the run and written to the record (``state``, ``faults``).
+
+Requirements (tests/flightsw/tick/test_safety.py, tests/flightsw/host/test_flight.py): SAFE-1 each fault leads to
+SAFE with its bit set and zero valve commands in the same tick; SAFE-2 a normal end
+has no fault; SAFE-3 nothing leaves SAFE but rearm.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+
+__all__ = ["State", "Fault", "SafetyMonitor"]
+
+
+class State(enum.IntEnum):
+    IDLE = 0
+    ARMED = 1
+    RUNNING = 2
+    SAFE = 3
+
+
+class Fault(enum.IntFlag):
+    NONE = 0
+    POSE_TIMEOUT = 1
+    NO_POSE = 2
+    GEOFENCE = 4
+    SLIPS = 8
+    EXCEPTION = 16
+    SIGNAL = 32
+    ABORT = 64
+    LINK_LOST = 128
+    WATCHDOG = 256          # a tick ran past loop.watchdog_s (flightsw.host.watchdog)
+    NON_FINITE = 512        # a command or the estimate was NaN or infinite
+
+    @classmethod
+    def names(cls, bits: int) -> list[str]:
+        return [f.name.lower() for f in cls if f and bits & f]
+
+
+class SafetyMonitor:
+    """Reads the record (estimate, pose counts, loop statistics), writes its "loop"
+    group's state and faults, and opens or closes the pipeline's valves.
+
+    Built by the pipeline's owner with the pipeline it watches; ``duration_s`` None
+    runs until stopped.
+    """
+
+    def __init__(self, cfg, pipeline, duration_s: float | None = None):
+        self.cfg = cfg
+        self.pipeline = pipeline
+        idx = pipeline.layout.index
+        v = pipeline._mv
+        self._rec = v
+        self._i_acc = idx["pose_accepted"]
+        self._i_valid = idx["est_valid"]
+        self._i_x = idx["est_x"]
+        self._i_y = idx["est_y"]
+        self._i_state = idx["state"]
+        self._i_faults = idx["faults"]
+        self._i_err = idx["track_err"]
+        self._i_fx = idx["cmd_fx"]
+        self._i_fy = idx["cmd_fy"]
+        self._i_tau = idx["cmd_tau"]
+        self._isfinite = math.isfinite
+        self._valves = pipeline.valve_command
+        self._air_in_safe = cfg.safety.air_bearing_in_safe
+        sx, sy = cfg.table.size_m
+        m = cfg.safety.geofence_margin_m
+        self._xmin, self._xmax, self._ymin, self._ymax = m, sx - m, m, sy - m
+        self._timeout = cfg.pose.timeout_s
+        self._start_timeout = cfg.pose.start_timeout_s
+        self._max_slips = float(cfg.safety.max_consecutive_slips)
+        self.duration = duration_s
+        self.consecutive_slips = 0.0      # set by the loop every tick
+        self.requested = 0                # fault bits asked for from outside the tick
+        self._reset()
+
+    def _reset(self) -> None:
+        self.state = State.ARMED
+        self.faults = 0
+        self.t_armed = None
+        self.t_running = None
+        self.t_safe = None
+        self.t_last_pose = 0.0
+        self._accepted = 0.0
+        self.ended = False            # reached the end of the run normally
+        # tracking error of the estimate while running, and from 30 s in (steady)
+        self.err_max = 0.0
+        self.err_steady_max = 0.0
+        self.err_steady_sq = 0.0
+        self.err_steady_n = 0.0
+        self._valves.enabled = False
+        self._valves.air_bearing = True
+        self._rec[self._i_state] = float(State.ARMED)
+        self._rec[self._i_faults] = 0.0
+
+    def rearm(self) -> None:
+        """Leave SAFE explicitly: ARMED again, faults cleared, waiting for a pose."""
+        self._reset()
+
+    def request(self, fault: int) -> None:
+        """Ask for SAFE from outside the tick (signal handler, abort command); acted on
+        at the next tick. Safe to call from a signal handler."""
+        self.requested |= int(fault)
+
+    @property
+    def done(self) -> bool:
+        return self.state == State.SAFE
+
+    def _safe(self, t: float, fault: int) -> None:
+        self._valves.enabled = False
+        self._valves.air_bearing = self._air_in_safe
+        self.state = State.SAFE
+        self.faults |= fault
+        self.t_safe = t
+        r = self._rec
+        r[self._i_state] = 3.0
+        r[self._i_faults] = float(self.faults)
+
+    def update(self, t: float) -> None:
+        """One tick at tick time ``t``: after allocation, before the valves stage."""
+        if self.state == State.SAFE:
+            return
+        r = self._rec
+        if self.t_armed is None:
+            self.t_armed = t
+        acc = r[self._i_acc]
+        if acc != self._accepted:
+            self._accepted = acc
+            self.t_last_pose = t
+        if self.requested:
+            self._safe(t, self.requested)
+            return
+        if self.state == State.ARMED:
+            if r[self._i_valid] != 0.0:
+                self.state = State.RUNNING
+                self.t_running = t
+                self.t_last_pose = t
+                self._valves.enabled = True
+                r[self._i_state] = 2.0
+            elif t - self.t_armed >= self._start_timeout - 1e-9:
+                self._safe(t, Fault.NO_POSE)
+            return
+        # RUNNING
+        if t - self.t_last_pose > self._timeout + 1e-9:   # (not on rounding at the edge)
+            self._safe(t, Fault.POSE_TIMEOUT)
+            return
+        x = r[self._i_x]
+        y = r[self._i_y]
+        isfinite = self._isfinite
+        if not (isfinite(x) and isfinite(y) and isfinite(r[self._i_fx])
+                and isfinite(r[self._i_fy]) and isfinite(r[self._i_tau])):
+            self._safe(t, Fault.NON_FINITE)
+            return
+        if not (self._xmin <= x <= self._xmax and self._ymin <= y <= self._ymax):
+            self._safe(t, Fault.GEOFENCE)
+            return
+        if self.consecutive_slips >= self._max_slips:
+            self._safe(t, Fault.SLIPS)
+            return
+        run_t = t - self.t_running
+        e = r[self._i_err]
+        if e > self.err_max:
+            self.err_max = e
+        if run_t >= 30.0:
+            if e > self.err_steady_max:
+                self.err_steady_max = e
+            self.err_steady_sq += e * e
+            self.err_steady_n += 1.0
+        if self.duration is not None and run_t >= self.duration:
+            self.ended = True
+            self._safe(t, 0)

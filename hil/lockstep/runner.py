@@ -1,0 +1,175 @@
+"""The in-process lockstep runner: the flight pipeline and the plant, tick by tick.
+
+On a virtual clock ``t_k = k dt`` (dt = the flight configuration's loop period), every
+tick:
+
+1. the plant's pose at ``t_k`` (x, y, theta only, theta wrapped into (-pi, pi] as a
+   motion-capture system sends it, plus the scenario's noise) goes to the pipeline as
+   a pose packet would: sequence number ``k + 1``, capture time ``t_k``;
+2. the pipeline runs one tick (``Pipeline.tick(t_k)``), exactly the code that flies;
+3. its duty cycles command the valve model, and the plant steps to ``t_{k+1}``.
+
+This is PX4's lockstep: the simulator steps only after the flight code has answered.
+Time series go into arrays allocated before the run; the cyclic GC is off during it.
+
+Requirements (tests/hil/test_runner.py): RUN-1 deterministic (same inputs, identical
+arrays); RUN-2 the flight code receives only x, y, theta; RUN-3 gc does not run
+during a run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flightsw.config import FlightConfig
+from flightsw.tick import Pipeline
+from flightsw.tick import LockstepPoses
+from flightsw.host import gc_paused
+
+from hil.model.metrics import TrackingMetrics, tracking_error, tracking_metrics
+from hil.model.plant import Perturbation, Plant
+from hil.model.scenario import PoseNoise, Scenario
+from hil.model.valves import IdealValves
+
+__all__ = ["RunResult", "run_scenario", "TRUE_STATE_NAMES", "make_plant"]
+
+TRUE_STATE_NAMES = ("x", "y", "theta", "vx", "vy", "omega")
+_TWO_PI = 2.0 * math.pi
+
+
+@dataclass
+class RunResult:
+    """One simulated run.
+
+    Attributes (N = number of ticks):
+        scenario, controller: what ran
+        dt: tick period, s
+        t: (N,) tick times, s
+        true: (N, 6) plant state at each tick time (x m, y m, theta rad, vx, vy m/s,
+              omega rad/s), before that tick's command acts
+        force: (N, 3) table-frame force and torque on the plant during the tick
+               (nozzles and perturbation; N, N, N m)
+        record: (N, W) the pipeline's tick records; columns ``names``
+        names: record field names
+        error_m: (N,) tracking error R_e, eq. (4.4), of the true position, m
+        metrics: transient and steady-state statistics of error_m
+        wall_s: wall-clock time of the loop, s
+    """
+
+    scenario: Scenario
+    controller: str
+    dt: float
+    t: np.ndarray
+    true: np.ndarray
+    force: np.ndarray
+    record: np.ndarray
+    names: tuple[str, ...]
+    error_m: np.ndarray
+    metrics: TrackingMetrics
+    wall_s: float
+    info: dict = field(default_factory=dict)
+
+    def column(self, name: str) -> np.ndarray:
+        """A record column by field name, or a true-state column as ``true_<name>``."""
+        if name.startswith("true_"):
+            return self.true[:, TRUE_STATE_NAMES.index(name[5:])]
+        return self.record[:, self.names.index(name)]
+
+    def last(self, name: str) -> float:
+        return float(self.column(name)[-1])
+
+
+def make_plant(cfg: FlightConfig, scenario: Scenario, valves, substeps: int = 1) -> Plant:
+    """The plant of ``scenario`` with the nozzles of ``cfg`` (true thrust scaled)."""
+    noz = cfg.thrusters.nozzle
+    pert = None
+    if scenario.perturbation is not None:
+        p = scenario.perturbation
+        pert = Perturbation(p.amplitude_n, p.bias_n, p.period_s, p.direction_deg,
+                            p.phase_deg, p.start_s)
+    plant = Plant(scenario.mass(cfg), scenario.inertia(cfg), scenario.slope(cfg),
+                  [n.direction for n in noz], [n.position_m for n in noz], valves,
+                  pert, substeps)
+    vx, vy = scenario.initial_velocity_mps
+    plant.set_state(*scenario.initial_position_m, scenario.initial_attitude_rad, vx, vy,
+                    math.radians(scenario.initial_rate_dps))
+    return plant
+
+
+def _noise(noise: PoseNoise | None, n: int) -> tuple[list, list, list]:
+    if noise is None:
+        z = [0.0] * n
+        return z, z, z
+    rng = np.random.default_rng(noise.seed)
+    sx, sy = noise.position_m
+    # Drawn in one go, as Python floats: the loop then only indexes lists.
+    return (rng.normal(0.0, sx, n).tolist(), rng.normal(0.0, sy, n).tolist(),
+            rng.normal(0.0, noise.attitude_rad, n).tolist())
+
+
+def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None = None, *,
+                 duration_s: float | None = None, pose_noise: PoseNoise | None = None,
+                 substeps: int = 1, valves: str = "ideal") -> RunResult:
+    """Fly ``scenario`` with ``cfg`` (``controller`` overrides ``control.position``).
+
+    ``pose_noise`` overrides the scenario's pose noise; ``substeps`` splits each plant
+    step; ``valves`` names the valve model (only "ideal" here).
+    """
+    if valves != "ideal":
+        raise ValueError(f"run_scenario: valves: expected 'ideal', got {valves!r}")
+    dt = cfg.period_s
+    duration = duration_s if duration_s is not None else scenario.duration(cfg)
+    n = int(round(duration / dt))
+    poses = LockstepPoses()
+    pipe = Pipeline(cfg, poses, controller=controller)
+    max_thrust = [nz.max_thrust_n * scenario.thrust_scale for nz in cfg.thrusters.nozzle]
+    model = IdealValves(max_thrust)
+    plant = make_plant(cfg, scenario, model, substeps)
+    nx, ny, nth = _noise(pose_noise if pose_noise is not None else scenario.pose_noise, n)
+
+    width = pipe.layout.size
+    record = np.empty((n, width))
+    true = np.empty((n, 6))
+    force = np.empty((n, 3))
+    t_arr = np.arange(n) * dt
+
+    state = plant.state
+    state_np = plant.state_np
+    force_np = np.frombuffer(plant.force, dtype=np.float64)
+    values = pipe.values
+    duties = pipe.duties
+    put = poses.put
+    tick = pipe.tick
+    command = model.command
+    step = plant.step
+    remainder = math.remainder
+
+    t0 = time.perf_counter()
+    with gc_paused():
+        for k in range(n):
+            t = k * dt
+            put(k + 1, t, state[0] + nx[k], state[1] + ny[k],
+                remainder(state[2] + nth[k], _TWO_PI))
+            tick(t)
+            true[k] = state_np
+            record[k] = values
+            command(t, duties)
+            step(t, dt)
+            force[k] = force_np
+    wall = time.perf_counter() - t0
+
+    c = cfg.guidance.center_m
+    err = tracking_error(true[:, 0], true[:, 1], c, cfg.guidance.radius_m)
+    # The nozzles' total impulse (N s): what the valve model was commanded, at the
+    # true thrust; the air a run costs.
+    first = pipe.layout.index["duty_0"]
+    impulse = float((record[:, first:first + len(max_thrust)] @ np.asarray(max_thrust))
+                    .sum() * dt / 100.0)
+    return RunResult(scenario=scenario, controller=pipe.controller, dt=dt, t=t_arr,
+                     true=true, force=force, record=record, names=pipe.layout.names,
+                     error_m=err, metrics=tracking_metrics(t_arr, err), wall_s=wall,
+                     info={"impulse_ns": impulse})

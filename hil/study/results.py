@@ -1,0 +1,110 @@
+"""Results of simulated runs: the summary (JSON), time series (CSV), and the table.
+
+The summary of one run is a flat JSON object whose keys scripts rely on:
+``scenario``, ``controller``, ``steady_max_mm``, ``steady_rms_mm``,
+``steady_mean_mm``, ``transient_max_mm``, ``transient_rms_mm``, ``transient_mean_mm``
+(tracking error, eq. 4.4; transient [0, 15) s, steady state [30 s, end]), ``thesis``
+(what the thesis reports for it, as text), ``duration_s``, ``ticks``, ``wall_s``,
+``force_saturated_ticks``, ``torque_saturated_ticks``, ``kie_trace_final``,
+``attitude_max_mrad`` (the largest attitude error over the run, guidance against the
+true attitude), ``impulse_ns`` (the nozzles' total impulse, N s: the air it cost).
+New keys may be added; these keep their names and meaning.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from hil.lockstep.runner import TRUE_STATE_NAMES, RunResult
+
+__all__ = ["THESIS_STEADY", "summary", "write_csv", "write_json", "format_table"]
+
+# What chapter 4 reports for the steady state (read off Figs. 4.4-4.10 and the text).
+THESIS_STEADY: dict[tuple[str, str], str] = {
+    ("nominal", "pd"): "1-2",
+    ("nominal", "sac"): "about 4",
+    ("unknown-mass", "pd"): "above 2",
+    ("unknown-mass", "sac"): "about 4",
+    ("perturbation", "pd"): "up to 12",
+    ("perturbation", "sac"): "up to 8",
+    ("off-nominal", "pd"): "about 13",
+    ("off-nominal", "sac"): "up to 8",
+}
+
+
+def _r(x: float, nd: int = 3) -> float | None:
+    return None if x != x else round(float(x), nd)  # NaN -> null
+
+
+def summary(res: RunResult) -> dict:
+    """The JSON summary of one run (see the module docstring)."""
+    m = res.metrics
+    n = len(res.t)
+    return {
+        "scenario": res.scenario.name,
+        "controller": res.controller,
+        "steady_max_mm": _r(m.steady.max_mm),
+        "steady_rms_mm": _r(m.steady.rms_mm),
+        "steady_mean_mm": _r(m.steady.mean_mm),
+        "transient_max_mm": _r(m.transient.max_mm),
+        "transient_rms_mm": _r(m.transient.rms_mm),
+        "transient_mean_mm": _r(m.transient.mean_mm),
+        "thesis": THESIS_STEADY.get((res.scenario.name, res.controller)),
+        "duration_s": _r(n * res.dt, 6),
+        "ticks": n,
+        "wall_s": _r(res.wall_s),
+        "force_saturated_ticks": int(res.last("sat_force")),
+        "torque_saturated_ticks": int(res.last("sat_torque")),
+        "kie_trace_final": float(res.last("sac_kie_trace")),
+        "attitude_max_mrad": _r(attitude_max_mrad(res)),
+        "impulse_ns": _r(res.info.get("impulse_ns", float("nan")), 4),
+    }
+
+
+def attitude_max_mrad(res: RunResult) -> float:
+    """The largest attitude error over the run, mrad: the guidance's theta against the
+    plant's true theta, wrapped into [-pi, pi)."""
+    err = np.remainder(res.column("des_theta") - res.true[:, 2] + np.pi, 2 * np.pi) - np.pi
+    return float(np.abs(err).max() * 1000.0) if err.size else float("nan")
+
+
+def csv_columns(res: RunResult) -> list[str]:
+    return (["t"] + [f"true_{n}" for n in TRUE_STATE_NAMES]
+            + ["force_x", "force_y", "force_tau", "error_m"]
+            + [n for n in res.names if n != "t"])
+
+
+def write_csv(res: RunResult, path: Path, every: int = 1) -> Path:
+    """Write the time series (every ``every``-th tick) as CSV with a header row.
+
+    Columns: t; the plant's true state (true_*); the table-frame force on the plant
+    (force_*); the tracking error (m); then every field of the tick record.
+    """
+    keep = [i for i, n in enumerate(res.names) if n != "t"]
+    data = np.column_stack([res.t, res.true, res.force, res.error_m, res.record[:, keep]])
+    data = data[::every]
+    np.savetxt(path, data, delimiter=",", fmt="%.10g", header=",".join(csv_columns(res)),
+               comments="")
+    return path
+
+
+def write_json(obj, path: Path) -> Path:
+    path.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
+    return path
+
+
+def format_table(rows: list[dict]) -> str:
+    """Steady-state tracking error beside the thesis' figures, one line per run."""
+    head = (f"{'scenario':<14}{'controller':<12}{'steady max':>12}{'steady RMS':>12}"
+            f"{'transient max':>15}   {'thesis (steady)'}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        thesis = r.get("thesis") or "-"
+        lines.append(
+            f"{r['scenario']:<14}{r['controller'].upper():<12}"
+            f"{r['steady_max_mm']:>9.2f} mm{r['steady_rms_mm']:>9.2f} mm"
+            f"{r['transient_max_mm']:>12.1f} mm   {thesis} mm")
+    return "\n".join(lines)

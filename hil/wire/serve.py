@@ -1,0 +1,316 @@
+"""``hil serve``: the simulated plant as a separate process, on the far side of the
+flight code's sockets and serial port.
+
+It stands in for the motion-capture relay (pose packets over UDP, :mod:`hil.wire.mocap`)
+and for the PWM board (valve frames over a serial port or UDP, :mod:`hil.wire.board`),
+models the valves (ideal, or PWM with the flight configuration's frequency,
+:mod:`hil.model.valves`), flies the scenario's plant (:mod:`hil.model.plant`) and records the true
+state for scoring, in a log of the onboard-log format.
+
+Two timings:
+
+- **real time**: a 500 Hz loop on the wall clock (flightsw's own scheduler); the plant
+  steps by the time that passed, the board applies frames as they come;
+- **lockstep** (PX4's): each tick the shim sends a pose stamped with the simulated
+  time, waits for the flight code's valve frame answering it (the flight process runs
+  ``flightsw run --clock lockstep``: one tick per pose), and only then steps the plant.
+  The first pose is repeated until answered (the flight process may still be
+  starting). Nothing here depends on the wall clock, so the same seed gives the same
+  bytes in both logs. A flight process that stops answering is reported after
+  ``answer_timeout_s`` of real time, not waited on forever; and without an answer
+  there is no step. For lockstep the valve frames must go out every tick
+  (``actuator.*.rate_hz`` = ``loop.rate_hz``).
+
+In lockstep a pose dropout is sent as packets flagged untracked (the flight code's
+time moves on, its pose does not); in real time it may also be silence.
+"""
+
+from __future__ import annotations
+
+import array
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from flightsw.config import FlightConfig
+from flightsw.tick import Field
+from flightsw.io import LogWriter
+
+from hil.wire.board import Board
+from hil.model.metrics import TrackingMetrics, tracking_error, tracking_metrics
+from hil.wire.mocap import Relay
+from hil.lockstep.runner import make_plant
+from hil.model.scenario import PoseNoise, Scenario
+from hil.model.valves import make_valves
+
+__all__ = ["Shim", "ShimResult", "ShimLayout"]
+
+
+class ShimLayout:
+    """The fields of the shim's log: one record per tick (RecordLayout's interface)."""
+
+    def __init__(self, n: int):
+        f = [Field("t", "s", "simulated time"),
+             Field("true_x", "m", "true position"), Field("true_y", "m", "true position"),
+             Field("true_theta", "rad", "true attitude"),
+             Field("true_vx", "m/s", "true velocity"), Field("true_vy", "m/s", "true velocity"),
+             Field("true_omega", "rad/s", "true rate"),
+             Field("force_x", "N", "table-frame force on the plant in the tick"),
+             Field("force_y", "N", "table-frame force on the plant in the tick"),
+             Field("force_tau", "N m", "torque on the plant in the tick"),
+             Field("error_m", "m", "tracking error of the true position, eq. (4.4)"),
+             Field("pose_sent", "1", "1 if a pose packet went out this tick"),
+             Field("pose_tracked", "1", "1 if it was flagged tracked"),
+             Field("frames", "count", "valve frames decoded so far"),
+             Field("bad_frames", "count", "candidate frames rejected so far"),
+             Field("watchdog_trips", "count", "times the 2 s board watchdog closed the valves")]
+        f += [Field(f"valve_{i}", "%", f"duty in force for valve {i}") for i in range(n)]
+        f.append(Field("air_bearing", "1", "1 when the air bearing is on"))
+        self.fields = tuple(f)
+        self.names = tuple(x.name for x in f)
+        self.index = {name: i for i, name in enumerate(self.names)}
+        self.size = len(f)
+        self.n_nozzles = n
+
+    def new_buffer(self) -> array.array:
+        return array.array("d", bytes(8 * self.size))
+
+
+@dataclass
+class ShimResult:
+    t: np.ndarray                  # (N,) s
+    true: np.ndarray               # (N, 6)
+    error_m: np.ndarray            # (N,)
+    metrics: TrackingMetrics
+    ticks: int
+    wall_s: float
+    ended: str                     # "duration", "no answer at tick k", "flight ended", "stopped"
+    frames: int
+    bad_frames: int
+    skipped_bytes: int
+    watchdog_trips: int
+    poses_sent: int
+    untracked_sent: int
+    log: Path | None
+    valves: np.ndarray = field(default=None)   # (N, n+1) command in force per tick
+
+
+class Shim:
+    """One simulated platform on the wire.
+
+    Args:
+        cfg: the flight configuration the platform runs (nozzles, loop rate, PWM).
+        scenario: the plant.
+        board: the valves' end of the transport (made by the caller, so that its pty
+            path or port can go into the flight configuration first).
+        platform: (host, port) the pose packets go to.
+        timing: "lockstep" or "realtime"; valves: "ideal" or "pwm".
+        duration_s: simulated seconds (default: the scenario's).
+        latency_s, noise, drop, dropouts, dropout_silent: the relay's imperfections.
+        log: path of the shim's log (the true state every tick), or None.
+        answer_timeout_s: lockstep: real seconds to wait for an answer.
+        alive: a callable that says whether the flight process still runs.
+    """
+
+    def __init__(self, cfg: FlightConfig, scenario: Scenario, board: Board,
+                 platform: tuple[str, int], *, timing: str = "lockstep",
+                 valves: str = "ideal", duration_s: float | None = None,
+                 latency_s: float = 0.0, noise: PoseNoise | None = None, drop: float = 0.0,
+                 dropouts=(), dropout_silent: bool = False, seed: int = 0,
+                 log: str | Path | None = None, answer_timeout_s: float = 10.0,
+                 alive: Callable[[], bool] | None = None, substeps: int | None = None,
+                 start_timeout_s: float = 60.0):
+        if timing not in ("lockstep", "realtime"):
+            raise ValueError(f"Shim: timing: expected 'lockstep' or 'realtime', got {timing!r}")
+        self.cfg = cfg
+        self.scenario = scenario
+        self.board = board
+        self.timing = timing
+        self.dt = cfg.period_s
+        self.duration = duration_s if duration_s is not None else scenario.duration(cfg)
+        max_thrust = [nz.max_thrust_n * scenario.thrust_scale for nz in cfg.thrusters.nozzle]
+        self.valve_model = make_valves(valves, max_thrust, cfg.actuator.pwm_hz)
+        if substeps is None:
+            substeps = 1
+        self.plant = make_plant(cfg, scenario, self.valve_model, substeps)
+        self.plant.floating = False          # until the board says the air bearing is on
+        n = noise if noise is not None else scenario.pose_noise
+        sigma = (n.position_m[0], n.position_m[1], n.attitude_rad) if n else (0.0, 0.0, 0.0)
+        self.relay = Relay(platform, cfg.pose.body_id, latency_s=latency_s, noise=sigma,
+                           drop=drop if timing == "realtime" else 0.0, dropouts=dropouts,
+                           dropout_silent=dropout_silent and timing == "realtime",
+                           seed=(n.seed if n else 0) + seed, period_s=self.dt)
+        self.layout = ShimLayout(board.n)
+        self.log_path = Path(log) if log is not None else None
+        self.answer_timeout = answer_timeout_s
+        self.start_timeout = start_timeout_s
+        self.alive = alive or (lambda: True)
+        self._stop = False
+
+    def stop(self) -> None:
+        self._stop = True
+
+    # -- shared per-tick work --------------------------------------------------------
+
+    def _apply_board(self) -> None:
+        cmd = self.board.latest
+        n = self.board.n
+        self.valve_model.command(0.0, cmd)
+        self.plant.floating = cmd[n] >= 0.5
+
+    def _record(self, rec, values, k: int, t: float, sent: bool, tracked: bool) -> None:
+        s = self.plant.state
+        rec[0] = t
+        rec[1:7] = s
+        f = self.plant.force
+        rec[7] = f[0]
+        rec[8] = f[1]
+        rec[9] = f[2]
+        c, r = self.cfg.guidance.center_m, self.cfg.guidance.radius_m
+        rec[10] = abs(r - math.hypot(s[0] - c[0], s[1] - c[1]))
+        rec[11] = 1.0 if sent else 0.0
+        rec[12] = 1.0 if tracked else 0.0
+        rec[13] = self.board.frames
+        rec[14] = self.board.bad_frames
+        rec[15] = self.board.watchdog_trips
+        cmd = self.board.latest
+        for i, v in enumerate(cmd):
+            rec[16 + i] = v
+        values[k] = rec
+
+    # -- the two timings ---------------------------------------------------------------
+
+    def run(self) -> ShimResult:
+        n_ticks = int(round(self.duration / self.dt)) + 1
+        values = np.zeros((n_ticks, self.layout.size))
+        rec = self.layout.new_buffer()
+        log = None
+        if self.log_path is not None:
+            header = {"run": self.log_path.stem, "role": "hil shim",
+                      "scenario": self.scenario.name, "timing": self.timing,
+                      "valves": self.valve_model.name, "rate_hz": self.cfg.loop.rate_hz}
+            if self.timing == "lockstep":
+                header["started_utc"] = None
+            log = LogWriter(self.log_path, self.layout, header, block_records=250)
+        t0 = time.perf_counter()
+        try:
+            if self.timing == "lockstep":
+                k, ended = self._lockstep(n_ticks, values, rec, log)
+            else:
+                k, ended = self._realtime(n_ticks, values, rec, log)
+        finally:
+            if log is not None:
+                log.close()
+            self.relay.close()
+        wall = time.perf_counter() - t0
+        values = values[:k]
+        t = values[:, 0]
+        true = values[:, 1:7]
+        c, r = self.cfg.guidance.center_m, self.cfg.guidance.radius_m
+        err = tracking_error(true[:, 0], true[:, 1], c, r)
+        b = self.board
+        return ShimResult(t=t, true=true, error_m=err, metrics=tracking_metrics(t, err),
+                          ticks=k, wall_s=wall, ended=ended, frames=b.frames,
+                          bad_frames=b.bad_frames, skipped_bytes=b.skipped_bytes,
+                          watchdog_trips=b.watchdog_trips, poses_sent=self.relay.sent,
+                          untracked_sent=self.relay.untracked, log=self.log_path,
+                          valves=values[:, 16:])
+
+    def _wait_answer(self, before: int, t: float, resend: bool,
+                     timeout: float | None = None) -> bool:
+        """Lockstep: wait for a frame beyond the first ``before``; True if one came."""
+        board = self.board
+        deadline = time.monotonic() + (self.answer_timeout if timeout is None else timeout)
+        next_resend = time.monotonic() + 0.05
+        quiet = 0
+        while board.frames <= before:
+            if board.wait(0.05):
+                board.poll(t)
+                if board.frames > before:
+                    break
+                quiet += 1                      # bytes, but no frame (garbage)
+                if quiet < 20:
+                    continue
+            quiet = 0
+            # silence (or only garbage): is there still someone to wait for?
+            if time.monotonic() > deadline or self._stop:
+                return False
+            if not self.alive():
+                board.poll(t)                    # whatever it said before it went
+                return board.frames > before
+            board.poll(t)
+            if resend and board.frames <= before and time.monotonic() > next_resend:
+                self.relay.resend_last()
+                next_resend = time.monotonic() + 0.05
+        return True
+
+    def _lockstep(self, n_ticks, values, rec, log):
+        board = self.board
+        plant = self.plant
+        dt = self.dt
+        # The flight process is up once its actuator has sent the closed frame.
+        if not self._wait_answer(0, 0.0, resend=False, timeout=self.start_timeout):
+            return 0, "no frame from the flight code"
+        k = 0
+        while k < n_ticks:
+            t = k * dt
+            s = plant.state
+            before = board.frames
+            sent = self.relay.send(t, s[0], s[1], s[2])
+            tracked = sent and not self.relay.in_dropout(t)
+            if not self._wait_answer(before, t, resend=(k == 0)):
+                ended = "flight ended" if not self.alive() else f"no answer at tick {k}"
+                return k, ended
+            self._apply_board()
+            plant.step(t, dt)
+            self._record(rec, values, k, t, sent, tracked)
+            if log is not None:
+                log.append(rec)
+            k += 1
+        return k, "duration"
+
+    def _realtime(self, n_ticks, values, rec, log):
+        from flightsw.io import MonotonicClock
+        from flightsw.host import RateLoop
+
+        board = self.board
+        plant = self.plant
+        state = {"k": 0, "t_prev": 0.0, "ended": "duration"}
+        clock = MonotonicClock()
+        loop = RateLoop(clock, self.cfg.loop.rate_hz, capacity=n_ticks + 10)
+
+        def tick(t, late):
+            k = state["k"]
+            if k >= n_ticks:
+                return False
+            if self._stop:
+                state["ended"] = "stopped"
+                return False
+            if k % 50 == 0 and k and state.get("t_dead") is None and not self.alive():
+                state["t_dead"] = t
+            # After the flight process has gone, fly on past the board's watchdog
+            # (a real board would), then stop.
+            if state.get("t_dead") is not None and t - state["t_dead"] > board.watchdog_s + 0.5:
+                state["ended"] = "flight ended"
+                return False
+            board.poll(t)
+            self._apply_board()
+            if k:
+                plant.step(state["t_prev"], t - state["t_prev"])
+            state["t_prev"] = t
+            s = plant.state
+            sent = self.relay.send(t, s[0], s[1], s[2], stamp=time.time())
+            tracked = sent and not self.relay.in_dropout(t)
+            self._record(rec, values, k, t, sent, tracked)
+            if log is not None:
+                log.append(rec)
+            state["k"] = k + 1
+            return True
+
+        loop.run(tick)
+        self.loop_stats = loop.stats()
+        return state["k"], state["ended"]
