@@ -41,7 +41,7 @@ def test_the_checkout_keeps_every_contract():
     assert r.returncode == 0, r.stdout + r.stderr
     assert "0 broken" in r.stdout
     # every contract of pyproject.toml was checked, none skipped
-    assert r.stdout.count(" KEPT") == 7, r.stdout
+    assert r.stdout.count(" KEPT") == 8, r.stdout
 
 
 @pytest.mark.parametrize("module, line, contracts", [
@@ -59,6 +59,9 @@ def test_the_checkout_keeps_every_contract():
     # the simulator's model reaching up into its lockstep runner
     ("hil/model/plant.py", "import hil.lockstep.runner",
      {"hil layers: cli > bench > study | wire > lockstep > model"}),
+    # a run's record reaching up into the collector that fills it
+    ("ground/runs.py", "import ground.collector",
+     {"ground: cli > daemon > collector > link | runs > config"}),
 ])
 def test_a_forbidden_import_is_refused(tmp_path, module, line, contracts):
     root = copy_of_checkout(tmp_path)

@@ -16,7 +16,8 @@ import pytest
 
 from flightsw.config import default_config
 from ground.cli import _source_files, copy_source
-from ground.daemon import RunRecord, refused_for
+from ground.link import refused_for
+from ground.runs import RunRecord
 from flightsw.io.telemetry import read_log
 from hil.lockstep.runner import run_scenario
 from hil.model.scenario import builtin_scenarios
@@ -34,7 +35,7 @@ def wheels(tmp_path_factory):
     src = Path(__file__).resolve().parents[2]
     broken = out / "broken-src"
     assert copy_source(src, broken)           # what git knows: no sockets, no build/
-    st = broken / "flightsw" / "selftest.py"
+    st = broken / "flightsw" / "service" / "selftest.py"
     st.write_text(st.read_text().replace('    check("imports", imports)',
                                          '    check("imports", imports)\n'
                                          '    check("broken", lambda: 1 / 0)'))
