@@ -22,7 +22,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from flightsw.config import ConfigError, build, integer, read_toml, section, sections, text
+from flightsw.schema import ConfigError, build, integer, read_toml, section, sections, text
 
 __all__ = ["GroundConfig", "PlatformEntry", "load_ground_config"]
 

@@ -100,8 +100,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from flightsw import __version__
-from flightsw.config import (RUN_DURATION_MAX_S, ConfigError, build, choice, flag, integer,
-                     load_config_text, number, parse_allow, read_toml, section, text, texts)
+from flightsw.config import RUN_DURATION_MAX_S, load_config_text, parse_allow
+from flightsw.schema import (ConfigError, build, choice, flag, integer, number, read_toml,
+                             section, text, texts)
 from flightsw.service.link import MAX_FRAME, LinkError, read_key, server_handshake
 from flightsw.service.releases import ReleaseError, Releases
 from flightsw.service.sdnotify import until_stopped

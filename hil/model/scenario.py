@@ -10,7 +10,7 @@ of the same file or a shipped one) whose values it inherits.
 Values a scenario leaves unset (None) come from the flight configuration: the
 platform's nominal mass and inertia, the table's slope, the run's duration.
 
-Errors are :class:`flightsw.config.ConfigError`, naming the key, the expected and the
+Errors are :class:`flightsw.schema.ConfigError`, naming the key, the expected and the
 actual value, exactly as for the flight configuration.
 """
 
@@ -22,8 +22,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-from flightsw.config import (ConfigError, FlightConfig, build, integer, number, section, text,
-                             vector)
+from flightsw.config import FlightConfig
+from flightsw.schema import ConfigError, build, integer, number, section, text, vector
 
 __all__ = ["Scenario", "PerturbationSpec", "PoseNoise", "builtin_scenarios", "load_scenarios",
            "get_scenario", "SCENARIO_NAMES"]

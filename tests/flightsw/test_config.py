@@ -23,7 +23,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from flightsw.tick.allocation import LayoutError, ThrusterAllocator, ThrusterLayout
-from flightsw import config
+from flightsw import schema
 from flightsw.cli import main as flightsw_main
 from flightsw.config import (RUN_DURATION_MAX_S, ConfigError, FlightConfig, as_dict,
                              check_duration, default_config, default_config_text,
@@ -1174,24 +1174,24 @@ def test_every_nozzle_error_at_once():
 
 @dataclasses.dataclass(frozen=True)
 class Item:
-    name: str = config.text()
-    port: int = config.integer(ge=1, le=65535)
+    name: str = schema.text()
+    port: int = schema.integer(ge=1, le=65535)
 
 
 @dataclasses.dataclass(frozen=True)
 class Head:
-    root: str = config.text()
+    root: str = schema.text()
 
 
 @dataclasses.dataclass(frozen=True)
 class File:
-    head: Head = config.section()
-    item: tuple[Item, ...] = config.sections(default=())
+    head: Head = schema.section()
+    item: tuple[Item, ...] = schema.sections(default=())
 
 
 def test_build_collects_every_error_for_any_schema():
     """The daemon's, the ground's and the scenarios' loaders use build: the same."""
-    build = config.build
+    build = schema.build
     data = {"head": {"root": 5, "x": 1},
             "item": [{"name": "a", "port": 1}, {"name": 2, "port": 70000}, {"port": 0}]}
     with pytest.raises(ConfigError) as e:

@@ -50,7 +50,7 @@ dropped).
 
 Found (xfail, see BUGS): a run_start whose configuration nests arrays or tables
 deeply (``a = [[[...]]]``, 3000 deep, 6 KB) makes tomllib raise RecursionError,
-which flightsw/config.py ``_parse_toml`` does not turn into a ConfigError: the
+which flightsw/schema.py ``_parse_toml`` does not turn into a ConfigError: the
 command answers "internal" and counts an internal error. And (a test of its own,
 test_an_answer_always_fits_the_link) a run whose child printed a summary with an
 integer past 64 bits leaves answers (status, run_info) the link cannot send.
@@ -109,7 +109,7 @@ BUGS = {
                   "makes every later status, and run_info of that run, an answer msgpack "
                   "cannot pack: Link.send raises OverflowError, which _serve_client (line "
                   "600) does not catch, so the connection dies without an answer",
-    "deep-config": "flightsw/config.py _parse_toml (line 1018) catches TOMLDecodeError and "
+    "deep-config": "flightsw/schema.py _parse_toml catches TOMLDecodeError and "
                    "ValueError but not the RecursionError tomllib raises on a deeply nested "
                    "array or inline table, so daemon.cmd_run_start lets it out to _answer: "
                    "answered 'internal', internal_errors counted (should be a ConfigError, "

@@ -35,6 +35,7 @@ import typing
 import pytest
 
 from flightsw import config as config_module
+from flightsw import schema
 from flightsw.config import ConfigError, FlightConfig, default_config_text, load_config_text
 from flightsw.tick.pipeline import Pipeline
 from flightsw.tick.ports import LockstepPoses
@@ -132,7 +133,7 @@ def _meta(path: list):
         if p not in fields:
             return None
         meta = fields[p].metadata
-        hint = config_module._resolve_hints(cls)[p]
+        hint = schema._resolve_hints(cls)[p]
         cls = typing.get_args(hint)[0] if meta["kind"] == "tables" else hint
     return meta
 

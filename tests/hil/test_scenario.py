@@ -333,7 +333,7 @@ def test_load_scenarios_missing_file(tmp_path):
         id="negative-noise"),
     pytest.param(
         '[[scenario]]\nname = "x"\nbase = "nominal"\nperturbation = { period_s = 5.0 }\n',
-        # every missing key at once, one line each (flightsw.config reports all)
+        # every missing key at once, one line each (flightsw.schema reports all)
         "bad.toml: scenario[0].perturbation.amplitude_n: expected a number >= 0 (N), "
         "got nothing (the key is missing)\n"
         "bad.toml: scenario[0].perturbation.bias_n: expected a number (N), got nothing "
