@@ -20,9 +20,10 @@ import pytest
 from flightsw.config import with_overrides
 from flightsw.host.flight import Flight, format_summary
 from flightsw.host.watchdog import TickWatchdog
+from flightsw.tick.ports import ActuatorBase, PoseSourceBase
 
 
-class Valves:
+class Valves(ActuatorBase):
     def __init__(self):
         self.writes = 0
         self.closed = []            # (monotonic time, thread name) of each close
@@ -38,7 +39,7 @@ class Valves:
         self.closed.append((time.monotonic(), threading.current_thread().name))
 
 
-class Poses:
+class Poses(PoseSourceBase):
     """Hovers at the circle's start point; stuck in the ``stuck_at``-th poll."""
 
     def __init__(self, stuck_at=None, how="loop", stuck_s=None):
@@ -74,6 +75,10 @@ class Poses:
 
 
 def fly(cfg, poses, duration_s=2.0, **kw):
+    # Real time without the real-time set-up, on a machine that may be loaded: a slip
+    # fault (5 late ticks in a row) must not end a run these tests mean to end otherwise.
+    if cfg.safety.max_consecutive_slips == 5:
+        cfg = with_overrides(cfg, **{"safety.max_consecutive_slips": 10**6})
     valves = Valves()
     f = Flight(cfg, duration_s=duration_s, actuator=valves, poses=poses, log_dir=False,
                live=False, realtime=False, **kw)
