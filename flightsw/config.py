@@ -29,7 +29,6 @@ and narrow enough that no accepted value can overflow, divide by a subnormal or 
 a stage of the tick raise; each bound is justified next to its field.
 
 Requirements (checked in tests/flightsw/test_config.py):
-
 - CFG-1 unknown keys, wrong types, missing values and non-physical values are
   rejected with the key, the expected and the actual value;
 - CFG-2 a thruster layout that cannot push the body in every direction (force and

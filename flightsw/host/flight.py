@@ -24,6 +24,13 @@ when the loop has ended and the valves are closed (the log is being closed).
 
 Past a SIGKILL, the daemon (and systemd's ExecStopPost) run ``flightsw valves-off``,
 and the PWM board's own 2 s watchdog closes the valves.
+
+Requirements (tests/flightsw/host/test_flight.py): FLIGHT-1 every step of the way out
+runs whatever the one before it raised, the valves first, and the summary says what
+went wrong; FLIGHT-2 a full disk under the log ends no flight: the run flies to its
+end and its summary counts what the log dropped; FLIGHT-3 the faults the safety
+monitor raises itself from the record end the run as flightsw.tick.safety requires: a
+NaN command closes every valve in its tick.
 """
 
 from __future__ import annotations

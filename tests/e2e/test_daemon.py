@@ -1,16 +1,15 @@
 """`flightsw daemon` as a process, attacked and commanded over real TCP on loopback.
 
-The client here is written from the protocol in flightsw/service/link.py's docstring (and
-docs/interfaces.md), not from its code, so that it can build the frames a hostile or
-broken peer would send: forged tags, a wrong key, replays within and across
-connections, truncated, oversized and non-map frames. Each must close the connection
-and change nothing on the platform: the whole tree under the daemon's root is compared
-byte for byte before and after."""
+The client (Client, tests/e2e/daemon_kit.py) is written from the protocol in
+flightsw/service/link.py's docstring (and docs/interfaces.md), not from its code, so
+that it can build the frames a hostile or broken peer would send: forged tags, a
+wrong key, replays within and across connections, truncated, oversized and non-map
+frames. Each must close the connection and change nothing on the platform: the whole
+tree under the daemon's root is compared byte for byte before and after."""
 
 from __future__ import annotations
 
 import hashlib
-import hmac
 import json
 import os
 import signal
@@ -28,170 +27,13 @@ import pytest
 from flightsw.service.link import new_key
 from flightsw.wire import CheckedReader
 
-from hil.bench.station import free_port, wait_for
-from test_run_udp import Bench
+from hil.bench.station import wait_for
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))   # tests/e2e, for daemon_kit
+
+from daemon_kit import Bench, Client, Daemon, frame, snapshot  # noqa: E402
 
 pytestmark = pytest.mark.slow
-
-
-def mac(key, *parts):
-    return hmac.new(key, b"".join(parts), hashlib.sha256).digest()
-
-
-def frame(seq: int, body: bytes, tag: bytes) -> bytes:
-    f = struct.pack(">Q", seq) + body + tag
-    return struct.pack(">I", len(f)) + f
-
-
-class Client:
-    """A ground, in plain blocking sockets."""
-
-    def __init__(self, port: int):
-        self.sock = socket.create_connection(("127.0.0.1", port), timeout=10)
-        self.seq = 1
-        self.in_seq = 2
-        self.ks = None
-
-    def read_frame(self) -> bytes:
-        head = self._exactly(4)
-        return self._exactly(struct.unpack(">I", head)[0])
-
-    def _exactly(self, n: int) -> bytes:
-        out = b""
-        while len(out) < n:
-            got = self.sock.recv(n - len(out))
-            if not got:
-                raise EOFError("closed by the platform")
-            out += got
-        return out
-
-    def handshake(self, key: bytes, platform: str = "red") -> dict:
-        f = self.read_frame()
-        hello = msgpack.unpackb(f[8:-32])
-        self.ns = hello["nonce"]
-        nc = os.urandom(32)
-        name = platform.encode()
-        auth = msgpack.packb({"v": 2, "kind": "auth", "nonce": nc, "platform": platform,
-                              "proof": mac(key, b"fsw2 client", self.ns, nc, name)})
-        self.sock.sendall(frame(0, auth, mac(key, b"fsw2 auth", auth)))
-        self.ks = mac(key, b"fsw2 session", self.ns, nc, name)
-        ok = self.read_frame()
-        assert ok[:8] == struct.pack(">Q", 1)
-        assert hmac.compare_digest(ok[-32:], mac(self.ks, b"P", ok[:8], ok[8:-32]))
-        return hello
-
-    def packed(self, payload, seq=None) -> bytes:
-        """The frame for ``payload`` at the next sequence (not sent)."""
-        body = msgpack.packb(payload, use_bin_type=True)
-        s = struct.pack(">Q", self.seq if seq is None else seq)
-        return frame(self.seq if seq is None else seq, body, mac(self.ks, b"G", s, body))
-
-    def request(self, payload: dict) -> dict:
-        self.sock.sendall(self.packed(payload))
-        self.seq += 1
-        f = self.read_frame()
-        assert f[:8] == struct.pack(">Q", self.in_seq)
-        assert hmac.compare_digest(f[-32:], mac(self.ks, b"P", f[:8], f[8:-32]))
-        self.in_seq += 1
-        return msgpack.unpackb(f[8:-32])
-
-    def closed_by_peer(self, timeout=5.0) -> bool:
-        """True once the platform has closed (EOF or reset) without answering."""
-        self.sock.settimeout(timeout)
-        try:
-            return self.sock.recv(1) == b""
-        except ConnectionResetError:
-            return True
-        except socket.timeout:
-            return False
-
-    def close(self):
-        self.sock.close()
-
-
-def snapshot(root: Path) -> dict:
-    """Every file and link under ``root``: its sha256 or target."""
-    out = {}
-    for dirpath, dirnames, filenames in os.walk(root):
-        for n in dirnames + filenames:
-            p = Path(dirpath) / n
-            rel = str(p.relative_to(root))
-            if p.is_symlink():
-                out[rel] = "-> " + os.readlink(p)
-            elif p.is_file():
-                out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
-            else:
-                out[rel] = "dir"
-    return out
-
-
-class Daemon:
-    """``flightsw daemon`` as a process. ``extra``: more daemon.toml lines; ``env``:
-    more environment; ``wrap``: a command the daemon's is prefixed with (a resource
-    limit, a mount namespace); ``root``: its root (default: tmp_path/root)."""
-
-    def __init__(self, tmp_path: Path, notify: str | None = None, watchdog_usec=None,
-                 max_frame=None, extra: str = "", env: dict | None = None,
-                 wrap: list | None = None, root: Path | None = None, wait: bool = True):
-        self.dir = tmp_path
-        self.key = new_key()
-        kf = tmp_path / "key"
-        kf.write_text(self.key.hex() + "\n")
-        kf.chmod(0o600)
-        self.root = root or tmp_path / "root"
-        self.port = free_port(socket.SOCK_STREAM)
-        self.config = tmp_path / "daemon.toml"
-        self.config.write_text(
-            f'[daemon]\nname = "red"\nlisten = "127.0.0.1"\nport = {self.port}\n'
-            f'key_file = "{kf}"\nroot = "{self.root}"\nrealtime = false\n'
-            + (f"max_frame_bytes = {max_frame}\n" if max_frame else "") + extra)
-        self.env = dict(os.environ)
-        if notify:
-            self.env["NOTIFY_SOCKET"] = notify
-        if watchdog_usec:
-            self.env["WATCHDOG_USEC"] = str(watchdog_usec)
-        self.env.update(env or {})
-        self.stderr = tmp_path / "daemon.log"
-        self.argv = (wrap or []) + [sys.executable, "-m", "flightsw", "daemon",
-                                    "--config", str(self.config)]
-        self.proc = subprocess.Popen(self.argv, stdout=subprocess.DEVNULL,
-                                     stderr=open(self.stderr, "ab"), env=self.env)
-        if wait:
-            wait_for(self._listening, what="the daemon to listen")
-
-    def _listening(self):
-        with socket.socket() as s:
-            return s.connect_ex(("127.0.0.1", self.port)) == 0
-
-    def client(self) -> Client:
-        c = Client(self.port)
-        c.handshake(self.key)
-        return c
-
-    def log(self) -> str:
-        return self.stderr.read_text()
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-        # A test that failed mid-run may leave a run child (in a session of its own):
-        # nothing of a test outlives it.
-        for entry in os.scandir("/proc"):
-            if not entry.name.isdigit() or int(entry.name) == os.getpid():
-                continue
-            try:
-                argv = Path(f"/proc/{entry.name}/cmdline").read_bytes()
-            except OSError:
-                continue
-            if b"flightsw" in argv and str(self.root).encode() in argv:
-                try:
-                    os.kill(int(entry.name), signal.SIGKILL)
-                except OSError:
-                    pass
 
 
 @pytest.fixture
@@ -305,6 +147,10 @@ ATTACKS = {f.__name__[1:]: f for f in (
 
 @pytest.mark.parametrize("attack", ATTACKS)
 def test_protocol_violations_close_the_connection_and_change_nothing(daemon, attack):
+    """DAEMON-1: closed, logged, counted (rejected_connections), nothing under the root
+    changed; against the real daemon, the link's LINK-1 (a wrong key, a command before
+    authentication), LINK-2 (a forged tag, replays within and across connections) and
+    LINK-3 (truncated, oversized, not a map, not a frame at all)."""
     before_count = rejected(daemon)
     daemon.before = snapshot(daemon.root)
     c, why = ATTACKS[attack](daemon)
@@ -322,6 +168,8 @@ def test_protocol_violations_close_the_connection_and_change_nothing(daemon, att
 @pytest.mark.parametrize("name", ["../../secret.txt", "..", ".", "/etc/passwd",
                                   "a/../../secret.txt", "evil", "", "a\0", "x" * 200, 7, None])
 def test_log_names_cannot_leave_the_log_directory(daemon, name):
+    """DAEMON-2: no name, a link out of runs/ included, reads, lists or deletes anything
+    outside runs/ (the race with a link swapped in: tests/e2e/test_daemon_faults.py)."""
     before = snapshot(daemon.root)
     c = daemon.client()
     for cmd in ("log_info", "log_read", "log_delete", "run_info"):
@@ -363,6 +211,8 @@ def test_logs_list_read_in_chunks_and_delete(daemon):
 
 
 def test_requests_that_are_refused_change_nothing(daemon):
+    """DAEMON-3: each refusal is an answer with its reason, the link stays up, and the
+    tree under the root is unchanged byte for byte."""
     c = daemon.client()
     before = snapshot(daemon.root)
     r = c.request({"cmd": "reboot"})
@@ -426,6 +276,8 @@ def test_status_reports_health(daemon):
 # -- a run that crashes: the daemon lives on and closes every valve ----------------------
 
 def test_a_killed_run_leaves_the_daemon_up_and_every_valve_closed(daemon, tmp_path):
+    """DAEMON-4: the run child SIGKILLed mid-flight; the daemon closes every valve,
+    records the exit and takes the next command."""
     bench = Bench(tmp_path, **{"start_timeout_s = 10.0": "start_timeout_s = 30.0"})
     threads = [threading.Thread(target=f, daemon=True)
                for f in (bench._send_poses, bench._read_valves, bench._read_ground)]
@@ -469,6 +321,7 @@ def test_a_killed_run_leaves_the_daemon_up_and_every_valve_closed(daemon, tmp_pa
 # -- sd_notify -------------------------------------------------------------------------
 
 def test_ready_watchdog_and_stopping_over_notify_socket(tmp_path):
+    """DAEMON-5: READY (with its status), WATCHDOG every 0.1 s, STOPPING at SIGTERM."""
     sock_path = tmp_path / "notify"
     s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     s.bind(str(sock_path))
@@ -493,6 +346,7 @@ def test_ready_watchdog_and_stopping_over_notify_socket(tmp_path):
 
 
 def test_the_daemon_refuses_a_key_others_can_read(tmp_path):
+    """LINK-4 at the daemon's start: exit status 2 and a line that says what to do."""
     kf = tmp_path / "key"
     kf.write_text(new_key().hex())
     kf.chmod(0o644)

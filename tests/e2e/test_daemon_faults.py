@@ -29,8 +29,10 @@ import pytest
 from flightsw.wire import CheckedReader
 
 from hil.bench.station import wait_for
-from test_daemon import Client, Daemon, frame, mac, snapshot
-from test_run_udp import Bench
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))   # tests/e2e, for daemon_kit
+
+from daemon_kit import Bench, Client, Daemon, frame, mac, snapshot  # noqa: E402
 
 pytestmark = pytest.mark.slow
 WEDGE = Path(__file__).resolve().parent / "wedge"
@@ -359,9 +361,9 @@ def test_a_full_disk_keeps_the_summary_and_the_daemon_restartable(tmp_path, valv
 # -- names and files ----------------------------------------------------------------------
 
 def test_a_link_swapped_in_while_logs_are_read_serves_nothing_outside(tmp_path):
-    """The review's race: between the daemon's checks and its open, a local process
-    swaps the log for a symbolic link to a file outside the root (1,085 of 71,528
-    reads served it). A thread flips it for as long as the reads go on."""
+    """DAEMON-2, the review's race: between the daemon's checks and its open, a local
+    process swaps the log for a symbolic link to a file outside the root (1,085 of
+    71,528 reads served it). A thread flips it for as long as the reads go on."""
     d = Daemon(tmp_path)
     secret = tmp_path / "secret.txt"
     secret.write_bytes(b"SECRET" * 100)
@@ -415,6 +417,8 @@ def test_a_link_swapped_in_while_logs_are_read_serves_nothing_outside(tmp_path):
 
 @pytest.mark.parametrize("name", ["nl\n", "a\nb", "tab\t", "a" * 97])
 def test_run_names_are_matched_whole(tmp_path, name):
+    """DAEMON-3: a run name the pattern matches only in part is refused, and no run
+    folder is made."""
     d = Daemon(tmp_path)
     try:
         c = d.client()
@@ -427,6 +431,9 @@ def test_run_names_are_matched_whole(tmp_path, name):
 
 
 def test_malformed_fields_are_refused_and_counted_and_change_nothing(tmp_path):
+    """DAEMON-3 for fields of the wrong type or range (bad_request, counted, nothing
+    changed), and DAEMON-1 for a hand-shake field of the wrong type (closed, logged,
+    counted, never a traceback)."""
     from flightsw.config import default_config_text
 
     d = Daemon(tmp_path)

@@ -53,6 +53,8 @@ def station(tmp_path):
 
 
 def test_deploy_run_collect_report(station, wheels):
+    """GROUND-1: the run's log collected by the ground daemon by itself, its sha256 the
+    platform's file's and the one the run record holds."""
     good, _ = wheels
     code, out, err = station.ground("deploy", "red", str(good))
     assert "selftest passed" in out and "upload" in err
@@ -87,6 +89,8 @@ def test_deploy_run_collect_report(station, wheels):
 
 
 def test_a_failed_selftest_is_rolled_back(station, wheels):
+    """REL-1 through the ground: a release whose selftest fails leaves current where it
+    was, and the earlier release still flies."""
     good, bad = wheels
     station.ground("deploy", "red", str(good))
     code, out, err = station.ground("deploy", "red", str(bad), check=False)
@@ -105,6 +109,8 @@ def test_a_failed_selftest_is_rolled_back(station, wheels):
 
 
 def test_the_ground_daemon_killed_mid_run(station, wheels):
+    """GROUND-2: SIGKILLed mid-run and started again, the ground daemon collects the run
+    complete and counts the live frames it missed."""
     station.ground("deploy", "red", str(wheels[0]))
     serve = station.platforms["red"].serve("perturbation", 40.0)
     r = station.call("run", platform="red", controller="pd", scenario="perturbation",
@@ -171,8 +177,8 @@ def _collected(station, run):
 
 
 def test_abort_closes_the_valves_within_50_ms(station, wheels):
-    """The shim runs here, in a thread, so that the moment its board sees the valves
-    closed can be compared with the moment the command went out."""
+    """DAEMON-6. The shim runs here, in a thread, so that the moment its board sees the
+    valves closed can be compared with the moment the command went out."""
     from flightsw.config import load_config
     from hil.wire.board import Board
     from hil.wire.serve import Shim
@@ -212,6 +218,8 @@ def test_abort_closes_the_valves_within_50_ms(station, wheels):
 
 
 def test_two_platforms_at_once(tmp_path, wheels):
+    """GROUND-3: two platforms flying at once; each run's live.bin holds its own frames
+    only (its token), and each log is its own run's."""
     s = Station(tmp_path, names=("red", "black")).start()
     try:
         for name in ("red", "black"):

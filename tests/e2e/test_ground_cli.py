@@ -79,7 +79,8 @@ def test_usage_and_refusals(station):
                                               "connected"]
     code, out, _ = ground(c, "--json", "platforms")
     assert json.loads(out)[0]["connected"] is True
-    # datagrams on the telemetry port that are not live frames, or of no run: counted
+    # GROUND-4: datagrams on the telemetry port that are not live frames, or of no run:
+    # counted (and, with a run in progress, never routed to it: the test after the next)
     import socket
 
     from flightsw.wire import LiveFrame
@@ -152,6 +153,51 @@ def test_watch_during_a_run(station):
     assert code == 0 and "first 15 s: max" in out
     code, out, _ = ground(c, "logs", "list", "red")
     assert code == 0 and run in out
+
+
+def test_stray_and_malformed_datagrams_during_a_run_are_counted_never_routed(station):
+    """GROUND-4 with a run in progress, its frames arriving: three datagrams that are
+    not live frames and a valid frame of another token are counted, each once and
+    apart, and the run's live.bin holds its own frames only, as many as it counted."""
+    import socket
+
+    from flightsw.wire import LiveFrame, decode_live
+
+    c = station.config
+    serve = station.platforms["red"].serve("nominal", 8.0)
+    code, out, _ = ground(c, "--json", "run", "red", "--controller", "pd", "--duration", "8")
+    assert code == 0
+    run = json.loads(out)["run"]
+    folder = station.runs / run
+    wait_for(lambda: (folder / "live.bin").exists(), timeout=60,
+             what="the run's first live frame routed")
+    token = json.loads((folder / "run.json").read_text())["token"]
+    before = station.call("platforms")["telemetry"]
+    stray = LiveFrame(8, token=(token + 1) % 2 ** 32)
+    stray.stamp()
+    sent = [b"", b"\x85garbage", bytes(149), bytes(stray.buffer)]
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    for d in sent:
+        tx.sendto(d, ("127.0.0.1", station.telemetry_port))
+    tx.close()
+    wait_for(lambda: (t := station.call("platforms")["telemetry"])["malformed"]
+             == before["malformed"] + 3 and t["unknown_run"] == before["unknown_run"] + 1,
+             timeout=10, what="the datagrams counted")
+    meta = wait_for(lambda: (m := json.loads((folder / "run.json").read_text()))
+                    ["state"] == "collected" and m, timeout=120, what="collection")
+    assert meta["exit"] == 0 and meta["token"] == token
+    serve.communicate(timeout=30)
+    live = (folder / "live.bin").read_bytes()
+    frames, off = [], 0
+    while off < len(live):
+        n = int.from_bytes(live[off:off + 2], "big")
+        frames.append(live[off + 2:off + 2 + n])
+        off += 2 + n
+    assert off == len(live) and len(frames) == meta["live"]["frames"] > 100
+    assert not set(sent) & set(frames)
+    assert {decode_live(f)["r"] for f in frames} == {token}
+    after = station.call("platforms")["telemetry"]
+    assert after["malformed"] == before["malformed"] + 3
 
 
 def test_a_platform_that_is_down(station):

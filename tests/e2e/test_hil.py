@@ -3,6 +3,10 @@
 Each test starts the shim in this process and the flight code as a subprocess, and
 looks at what crossed the wire: the true state the shim scored, the frames its board
 decoded, and both onboard logs.
+
+The board's requirements (hil.wire.board): BOARD-1 the flight code's frames decoded in
+both framings and both transports; BOARD-2 garbage on the line skipped and counted;
+BOARD-3 the board's watchdog zeroing the valves after 2 s of silence.
 """
 
 from __future__ import annotations
@@ -35,8 +39,30 @@ def in_process():
     return {c: run_scenario(cfg, OFF, c).metrics.steady.max_mm for c in ("pd", "sac")}
 
 
+@pytest.mark.parametrize("framing, transport", [("spot", "serial"), ("checked", "serial"),
+                                               ("checked", "udp")])
+def test_the_board_decodes_every_frame_the_flight_code_sends(tmp_path, framing, transport):
+    """BOARD-1: every framing over every transport it is used on (SPOT's only over
+    serial): one frame at start-up and one a tick, none bad, and what the board took
+    is, tick by tick, what the flight code's log says it commanded, to the float32 the
+    wire carries."""
+    s = bench_run(default_config(), OFF, "sac", transport=transport, framing=framing,
+                  timing="lockstep", duration_s=5.0, out_dir=tmp_path)
+    assert s["shim_ended"] == "duration" and s["flight_exit"] == 0, s
+    assert s["framing"] == framing and s["transport"] == transport
+    assert s["ticks"] == s["flight_ticks"] == 2501
+    assert s["frames"] == 2502 and s["bad_frames"] == 0 and s["skipped_bytes"] == 0
+    flight, shim = read_log(s["flight_log"]), read_log(s["shim_log"])
+    sent = flight.records[:, flight.fields.index("valve_0"):flight.fields.index("valve_7") + 1]
+    took = shim.records[:, shim.fields.index("valve_0"):shim.fields.index("valve_7") + 1]
+    assert np.any(sent > 0.0)
+    assert np.array_equal(took, sent.astype(np.float32).astype(np.float64))
+    assert np.array_equal(shim.column("air_bearing"), flight.column("air_bearing"))
+
+
 @pytest.mark.parametrize("transport", ["udp", "serial"])
 def test_lockstep_matches_the_in_process_runner(tmp_path, in_process, transport):
+    """BOARD-1 over both transports for whole runs (checked framing)."""
     got = {}
     for controller in ("pd", "sac"):
         s = bench_run(default_config(), OFF, controller, transport=transport,
@@ -129,6 +155,8 @@ def test_sigterm_mid_run_leaves_every_valve_closed(tmp_path):
 
 
 def test_sigkill_the_board_watchdog_closes_the_valves_after_2_s(tmp_path):
+    """BOARD-3: the flight process killed mid-flight, the board's last command stands
+    for 2 s of silence, then its watchdog zeroes every valve, once."""
     base = with_overrides(default_config(), **{"safety.max_consecutive_slips": 1_000_000,
                                                "pose.timeout_s": 1.0})
     killed = {}
@@ -157,9 +185,9 @@ def test_sigkill_the_board_watchdog_closes_the_valves_after_2_s(tmp_path):
 
 
 def test_garbage_on_the_serial_line_is_skipped_and_counted(tmp_path):
-    """Line noise between the frames (the board's fault injection: random bytes, sync
-    patterns among them, in front of one read in five): the board resynchronises,
-    counts what it skipped, and the run is as if nothing happened."""
+    """BOARD-2: line noise between the frames (the board's fault injection: random
+    bytes, sync patterns among them, in front of one read in five): the board
+    resynchronises, counts what it skipped, and the run is as if nothing happened."""
     s = bench_run(default_config(), OFF, "sac", transport="serial", framing="checked",
                   timing="lockstep", duration_s=40.0, out_dir=tmp_path, garbage=0.2, seed=3)
     assert s["shim_ended"] == "duration" and s["flight_exit"] == 0
@@ -173,7 +201,8 @@ def test_garbage_on_the_serial_line_is_skipped_and_counted(tmp_path):
 def test_a_second_writer_on_the_line_costs_no_frame(tmp_path):
     """Another process writing garbage to the pseudo-terminal: a tty refuses a
     non-blocking write while another writer holds it, and the flight code tries again
-    rather than drop an answer (which would stall the lockstep)."""
+    rather than drop an answer (which would stall the lockstep); the board counts the
+    garbage as bad frames (BOARD-2)."""
     stop = threading.Event()
 
     def inject(proc, shim):

@@ -2,114 +2,28 @@
 out over UDP, live telemetry out, the onboard log on disk.
 
 The test plays the motion-capture relay (it sends pose packets of a platform held
-30 mm outside the circle's start point) and the valves (it reads the frames)."""
+30 mm outside the circle's start point) and the valves (it reads the frames): the
+Bench of tests/e2e/daemon_kit.py, which the daemon's tests fly their runs on too."""
 
 from __future__ import annotations
 
 import json
-import math
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from flightsw.config import default_config_text
 from flightsw.io.telemetry import read_log
-from flightsw.wire import CheckedReader, decode_live, pack_pose
+from flightsw.wire import CheckedReader, decode_live
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))   # tests/e2e, for daemon_kit
 
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
-class Bench:
-    """Relay, valves and ground on loopback for one flightsw process."""
-
-    def __init__(self, tmp_path, **edits):
-        self.pose_port = free_udp_port()
-        self.valves = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.valves.bind(("127.0.0.1", 0))
-        self.valves.settimeout(0.05)
-        self.ground = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.ground.bind(("127.0.0.1", 0))
-        self.ground.settimeout(0.05)
-        text = default_config_text()
-        repl = {
-            'kind = "gpio" ': 'kind = "udp"  ',
-            "port = 25000": f"port = {self.pose_port}",
-            "port = 25001": f"port = {self.valves.getsockname()[1]}",
-            "port = 25002": f"port = {self.ground.getsockname()[1]}",
-            'bind = "0.0.0.0"': 'bind = "127.0.0.1"',
-            "allow = []": 'allow = ["127.0.0.1"]',
-            "start_timeout_s = 10.0": "start_timeout_s = 5.0",
-            # a shared CI machine: no SAFE on slips or a late pose unless we cause it
-            "max_consecutive_slips = 5": "max_consecutive_slips = 1000000",
-            **edits,
-        }
-        for a, b in repl.items():
-            assert a in text, a
-            text = text.replace(a, b)
-        self.cfg = tmp_path / "platform.toml"
-        self.cfg.write_text(text)
-        self.logs = tmp_path / "logs"
-        self.frames = bytearray()
-        self.live = []
-        self.stop_poses = threading.Event()
-        self.stop = threading.Event()
-
-    def start(self, *args):
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "flightsw", "run", "--config", str(self.cfg),
-             "--log-dir", str(self.logs), "--no-realtime", "--json", *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.threads = [threading.Thread(target=f, daemon=True)
-                        for f in (self._send_poses, self._read_valves, self._read_ground)]
-        for t in self.threads:
-            t.start()
-
-    def _send_poses(self):
-        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        k = 0
-        while not self.stop.is_set() and not self.stop_poses.is_set():
-            k += 1
-            tx.sendto(pack_pose(1, k, time.time(), 1.752, 0.406 - 0.03, math.pi / 2),
-                      ("127.0.0.1", self.pose_port))
-            time.sleep(0.002)
-
-    def _read_valves(self):
-        while not self.stop.is_set():
-            try:
-                self.frames += self.valves.recv(1024)
-            except socket.timeout:
-                pass
-
-    def _read_ground(self):
-        while not self.stop.is_set():
-            try:
-                self.live.append(self.ground.recv(1024))
-            except socket.timeout:
-                pass
-
-    def finish(self, timeout=60):
-        try:
-            out, err = self.proc.communicate(timeout=timeout)
-        finally:
-            if self.proc.poll() is None:
-                self.proc.kill()
-            time.sleep(0.2)               # the last frames on loopback
-            self.stop.set()
-            for t in self.threads:
-                t.join(timeout=2)
-        return self.proc.returncode, out, err
+from daemon_kit import Bench  # noqa: E402
 
 
 @pytest.fixture

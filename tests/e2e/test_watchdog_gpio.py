@@ -32,14 +32,21 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # tests/, for gpio_kit
+sys.path.insert(0, str(Path(__file__).resolve().parent))       # tests/e2e, for gpio_run_kit
 
 from flightsw.wire import pack_pose  # noqa: E402
 
 from gpio_kit import (AIR_GPIO, REPO, VALVE_GPIOS, close_sequence, is_low,  # noqa: E402
                       last_call, open_calls, read_log)
-from test_gpio_signals import PoseSender, setup, start_run, stop, wait_for_open_valve  # noqa: E402,F401
+from gpio_run_kit import PoseSender, gpio_setup, start_run, stop, wait_for_open_valve  # noqa: E402
 
 WEDGE = Path(__file__).resolve().parent / "wedge"
+
+
+@pytest.fixture
+def setup(tmp_path):
+    """The run's configuration, ports, lgpio log and environment (gpio_run_kit)."""
+    return gpio_setup(tmp_path)
 
 
 def _ends_closed(calls):

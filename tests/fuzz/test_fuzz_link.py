@@ -1,7 +1,7 @@
 """Fuzz: the command link's hand-shake (both sides) and Link.recv (flightsw.service.link,
-protocol version 2) on ``fuzz_n`` inputs each (``--fuzz N``), without sockets: an
-``asyncio.StreamReader`` fed the bytes (then EOF) and a writer stub that keeps what
-is written.
+protocol version 2; LINK-6, and LINK-2..3 for Link.recv) on ``fuzz_n`` inputs each
+(``--fuzz N``), without sockets: an ``asyncio.StreamReader`` fed the bytes (then EOF)
+and a writer stub that keeps what is written.
 
 Inputs (each made by ``random.Random(SEED * 1_000_003 + i)``, so input i reproduces
 alone; the link's nonces come from that generator too, through a stand-in for

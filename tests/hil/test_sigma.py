@@ -26,6 +26,7 @@ def kie_windows(cfg, sigma):
 
 
 def test_integral_gains_bounded_with_sigma_and_growing_without(cfg):
+    """SAC-2 (flightsw.tick.control.sac)."""
     with_sigma, r = kie_windows(cfg, 0.4)
     without, _ = kie_windows(cfg, 0.0)
     # bounded: after the transient, no window exceeds the second one by more than 20 %

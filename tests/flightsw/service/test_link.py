@@ -1,5 +1,12 @@
 """The command link (flightsw.service.link) over real TCP sockets on 127.0.0.1: the hand-shake,
-and every way a peer can break the protocol, each ending in a LinkError that names it."""
+and every way a peer can break the protocol, each ending in a LinkError that names it.
+
+LINK-1 only a peer with the key completes the hand-shake, on either side; LINK-2
+forged, altered, reflected, replayed and skipped-ahead frames, any byte of the tag or
+sequence; LINK-3 truncated, oversized, too short, non-map and non-msgpack frames, and
+the 1024-byte limit before authentication; LINK-4 key files; LINK-5 the name each side
+expects; LINK-6 each malformed hand-shake field (fuzzed in tests/fuzz/test_fuzz_link.py).
+Against a real daemon: tests/e2e/test_daemon.py."""
 
 from __future__ import annotations
 
@@ -53,6 +60,7 @@ def run(coro):
 
 
 def test_hand_shake_and_requests_both_ways():
+    """LINK-1, the peer with the key: the hand-shake completes and requests go both ways."""
     async def main():
         async with Pair() as p:
             ground, hello = await client_handshake(p.reader, p.writer, KEY)
@@ -78,6 +86,7 @@ def test_each_connection_has_its_own_session_key():
 
 @pytest.mark.parametrize("side", ["platform", "ground"])
 def test_a_wrong_key_is_refused_by_both_sides(side):
+    """LINK-1: whichever side holds the other key, the ground's hand-shake fails."""
     other = bytes(32)
 
     async def main():
@@ -89,8 +98,8 @@ def test_a_wrong_key_is_refused_by_both_sides(side):
 
 
 def test_a_client_with_the_wrong_key_never_gets_a_session():
-    """A client that ignores the hello's tag and answers anyway: the platform refuses
-    its authentication frame."""
+    """LINK-1: a client that ignores the hello's tag and answers anyway: the platform
+    refuses its authentication frame."""
     async def main():
         async with Pair() as p:
             head = await p.reader.readexactly(4)
@@ -124,8 +133,8 @@ def _raw(ground, seq, payload, tag=None, key=None):
 @pytest.mark.parametrize("where", [f"tag[{i}]" for i in range(TAG)]
                          + [f"seq[{i}]" for i in range(8)])
 def test_any_single_byte_of_the_tag_or_the_sequence_changed_is_refused(where):
-    """Mutation testing found that only the tag's last byte was ever tried: every byte
-    of the tag and of the sequence number, each flipped alone, is refused, and the
+    """LINK-2. Mutation testing found that only the tag's last byte was ever tried: every
+    byte of the tag and of the sequence number, each flipped alone, is refused, and the
     link acts on nothing."""
     async def main():
         p, ground, platform = await _connected()
@@ -141,8 +150,9 @@ def test_any_single_byte_of_the_tag_or_the_sequence_changed_is_refused(where):
 
 
 def test_the_ground_refuses_a_platform_answering_under_another_name():
-    """A key shared by two platforms: the ground that called "blue" and reached "red"
-    stops at the hello, before it authenticates."""
+    """LINK-5, the ground's side: a key shared by two platforms: the ground that called
+    "blue" and reached "red" stops at the hello, before it authenticates. (The
+    platform's side, an auth meant for another: "platform-another" below.)"""
     async def main():
         async with Pair() as p:
             with pytest.raises(LinkError, match="answered as 'red', expected 'blue'"):
@@ -186,6 +196,8 @@ MALFORMED_AUTH = {
 
 @pytest.mark.parametrize("case", MALFORMED_AUTH)
 def test_every_malformed_auth_field_is_a_link_error(case):
+    """LINK-6, each field by hand (tests/fuzz/test_fuzz_link.py fuzzes them); its
+    "platform-another" case is LINK-5 on the platform's side."""
     fields, why = MALFORMED_AUTH[case]
 
     async def main():
@@ -200,6 +212,7 @@ def test_every_malformed_auth_field_is_a_link_error(case):
 
 
 def test_more_than_a_kilobyte_before_authentication_is_refused_unread():
+    """LINK-3: oversized before authentication, refused from its length alone."""
     async def main():
         async with Pair() as p:
             head = await p.reader.readexactly(4)
@@ -232,6 +245,7 @@ def test_a_version_1_platform_is_named_as_such():
 
 
 def test_a_forged_tag_is_refused():
+    """LINK-2: forged."""
     async def main():
         p, ground, platform = await _connected()
         frame = bytearray(_raw(ground, 1, {"cmd": "log_delete", "run": "a"}))
@@ -244,6 +258,7 @@ def test_a_forged_tag_is_refused():
 
 
 def test_an_altered_payload_is_refused():
+    """LINK-2: altered."""
     async def main():
         p, ground, platform = await _connected()
         frame = bytearray(_raw(ground, 1, {"cmd": "log_delete", "run": "a"}))
@@ -257,6 +272,7 @@ def test_an_altered_payload_is_refused():
 
 
 def test_a_frame_replayed_within_the_connection_is_refused():
+    """LINK-2: replayed within the connection."""
     async def main():
         p, ground, platform = await _connected()
         frame = _raw(ground, 1, {"cmd": "status"})
@@ -270,6 +286,7 @@ def test_a_frame_replayed_within_the_connection_is_refused():
 
 
 def test_a_frame_skipped_ahead_is_refused():
+    """LINK-2: a sequence number skipped ahead."""
     async def main():
         p, ground, platform = await _connected()
         p.writer.write(_raw(ground, 2, {"cmd": "status"}))
@@ -280,6 +297,7 @@ def test_a_frame_skipped_ahead_is_refused():
 
 
 def test_a_frame_from_another_connection_is_refused():
+    """LINK-2: replayed across connections."""
     async def main():
         p1, g1, pl1 = await _connected()
         captured = _raw(g1, 1, {"cmd": "log_delete", "run": "a"})
@@ -293,7 +311,8 @@ def test_a_frame_from_another_connection_is_refused():
 
 
 def test_the_platforms_frames_cannot_be_reflected_back():
-    """A frame the platform sent, echoed to it: the direction is in the tag."""
+    """LINK-2, reflected: a frame the platform sent, echoed to it: the direction is in
+    the tag."""
     async def main():
         p, ground, platform = await _connected()
         body = msgpack.packb({"cmd": "status"})
@@ -307,6 +326,7 @@ def test_the_platforms_frames_cannot_be_reflected_back():
 
 
 def test_a_truncated_frame_is_refused():
+    """LINK-3: truncated."""
     async def main():
         p, ground, platform = await _connected()
         frame = _raw(ground, 1, {"cmd": "status"})
@@ -320,6 +340,7 @@ def test_a_truncated_frame_is_refused():
 
 
 def test_a_truncated_length_is_refused():
+    """LINK-3: truncated in its length."""
     async def main():
         p, ground, platform = await _connected()
         p.writer.write(b"\x00\x00")
@@ -331,6 +352,7 @@ def test_a_truncated_length_is_refused():
 
 
 def test_an_oversized_frame_is_refused_before_it_is_read():
+    """LINK-3: oversized, refused before its body is read (none is sent)."""
     async def main():
         p = Pair(max_frame=64 * 1024)
         await p.__aenter__()
@@ -347,6 +369,7 @@ def test_an_oversized_frame_is_refused_before_it_is_read():
 
 
 def test_a_frame_too_short_for_its_tag_is_refused():
+    """LINK-3: too short."""
     async def main():
         p, ground, platform = await _connected()
         p.writer.write(struct.pack(">I", 8 + TAG - 1) + bytes(8 + TAG - 1))
@@ -359,6 +382,7 @@ def test_a_frame_too_short_for_its_tag_is_refused():
 @pytest.mark.parametrize("payload,why", [([1, 2, 3], "is a list, expected a map"),
                                          ("status", "is a str, expected a map")])
 def test_a_payload_that_is_not_a_map_is_refused(payload, why):
+    """LINK-3: not a map."""
     async def main():
         p, ground, platform = await _connected()
         p.writer.write(_raw(ground, 1, payload))
@@ -392,6 +416,7 @@ def test_a_silent_client_is_dropped():
 
 
 def test_key_files(tmp_path):
+    """LINK-4: a key file others can read is refused (0644), the owner's only taken."""
     k = new_key()
     assert len(k) == 32 and k != new_key()
     f = tmp_path / "key"

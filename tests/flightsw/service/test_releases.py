@@ -61,6 +61,7 @@ def test_install_selftests_and_switches(rel, tmp_path):
 
 
 def test_a_failed_selftest_leaves_current_where_it_was(rel, tmp_path):
+    """REL-1."""
     good = rel.install(*wheel(tmp_path, "1.0"))
     bad = rel.install(*wheel(tmp_path, "2.0", selftest_exit=1))
     assert bad["selftest"]["ok"] is False and bad["selftest"]["exit"] == 1
@@ -70,6 +71,7 @@ def test_a_failed_selftest_leaves_current_where_it_was(rel, tmp_path):
 
 
 def test_rollback_goes_to_the_previous_good_release(rel, tmp_path):
+    """REL-4: past a release that failed its selftest, to the one before that passed."""
     with pytest.raises(ReleaseError, match="no earlier release"):
         rel.rollback()
     a = rel.install(*wheel(tmp_path, "1.0"))
@@ -82,6 +84,7 @@ def test_rollback_goes_to_the_previous_good_release(rel, tmp_path):
 
 
 def test_the_same_build_again_replaces_it_whole(rel, tmp_path):
+    """REL-3: a file added to the release since is gone, and no staging is left."""
     w, name, sha = wheel(tmp_path, "1.0")
     first = rel.install(w, name, sha)
     (rel.site() / "stale.py").write_text("left over")
@@ -92,6 +95,7 @@ def test_the_same_build_again_replaces_it_whole(rel, tmp_path):
 
 
 def test_a_wrong_sha256_installs_nothing(rel, tmp_path):
+    """REL-2: a wrong sha256."""
     w, name, sha = wheel(tmp_path, "1.0")
     with pytest.raises(ReleaseError, match="does not match"):
         rel.install(w, name, "0" * 64)
@@ -106,6 +110,8 @@ def test_a_wrong_sha256_installs_nothing(rel, tmp_path):
     ("absolute", "escapes the release"),
     ("name", "not a wheel file name")])
 def test_bad_wheels_are_refused_and_leave_nothing(rel, tmp_path, kind, why):
+    """REL-2: a platform wheel, members escaping the release, a name that is not a
+    wheel's."""
     rel.install(*wheel(tmp_path, "1.0"))
     before = sorted(p.name for p in rel.dir.iterdir())
     extra = {"escape": {"../../evil.py": "x"}, "absolute": {"/tmp/evil.py": "x"}}.get(kind)
@@ -120,8 +126,8 @@ def test_bad_wheels_are_refused_and_leave_nothing(rel, tmp_path, kind, why):
 
 
 def test_a_build_that_stops_passing_is_left(rel, tmp_path, monkeypatch):
-    """Deployed again, the same build now fails its selftest (something changed under
-    it, a dependency say): current moves off it, to the previous good release."""
+    """REL-3: deployed again, the same build now fails its selftest (something changed
+    under it, a dependency say): current moves off it, to the previous good release."""
     a = rel.install(*wheel(tmp_path, "1.0"))
     w, name, sha = wheel(tmp_path, "2.0")
     b = rel.install(w, name, sha)

@@ -1,4 +1,5 @@
-"""EST-1..3: velocity from successive poses, bad poses counted and held off."""
+"""EST-1..4: velocity from successive poses, bad poses counted and held off, a new
+stream re-anchored."""
 
 from __future__ import annotations
 
@@ -24,8 +25,9 @@ class Harness:
                            limits)
 
     def feed(self, t, seq, tc, x, y, th, fresh=True):
+        """``fresh``: True (1.0), False (0.0) or the flag's value (2.0: a new stream)."""
         p = self.pose
-        p[0] = 1.0 if fresh else 0.0
+        p[0] = float(fresh)
         p[1], p[2], p[3], p[4], p[5], p[6] = seq, tc, x, y, th, 1.0
         self.e.update(t)
 
@@ -121,6 +123,39 @@ def test_attitude_is_unwrapped_across_pi():
         h.feed(t, k + 1, t, 0.0, 0.0, th)
     assert h.est[W] == pytest.approx(w, abs=1e-9)
     assert h.est[TH] == pytest.approx(3.0 + w * 2999 * DT, abs=1e-9)  # continuous
+
+
+def test_a_new_stream_re_anchors_without_a_velocity_spike():
+    """EST-4: the sender restarted (sequence and capture time from 1 and 0 again), the
+    body over 1.5 m away and theta across +-pi (pose_fresh = 2): the pose is taken as
+    it is (theta kept continuous), the velocity held as it was, nothing differentiated
+    across the break; the next pose is differentiated against it. As an ordinary pose
+    the same would be refused."""
+    h = Harness()
+    n = 1000
+    for k in range(n):
+        t = k * DT
+        h.feed(t, k + 1, t, 0.05 * t, 0.0, 3.1)
+    v = (h.est[VX], h.est[VY], h.est[W])
+    assert v[0] == pytest.approx(0.05, abs=1e-9) and v[1:] == (0.0, 0.0)
+    th = h.est[TH]
+    t = n * DT
+    h.feed(t, 1, 0.0, 1.5, 0.7, -3.1, fresh=2.0)
+    assert (h.est[VALID], h.est[X], h.est[Y]) == (1.0, 1.5, 0.7)
+    assert h.est[TH] == th + math.remainder(-3.1 - 3.1, 2 * math.pi)   # still unwrapped
+    assert (h.est[VX], h.est[VY], h.est[W]) == v
+    assert (h.est[ACC], h.est[REP], h.est[MISS], h.est[INV]) == (n + 1, 0, 0, 0)
+    h.feed(t + DT, 2, DT, 1.5 + 0.05 * DT, 0.7, -3.1)
+    a = 1.0 - math.exp(-2 * math.pi * 5.0 * DT)
+    assert h.est[VX] == pytest.approx(v[0] + a * (0.05 - v[0]), rel=1e-12)
+    assert (h.est[VY], h.est[W]) == (0.0, 0.0)
+    assert h.est[X] == 1.5 + 0.05 * DT and h.est[ACC] == n + 2
+    # the same restart unflagged: an old sequence number, refused and counted
+    g = Harness()
+    for k in range(n):
+        g.feed(k * DT, k + 1, k * DT, 0.05 * (k * DT), 0.0, 3.1)
+    g.feed(t, 1, 0.0, 1.5, 0.7, -3.1)
+    assert g.est[REP] == 1 and g.est[X] != 1.5 and g.est[VX] == v[0]
 
 
 def test_nothing_before_the_first_pose():

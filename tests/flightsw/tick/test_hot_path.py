@@ -258,6 +258,8 @@ def test_tick_with_saturation_and_bad_poses_allocates_nothing(cfg):
 
 
 def test_gc_does_not_run_during_a_simulated_run(cfg, monkeypatch):
+    """RUN-3 (hil.lockstep.runner): no collection while the runner's loop runs, with a
+    threshold low enough that any container it made would trigger one."""
     import contextlib
 
     import hil.lockstep.runner
