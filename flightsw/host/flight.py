@@ -46,7 +46,7 @@ from flightsw.io.clock import LockstepClock, MonotonicClock
 from flightsw.config import FlightConfig
 from flightsw.tick.pipeline import Pipeline
 from flightsw.io.posein import RX_FIELDS, UdpPoseSource
-from flightsw.tick.record import RecordLayout
+from flightsw.tick.record import RecordLayout, offsets
 from flightsw.host.rt import gc_paused
 from flightsw.host.rtsetup import restore, setup_realtime, summary as rt_summary
 from flightsw.tick.safety import Fault, SafetyMonitor, State
@@ -55,6 +55,11 @@ from flightsw.io.telemetry import LiveStream, LogWriter, Telemetry
 from flightsw.host.watchdog import TickOverrun, TickWatchdog
 
 __all__ = ["Flight", "new_run_id"]
+
+# The loop's statistics, written into the record's "loop" group before every tick
+# (offsets bound from the record: a field missing from the group fails at import).
+LOOP_LATE, LOOP_COMPUTE_PREV, LOOP_COMPUTE_MAX, LOOP_SLIPS = offsets(
+    "loop", "late", "compute_prev", "compute_max", "slips")
 
 
 def new_run_id(controller: str) -> str:
@@ -150,12 +155,7 @@ class Flight:
                                      priority=wd_priority)
         self._wd_begin = self.watchdog.begin
         self._wd_end = self.watchdog.end
-        idx = self.pipeline.layout.index
-        self._mv = self.pipeline._mv
-        self._i_late = idx["late"]
-        self._i_cprev = idx["compute_prev"]
-        self._i_cmax = idx["compute_max"]
-        self._i_slips = idx["slips"]
+        self._loop_group = self.pipeline.group("loop")     # taken once
         self._tick_pipeline = self.pipeline.tick
         self.rt_steps = []
         self.error: BaseException | None = None
@@ -174,12 +174,12 @@ class Flight:
     def _tick(self, t: float, late: float) -> bool:
         self._wd_begin()
         try:
-            mv = self._mv
+            rec = self._loop_group
             loop = self.loop
-            mv[self._i_late] = late
-            mv[self._i_cprev] = loop.last_compute
-            mv[self._i_cmax] = loop.longest
-            mv[self._i_slips] = loop.slips
+            rec[LOOP_LATE] = late
+            rec[LOOP_COMPUTE_PREV] = loop.last_compute
+            rec[LOOP_COMPUTE_MAX] = loop.longest
+            rec[LOOP_SLIPS] = loop.slips
             self.monitor.consecutive_slips = loop.consecutive_slips
             self._tick_pipeline(t)
             return self.monitor.state != State.SAFE

@@ -11,6 +11,7 @@ Modules, in the order a tick runs them (wired in one place, :mod:`.pipeline`):
 
 - :mod:`.record`: the tick record, one flat float64 buffer in named groups; every
   offset a stage uses is a name bound from it at import (:func:`.record.offsets`).
+- :mod:`.kernels`: the allocation-free loops the stages share (``fill``: every reset's zeroing).
 - :mod:`.estimator`: the pose checked and bounded, velocity by a filtered difference.
 - :mod:`.guidance`: the desired pose and rate on the thesis' circle.
 - :mod:`.control`: the position controllers (PD, SAC) and the attitude PD.

@@ -33,6 +33,10 @@ Requirements (tests/flightsw/tick/test_allocation.py): ALLOC-1 exact when unsatu
 never a negative thrust or a duty outside [0, 100] %; ALLOC-3 saturated commands keep
 their direction, torque first; ALLOC-4 agrees with a plain numpy twin; ALLOC-5 a
 layout that cannot push in every direction is rejected.
+
+:meth:`ThrusterAllocator.update` is on the hot path: see :mod:`flightsw.tick`, the
+hot-path rules (:class:`ThrusterLayout` is made once, at configuration time, and may
+use numpy freely).
 """
 
 from __future__ import annotations
@@ -42,6 +46,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from flightsw.tick.kernels import fill
+from flightsw.tick.record import GROUPS, offsets
 
 __all__ = ["LayoutError", "ThrusterLayout", "ThrusterAllocator", "nnls"]
 
@@ -205,15 +212,27 @@ def unreachable_direction(B: np.ndarray) -> np.ndarray | None:
 WRENCH_BOUND = 1e9
 _WRENCH_LOW = -WRENCH_BOUND
 
+# Offsets in the slices allocation gets, bound from the record (a field missing from its
+# group fails at import): ``wrench_in`` is the "body" group, ``achieved_out`` the "alloc"
+# group. (Thrusts and duties are per nozzle, indexed by the nozzle.)
+BODY_FX, BODY_FY, BODY_TAU = offsets("body", "body_fx", "body_fy", "body_tau")
+(ALLOC_ACH_FX, ALLOC_ACH_FY, ALLOC_ACH_TAU, ALLOC_FORCE_SCALE, ALLOC_TORQUE_SCALE,
+ ALLOC_SAT_FORCE, ALLOC_SAT_TORQUE) = offsets(
+    "alloc", "ach_fx", "ach_fy", "ach_tau", "alloc_force_scale", "alloc_torque_scale",
+    "sat_force", "sat_torque")
+_N_BODY = len(GROUPS["body"])
+_N_ALLOC = len(GROUPS["alloc"])
+
 
 class ThrusterAllocator:
     """The per-tick allocation kernel, allocation-free (Python floats in lists).
 
-    Reads the body-frame wrench from ``wrench_in`` (fx N, fy N, tau N m), writes
+    Reads the body-frame wrench from ``wrench_in`` (fx N, fy N, tau N m: the record's
+    "body" group), writes
 
     - ``achieved_out``: (fx, fy, tau) the nozzles produce, then the force and torque
       scale factors, then the cumulative force- and torque-saturation counts
-      (7 values: the record's "alloc" group);
+      (the record's "alloc" group);
     - ``thrust_out``: n thrusts, N;
     - ``duty_out``: n duty cycles, %.
 
@@ -222,7 +241,8 @@ class ThrusterAllocator:
 
     def __init__(self, layout: ThrusterLayout, wrench_in, achieved_out, thrust_out, duty_out):
         n = layout.n
-        for name, buf, size in (("wrench_in", wrench_in, 3), ("achieved_out", achieved_out, 7),
+        for name, buf, size in (("wrench_in", wrench_in, _N_BODY),
+                                ("achieved_out", achieved_out, _N_ALLOC),
                                 ("thrust_out", thrust_out, n), ("duty_out", duty_out, n)):
             if len(buf) != size:
                 raise ValueError(f"ThrusterAllocator: {name}: expected {size} values, "
@@ -253,26 +273,20 @@ class ThrusterAllocator:
 
     def reset(self) -> None:
         """Zero outputs and counters (a new run)."""
-        ach, th, du = self._ach, self._thrust, self._duty
-        i = 0
-        while i < 7:
-            ach[i] = 0.0
-            i += 1
-        ach[3] = 1.0
-        ach[4] = 1.0
-        i = 0
-        while i < self._n:
-            th[i] = 0.0
-            du[i] = 0.0
-            i += 1
+        ach = self._ach
+        fill(ach, _N_ALLOC, 0.0)
+        ach[ALLOC_FORCE_SCALE] = 1.0
+        ach[ALLOC_TORQUE_SCALE] = 1.0
+        fill(self._thrust, self._n, 0.0)
+        fill(self._duty, self._n, 0.0)
 
     def update(self, t: float) -> None:
         """One tick: allocate the wrench in ``wrench_in``. A non-finite wrench
         allocates nothing (every thrust 0; the safety monitor ends the run on it)."""
         w = self._win
-        fx = w[0]
-        fy = w[1]
-        tau = w[2]
+        fx = w[BODY_FX]
+        fy = w[BODY_FY]
+        tau = w[BODY_TAU]
         isfinite = self._isfinite
         if not (isfinite(fx) and isfinite(fy) and isfinite(tau)):
             fx = 0.0
@@ -339,7 +353,9 @@ class ThrusterAllocator:
         p_fx, p_fy, p_tau = self._p_fx, self._p_fy, self._p_tau
         ach = self._ach
 
-        # 1. Torque alone; scale it down if even that does not fit.
+        # 1. Torque alone; scale it down if even that does not fit. (The vector loops of
+        # a tick stay inline: through helpers of flightsw.tick.kernels their calls cost
+        # about 0.3 us a tick, measured.)
         i = 0
         while i < n:
             ft[i] = p_tau[i] * tau
@@ -360,7 +376,7 @@ class ThrusterAllocator:
             while i < n:
                 ft[i] = ft[i] * tscale
                 i += 1
-            ach[6] = ach[6] + 1.0
+            ach[ALLOC_SAT_TORQUE] = ach[ALLOC_SAT_TORQUE] + 1.0
 
         # 2. Force alone, added with the largest beta in [0, 1] for which the final,
         # balanced thrusts fit. Both parts are non-negative, so the sum needs no
@@ -400,7 +416,7 @@ class ThrusterAllocator:
                     beta = room / fi if room > 0.0 else 0.0
             k += 1
         if beta < 1.0:
-            ach[5] = ach[5] + 1.0
+            ach[ALLOC_SAT_FORCE] = ach[ALLOC_SAT_FORCE] + 1.0
 
         # 3. Sum, drop thrust that cancels, clamp rounding, write out.
         i = 0
@@ -425,8 +441,8 @@ class ThrusterAllocator:
             d = fi * per_n[i]
             duty[i] = d if d < dmax[i] else dmax[i]
             i += 1
-        ach[0] = beta * fx
-        ach[1] = beta * fy
-        ach[2] = tau
-        ach[3] = beta
-        ach[4] = tscale
+        ach[ALLOC_ACH_FX] = beta * fx
+        ach[ALLOC_ACH_FY] = beta * fy
+        ach[ALLOC_ACH_TAU] = tau
+        ach[ALLOC_FORCE_SCALE] = beta
+        ach[ALLOC_TORQUE_SCALE] = tscale

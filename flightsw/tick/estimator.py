@@ -40,6 +40,8 @@ exactly after the filter settles; EST-2 a repeated, missing, non-finite or
 implausible pose does not move the velocity estimate and is counted; EST-3 theta
 crossing +-pi is unwrapped, and any finite theta costs one step (no loop); EST-4 a
 new stream re-anchors without a velocity spike.
+
+``update`` is on the hot path: see :mod:`flightsw.tick`, the hot-path rules.
 """
 
 from __future__ import annotations
@@ -47,16 +49,19 @@ from __future__ import annotations
 import math
 
 from flightsw.config import JUMP_SLACK_M, JUMP_SLACK_RAD, PoseLimits
+from flightsw.tick.kernels import fill
 from flightsw.tick.record import GROUPS, offsets
 
 __all__ = ["Estimator"]
 
 _TWO_PI = 2.0 * math.pi
 
-# The "pose" group (input) and the "est" group (output).
-_FRESH, _SEQ, _TIME, _PX, _PY, _PTH = offsets(
+# Offsets in the slices the estimator gets, bound from the record (a field missing from
+# its group fails at import): ``pose_in`` is the "pose" group, ``est_out`` the "est" group.
+POSE_FRESH, POSE_SEQ, POSE_TIME, POSE_X, POSE_Y, POSE_THETA = offsets(
     "pose", "pose_fresh", "pose_seq", "pose_time", "pose_x", "pose_y", "pose_theta")
-(_VALID, _X, _Y, _TH, _VX, _VY, _W, _ACCEPTED, _REPEATED, _MISSING, _INVALID) = offsets(
+(EST_VALID, EST_X, EST_Y, EST_THETA, EST_VX, EST_VY, EST_OMEGA, EST_POSE_ACCEPTED,
+ EST_POSE_REPEATED, EST_POSE_MISSING, EST_POSE_INVALID) = offsets(
     "est", "est_valid", "est_x", "est_y", "est_theta", "est_vx", "est_vy", "est_omega",
     "pose_accepted", "pose_repeated", "pose_missing", "pose_invalid")
 _N_EST = len(GROUPS["est"])
@@ -104,11 +109,7 @@ class Estimator:
 
     def reset(self) -> None:
         """Forget everything (a new run)."""
-        o = self._out
-        i = 0
-        while i < _N_EST:
-            o[i] = 0.0
-            i += 1
+        fill(self._out, _N_EST, 0.0)
         self.ready = False
         self._seq = 0.0
         self._tc = 0.0      # capture time of the last accepted pose
@@ -125,23 +126,23 @@ class Estimator:
         """One tick at time ``t`` (s): take the pose in ``pose_in`` if it is usable."""
         p = self._pose
         o = self._out
-        fresh = p[_FRESH]
+        fresh = p[POSE_FRESH]
         if fresh == 0.0:
-            o[_MISSING] = o[_MISSING] + 1.0
+            o[EST_POSE_MISSING] = o[EST_POSE_MISSING] + 1.0
             self._extrapolate(t)
             return
         isfinite = self._isfinite
-        seq = p[_SEQ]
-        tc = p[_TIME]
-        x = p[_PX]
-        y = p[_PY]
-        th = p[_PTH]
+        seq = p[POSE_SEQ]
+        tc = p[POSE_TIME]
+        x = p[POSE_X]
+        y = p[POSE_Y]
+        th = p[POSE_THETA]
         # Plausible, or not used (comparisons written so that NaN fails them too).
         if not (isfinite(seq) and isfinite(x) and isfinite(y)
                 and self._x_min <= x <= self._x_max
                 and self._y_min <= y <= self._y_max
                 and -self._th_max <= th <= self._th_max and 0.0 <= tc <= self._t_max):
-            o[_INVALID] = o[_INVALID] + 1.0
+            o[EST_POSE_INVALID] = o[EST_POSE_INVALID] + 1.0
             self._extrapolate(t)
             return
         if not self.ready or fresh == 2.0:
@@ -158,12 +159,12 @@ class Estimator:
             self._x = x
             self._y = y
             self._th_raw = th
-            o[_VALID] = 1.0
-            o[_ACCEPTED] = o[_ACCEPTED] + 1.0
+            o[EST_VALID] = 1.0
+            o[EST_POSE_ACCEPTED] = o[EST_POSE_ACCEPTED] + 1.0
             self._write(x, y, self._th)
             return
         if seq <= self._seq:
-            o[_REPEATED] = o[_REPEATED] + 1.0
+            o[EST_POSE_REPEATED] = o[EST_POSE_REPEATED] + 1.0
             self._extrapolate(t)
             return
         dt = tc - self._tc
@@ -174,7 +175,7 @@ class Estimator:
         if (seq - self._seq > self._gap_max or not self._step_min <= dt <= self._step_max
                 or self._hypot(x - self._x, y - self._y) > self._speed * dt + JUMP_SLACK_M
                 or abs(dth) > self._rate * dt + JUMP_SLACK_RAD):
-            o[_INVALID] = o[_INVALID] + 1.0
+            o[EST_POSE_INVALID] = o[EST_POSE_INVALID] + 1.0
             self._extrapolate(t)
             return
         a = 1.0 - self._exp(-self._wc * dt)
@@ -189,17 +190,17 @@ class Estimator:
         self._seq = seq
         self._tc = tc
         self._t_acc = t
-        o[_ACCEPTED] = o[_ACCEPTED] + 1.0
+        o[EST_POSE_ACCEPTED] = o[EST_POSE_ACCEPTED] + 1.0
         self._write(x, y, self._th)
 
     def _write(self, x: float, y: float, th: float) -> None:
         o = self._out
-        o[_X] = x
-        o[_Y] = y
-        o[_TH] = th
-        o[_VX] = self._vx
-        o[_VY] = self._vy
-        o[_W] = self._w
+        o[EST_X] = x
+        o[EST_Y] = y
+        o[EST_THETA] = th
+        o[EST_VX] = self._vx
+        o[EST_VY] = self._vy
+        o[EST_OMEGA] = self._w
 
     def _extrapolate(self, t: float) -> None:
         if not self.ready:

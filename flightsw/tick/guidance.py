@@ -18,13 +18,26 @@ Requirements (tests/flightsw/tick/test_guidance.py): GUI-1 the set-point stays o
 moves at R 2 pi / T; GUI-2 counter-clockwise, a quarter turn after starting at -y of
 the target the set-point is at +x of it (directly below it on the table); GUI-3
 theta_des points the body x axis at the centre.
+
+``update`` is on the hot path: see :mod:`flightsw.tick`, the hot-path rules.
 """
 
 from __future__ import annotations
 
 import math
 
+from flightsw.tick.kernels import fill
+from flightsw.tick.record import GROUPS, offsets
+
 __all__ = ["CircleGuidance"]
+
+# Offsets in the slices guidance gets, bound from the record (a field missing from its
+# group fails at import): ``des_out`` is the "des" group; ``est`` the pipeline's state
+# slice of the "est" group, from est_x on (so EST_STATE_X is 0, not est_x's 1).
+DES_X, DES_Y, DES_THETA, DES_VX, DES_VY, DES_OMEGA, DES_TRACK_ERR = offsets(
+    "des", "des_x", "des_y", "des_theta", "des_vx", "des_vy", "des_omega", "track_err")
+EST_STATE_X, EST_STATE_Y = offsets("est", "est_x", "est_y", start="est_x")
+_N_DES = len(GROUPS["des"])
 
 
 class CircleGuidance:
@@ -33,8 +46,9 @@ class CircleGuidance:
     (6 values, x and y first), or None (the tracking error stays 0)."""
 
     def __init__(self, cfg, des_out, est=None):
-        if len(des_out) != 7:
-            raise ValueError(f"CircleGuidance: des_out: expected 7 values, got {len(des_out)}")
+        if len(des_out) != _N_DES:
+            raise ValueError(f"CircleGuidance: des_out: expected {_N_DES} values, "
+                             f"got {len(des_out)}")
         self._out = des_out
         self._est = est
         self._hypot = math.hypot
@@ -64,19 +78,16 @@ class CircleGuidance:
         s = self._sin(phi)
         r = self._r
         o = self._out
-        o[0] = self._cx + r * c
-        o[1] = self._cy + r * s
-        o[2] = phi + math.pi
-        o[3] = -r * w * s
-        o[4] = r * w * c
-        o[5] = w
+        o[DES_X] = self._cx + r * c
+        o[DES_Y] = self._cy + r * s
+        o[DES_THETA] = phi + math.pi
+        o[DES_VX] = -r * w * s
+        o[DES_VY] = r * w * c
+        o[DES_OMEGA] = w
         e = self._est
         if e is not None:
-            o[6] = abs(r - self._hypot(e[0] - self._cx, e[1] - self._cy))
+            o[DES_TRACK_ERR] = abs(r - self._hypot(e[EST_STATE_X] - self._cx,
+                                                   e[EST_STATE_Y] - self._cy))
 
     def reset(self) -> None:
-        o = self._out
-        i = 0
-        while i < 7:
-            o[i] = 0.0
-            i += 1
+        fill(self._out, _N_DES, 0.0)

@@ -29,6 +29,11 @@ nothing (tests/flightsw/tick/test_hot_path.py) and raises nothing for any input 
 Requirements: PIPE-1 duties are zero until the first valid pose; PIPE-2 calling the
 stages of :attr:`Pipeline.stages` in order is the same as :meth:`Pipeline.tick`
 (the benchmark times exactly the tick); PIPE-3 no allocation per tick.
+
+:meth:`Pipeline.tick` and every stage are on the hot path: see :mod:`flightsw.tick`,
+the hot-path rules. Outside the tick, the record is reached through
+:meth:`Pipeline.group` (a slice taken once) or :attr:`Pipeline.values`, never through
+the pipeline's own memoryview.
 """
 
 from __future__ import annotations
@@ -43,17 +48,31 @@ from flightsw.tick.control.sac import SAC
 from flightsw.tick.estimator import Estimator
 from flightsw.tick.guidance import CircleGuidance
 from flightsw.tick.ports import NullActuator, NullTelemetry
-from flightsw.tick.record import RecordLayout
+from flightsw.tick.record import RecordLayout, offsets
 from flightsw.tick.valves import ValveCommand
 
 __all__ = ["Pipeline", "TableToBody"]
+
+# Offsets, bound from the record (a field missing from its group fails at import). The
+# pipeline cuts the slices: the "time" group; the controllers' state slices, "est" from
+# est_x to est_omega and "des" from des_x to des_omega; the "cmd" group split into the
+# force (cmd_fx, cmd_fy) and the torque (cmd_tau).
+(TIME_T,) = offsets("time", "t")
+EST_X, EST_OMEGA = offsets("est", "est_x", "est_omega")
+DES_X, DES_OMEGA = offsets("des", "des_x", "des_omega")
+CMD_FX, CMD_FY, CMD_TAU = offsets("cmd", "cmd_fx", "cmd_fy", "cmd_tau")
+# TableToBody reads the est state slice (from est_x on, so EST_STATE_THETA is 2, not
+# est_theta's 3) and the "cmd" group, writes the "body" group.
+(EST_STATE_THETA,) = offsets("est", "est_theta", start="est_x")
+BODY_FX, BODY_FY, BODY_TAU = offsets("body", "body_fx", "body_fy", "body_tau")
 
 
 class TableToBody:
     """Rotate the commanded force from the table frame into the body frame.
 
-    Reads ``est`` (6 values; theta at offset 2, rad) and ``cmd`` (fx N, fy N, tau N m,
-    table frame), writes ``body`` (fx, fy, tau, body frame):
+    Reads ``est`` (the state slice of the "est" group, from est_x: theta, rad, at
+    EST_STATE_THETA) and ``cmd`` (the "cmd" group: fx N, fy N, tau N m, table frame),
+    writes ``body`` (the "body" group: fx, fy, tau, body frame):
     ``f_body = R(theta)^T f_table``.
     """
 
@@ -66,18 +85,18 @@ class TableToBody:
         self._isfinite = math.isfinite
 
     def update(self, t: float) -> None:
-        th = self._est[2]
+        th = self._est[EST_STATE_THETA]
         if not self._isfinite(th):      # cos raises on inf; the monitor ends the run
             th = 0.0
         c = self._cos(th)
         s = self._sin(th)
         cmd = self._cmd
         b = self._body
-        fx = cmd[0]
-        fy = cmd[1]
-        b[0] = c * fx + s * fy
-        b[1] = c * fy - s * fx
-        b[2] = cmd[2]
+        fx = cmd[CMD_FX]
+        fy = cmd[CMD_FY]
+        b[BODY_FX] = c * fx + s * fy
+        b[BODY_FY] = c * fy - s * fx
+        b[BODY_TAU] = cmd[CMD_TAU]
 
 
 class Pipeline:
@@ -101,13 +120,14 @@ class Pipeline:
         self.record = self.layout.new_buffer()
         self.values = self.layout.as_numpy(self.record)
         mv = memoryview(self.record)
-        self._mv = mv
+        self._mv = mv           # the pipeline's own: others take a group (Pipeline.group)
         g = self.layout.group
+        self._time = g(mv, "time")
         self._pose = g(mv, "pose")
         est_group = g(mv, "est")
-        est = est_group[1:7]   # x, y, theta, vx, vy, omega
+        est = est_group[EST_X:EST_OMEGA + 1]   # x, y, theta, vx, vy, omega
         des_group = g(mv, "des")
-        des = des_group[0:6]   # x, y, theta, vx, vy, omega (then the tracking error)
+        des = des_group[DES_X:DES_OMEGA + 1]   # the same (then the tracking error)
         cmd = g(mv, "cmd")
         self.duties = g(mv, "duty")
         self.thrusts = g(mv, "thrust")
@@ -127,12 +147,13 @@ class Pipeline:
         self.estimator = Estimator(cfg.estimator, self._pose, est_group, cfg.pose_limits)
         self.guidance = CircleGuidance(cfg.guidance, des_group, est)
         if which == "pd":
-            self.position = PositionPD(cfg.control.pd, unit, est, des, cmd[0:2])
+            self.position = PositionPD(cfg.control.pd, unit, est, des, cmd[CMD_FX:CMD_FY + 1])
         elif which == "sac":
-            self.position = SAC(cfg.control.sac, unit, est, des, cmd[0:2], g(mv, "sac"))
+            self.position = SAC(cfg.control.sac, unit, est, des, cmd[CMD_FX:CMD_FY + 1],
+                                g(mv, "sac"))
         else:
             raise ValueError(f"Pipeline: controller: expected 'pd' or 'sac', got {which!r}")
-        self.attitude = AttitudePD(cfg.control.attitude, est, des, cmd[2:3])
+        self.attitude = AttitudePD(cfg.control.attitude, est, des, cmd[CMD_TAU:CMD_TAU + 1])
         self.frame = TableToBody(est, cmd, g(mv, "body"))
         self.allocator = ThrusterAllocator(self.thruster_layout, g(mv, "body"),
                                            g(mv, "alloc"), self.thrusts, self.duties)
@@ -174,6 +195,13 @@ class Pipeline:
     def controller(self) -> str:
         return self.position.name
 
+    def group(self, name: str) -> memoryview:
+        """The memoryview of group ``name`` of this pipeline's record (see
+        :data:`flightsw.tick.record.GROUPS`; also "thrust", "duty", "valve"), indexed
+        with the offsets :func:`flightsw.tick.record.offsets` gives. A new view each
+        call: take it once, at construction, never per tick."""
+        return self.layout.group(self._mv, name)
+
     def reset(self) -> None:
         """Prepare a new run: zero the record, forget the last pose."""
         v = self.values
@@ -211,7 +239,7 @@ class Pipeline:
 
     # Stages of the pipeline itself, and those that talk to ports.
     def _s_clock(self, t: float) -> None:
-        self._mv[0] = t
+        self._time[TIME_T] = t
 
     def _s_pose(self, t: float) -> None:
         self._poll(self._pose)

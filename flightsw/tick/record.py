@@ -163,17 +163,34 @@ GROUPS: dict[str, tuple[Field, ...]] = {
 FIELDS: tuple[Field, ...] = tuple(f for group in GROUPS.values() for f in group)
 
 
-def offsets(group: str, *names: str) -> tuple[int, ...]:
+def offsets(group: str, *names: str, start: str | None = None) -> tuple[int, ...]:
     """The offsets of ``names`` within group ``group``: a stage binds them at import
-    (``_X, _Y = offsets("est", "est_x", "est_y")``), so that its code reads
-    ``o[_X]``, not ``o[1]``, and a layout change that drops a field it uses fails at
-    import, not in flight."""
+    (``EST_X, EST_Y = offsets("est", "est_x", "est_y")``), so that its code reads
+    ``o[EST_X]``, not ``o[1]``, and a layout change that drops a field it uses fails at
+    import, not in flight.
+
+    With ``start``, the offsets are within a slice of the group that begins at field
+    ``start`` (the pipeline hands the controllers ``est`` from est_x on:
+    ``offsets("est", "est_theta", start="est_x")`` is (2,)); a name before ``start``
+    is refused too.
+
+    Names follow the group: ``<GROUP>_<FIELD>`` for an offset in the whole group (the
+    field's own group prefix dropped: ``EST_X``, ``EST_POSE_INVALID``),
+    ``<GROUP>_<SLICE>_<FIELD>`` for one in a slice that starts inside it
+    (``EST_STATE_THETA``)."""
     fields = [f.name for f in GROUPS[group]]
     missing = [n for n in names if n not in fields]
+    if start is not None and start not in fields:
+        missing.append(start)
     if missing:
         raise KeyError(f"offsets: {', '.join(missing)}: not in the record's {group!r} group "
                        f"({', '.join(fields)})")
-    return tuple(fields.index(n) for n in names)
+    first = 0 if start is None else fields.index(start)
+    before = [n for n in names if fields.index(n) < first]
+    if before:
+        raise KeyError(f"offsets: {', '.join(before)}: before {start!r} in the record's "
+                       f"{group!r} group ({', '.join(fields)})")
+    return tuple(fields.index(n) - first for n in names)
 
 
 class RecordLayout:

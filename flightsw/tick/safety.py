@@ -27,6 +27,9 @@ Faults are latched for the run and written to the record (``state``, ``faults``)
 Requirements (tests/flightsw/tick/test_safety.py, tests/flightsw/host/test_flight.py): SAFE-1 each fault leads to
 SAFE with its bit set and zero valve commands in the same tick; SAFE-2 a normal end
 has no fault; SAFE-3 nothing leaves SAFE but rearm.
+
+:meth:`SafetyMonitor.update` is on the hot path: see :mod:`flightsw.tick`, the
+hot-path rules.
 """
 
 from __future__ import annotations
@@ -34,7 +37,18 @@ from __future__ import annotations
 import enum
 import math
 
+from flightsw.tick.record import offsets
+
 __all__ = ["State", "Fault", "SafetyMonitor"]
+
+# Offsets in the groups the monitor takes from the pipeline (Pipeline.group), bound from
+# the record (a field missing from its group fails at import): it reads the "est",
+# "des" and "cmd" groups and writes the "loop" group's state and faults.
+EST_VALID, EST_X, EST_Y, EST_POSE_ACCEPTED = offsets(
+    "est", "est_valid", "est_x", "est_y", "pose_accepted")
+(DES_TRACK_ERR,) = offsets("des", "track_err")
+CMD_FX, CMD_FY, CMD_TAU = offsets("cmd", "cmd_fx", "cmd_fy", "cmd_tau")
+LOOP_STATE, LOOP_FAULTS = offsets("loop", "state", "faults")
 
 
 class State(enum.IntEnum):
@@ -73,19 +87,10 @@ class SafetyMonitor:
     def __init__(self, cfg, pipeline, duration_s: float | None = None):
         self.cfg = cfg
         self.pipeline = pipeline
-        idx = pipeline.layout.index
-        v = pipeline._mv
-        self._rec = v
-        self._i_acc = idx["pose_accepted"]
-        self._i_valid = idx["est_valid"]
-        self._i_x = idx["est_x"]
-        self._i_y = idx["est_y"]
-        self._i_state = idx["state"]
-        self._i_faults = idx["faults"]
-        self._i_err = idx["track_err"]
-        self._i_fx = idx["cmd_fx"]
-        self._i_fy = idx["cmd_fy"]
-        self._i_tau = idx["cmd_tau"]
+        self._est = pipeline.group("est")
+        self._des = pipeline.group("des")
+        self._cmd = pipeline.group("cmd")
+        self._loop = pipeline.group("loop")
         self._isfinite = math.isfinite
         self._valves = pipeline.valve_command
         self._air_in_safe = cfg.safety.air_bearing_in_safe
@@ -116,8 +121,8 @@ class SafetyMonitor:
         self.err_steady_n = 0.0
         self._valves.enabled = False
         self._valves.air_bearing = True
-        self._rec[self._i_state] = float(State.ARMED)
-        self._rec[self._i_faults] = 0.0
+        self._loop[LOOP_STATE] = float(State.ARMED)
+        self._loop[LOOP_FAULTS] = 0.0
 
     def rearm(self) -> None:
         """Leave SAFE explicitly: ARMED again, faults cleared, waiting for a pose."""
@@ -138,18 +143,18 @@ class SafetyMonitor:
         self.state = State.SAFE
         self.faults |= fault
         self.t_safe = t
-        r = self._rec
-        r[self._i_state] = 3.0
-        r[self._i_faults] = float(self.faults)
+        loop = self._loop
+        loop[LOOP_STATE] = 3.0
+        loop[LOOP_FAULTS] = float(self.faults)
 
     def update(self, t: float) -> None:
         """One tick at tick time ``t``: after allocation, before the valves stage."""
         if self.state == State.SAFE:
             return
-        r = self._rec
+        est = self._est
         if self.t_armed is None:
             self.t_armed = t
-        acc = r[self._i_acc]
+        acc = est[EST_POSE_ACCEPTED]
         if acc != self._accepted:
             self._accepted = acc
             self.t_last_pose = t
@@ -157,12 +162,12 @@ class SafetyMonitor:
             self._safe(t, self.requested)
             return
         if self.state == State.ARMED:
-            if r[self._i_valid] != 0.0:
+            if est[EST_VALID] != 0.0:
                 self.state = State.RUNNING
                 self.t_running = t
                 self.t_last_pose = t
                 self._valves.enabled = True
-                r[self._i_state] = 2.0
+                self._loop[LOOP_STATE] = 2.0
             elif t - self.t_armed >= self._start_timeout - 1e-9:
                 self._safe(t, Fault.NO_POSE)
             return
@@ -170,11 +175,12 @@ class SafetyMonitor:
         if t - self.t_last_pose > self._timeout + 1e-9:   # (not on rounding at the edge)
             self._safe(t, Fault.POSE_TIMEOUT)
             return
-        x = r[self._i_x]
-        y = r[self._i_y]
+        x = est[EST_X]
+        y = est[EST_Y]
         isfinite = self._isfinite
-        if not (isfinite(x) and isfinite(y) and isfinite(r[self._i_fx])
-                and isfinite(r[self._i_fy]) and isfinite(r[self._i_tau])):
+        cmd = self._cmd
+        if not (isfinite(x) and isfinite(y) and isfinite(cmd[CMD_FX])
+                and isfinite(cmd[CMD_FY]) and isfinite(cmd[CMD_TAU])):
             self._safe(t, Fault.NON_FINITE)
             return
         if not (self._xmin <= x <= self._xmax and self._ymin <= y <= self._ymax):
@@ -184,7 +190,7 @@ class SafetyMonitor:
             self._safe(t, Fault.SLIPS)
             return
         run_t = t - self.t_running
-        e = r[self._i_err]
+        e = self._des[DES_TRACK_ERR]
         if e > self.err_max:
             self.err_max = e
         if run_t >= 30.0:

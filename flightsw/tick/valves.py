@@ -18,9 +18,13 @@ running; in SAFE as ``safety.air_bearing_in_safe``).
 Requirements (tests/flightsw/tick/test_valves.py): VALVE-1 duties are held for whole PWM periods;
 VALVE-2 sub-minimum pulses are carried and the total on-time is kept; VALVE-3
 disabled outputs are zero.
+
+``update`` is on the hot path: see :mod:`flightsw.tick`, the hot-path rules.
 """
 
 from __future__ import annotations
+
+from flightsw.tick.kernels import fill
 
 __all__ = ["ValveCommand"]
 
@@ -48,28 +52,20 @@ class ValveCommand:
         self.enabled = True           # valves follow the duties
         self.air_bearing = True
         self._fresh = True
+        self._fill = fill
 
     def reset(self) -> None:
-        i = 0
-        while i <= self._n:
-            self._out[i] = 0.0
-            i += 1
-        i = 0
-        while i < self._n:
-            self._carry[i] = 0.0
-            i += 1
+        fill(self._out, self._n + 1, 0.0)     # the valves and the air bearing
+        fill(self._carry, self._n, 0.0)
         self._fresh = True
 
     def update(self, t: float) -> None:
         out = self._out
         n = self._n
-        out[n] = 1.0 if self.air_bearing else 0.0
+        out[n] = 1.0 if self.air_bearing else 0.0       # after the n valves
         if not self.enabled:
-            i = 0
-            while i < n:
-                out[i] = 0.0
-                self._carry[i] = 0.0
-                i += 1
+            self._fill(out, n, 0.0)
+            self._fill(self._carry, n, 0.0)
             self._fresh = True
             return
         period = self._period

@@ -6,11 +6,25 @@ with ``K_P = kp I``, ``K_D = kd I`` acting on lengths in ``gain_length_unit_m`` 
 thesis' kp = 0.023 N/mm is 23 N/m). The scale is folded into the gains once.
 
 Requirement PD-1 (tests/flightsw/tick/test_control.py): equals the numpy twin.
+
+``update`` is on the hot path: see :mod:`flightsw.tick`, the hot-path rules.
 """
 
 from __future__ import annotations
 
+from flightsw.tick.record import offsets
+
 __all__ = ["PositionPD"]
+
+# Offsets in the slices the PD gets, bound from the record (a field missing from its
+# group fails at import): ``est`` is the pipeline's state slice of the "est" group, from
+# est_x on (so EST_STATE_X is 0, not est_x's 1); ``des`` the "des" group from des_x (its
+# start); ``force_out`` the "cmd" group from cmd_fx (its start).
+EST_STATE_X, EST_STATE_Y, EST_STATE_VX, EST_STATE_VY = offsets(
+    "est", "est_x", "est_y", "est_vx", "est_vy", start="est_x")
+DES_X, DES_Y, DES_VX, DES_VY = offsets("des", "des_x", "des_y", "des_vx", "des_vy",
+                                       start="des_x")
+CMD_FX, CMD_FY = offsets("cmd", "cmd_fx", "cmd_fy", start="cmd_fx")
 
 
 class PositionPD:
@@ -33,8 +47,8 @@ class PositionPD:
         """Nothing to initialise: the PD has no state."""
 
     def reset(self) -> None:
-        self._out[0] = 0.0
-        self._out[1] = 0.0
+        self._out[CMD_FX] = 0.0
+        self._out[CMD_FY] = 0.0
 
     def update(self, t: float) -> None:
         e = self._est
@@ -42,5 +56,7 @@ class PositionPD:
         kp = self._kp
         kd = self._kd
         o = self._out
-        o[0] = kp * (d[0] - e[0]) + kd * (d[3] - e[3])
-        o[1] = kp * (d[1] - e[1]) + kd * (d[4] - e[4])
+        o[CMD_FX] = (kp * (d[DES_X] - e[EST_STATE_X])
+                     + kd * (d[DES_VX] - e[EST_STATE_VX]))
+        o[CMD_FY] = (kp * (d[DES_Y] - e[EST_STATE_Y])
+                     + kd * (d[DES_VY] - e[EST_STATE_VY]))

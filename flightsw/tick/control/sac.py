@@ -34,17 +34,48 @@ and the trace of K_Ie.
 Requirements (tests/flightsw/tick/test_control.py): SAC-1 one step equals the numpy twin;
 SAC-2 with sigma > 0 and noisy poses K_I stays bounded, with sigma = 0 it grows
 (tests/hil/test_sigma.py).
+
+``update`` is on the hot path: see :mod:`flightsw.tick`, the hot-path rules.
 """
 
 from __future__ import annotations
 
-from flightsw.tick.record import GROUPS
+from flightsw.tick.kernels import fill
+from flightsw.tick.record import GROUPS, offsets
 
 __all__ = ["SAC"]
 
-# Offsets in the "sac" group of the record.
-_K = 8                     # K, row-major (2, 8): row x at 8..15, row y at 16..23
-_KIE_TRACE = 24
+# Offsets in the slices SAC gets, bound from the record (a field missing from its group
+# fails at import): ``est`` is the pipeline's state slice of the "est" group, from est_x
+# on (so EST_STATE_X is 0, not est_x's 1); ``des`` the "des" group from des_x (its
+# start); ``force_out`` the "cmd" group from cmd_fx (its start); ``sac_out`` the "sac"
+# group.
+EST_STATE_X, EST_STATE_Y, EST_STATE_VX, EST_STATE_VY = offsets(
+    "est", "est_x", "est_y", "est_vx", "est_vy", start="est_x")
+DES_X, DES_Y = offsets("des", "des_x", "des_y", start="des_x")
+CMD_FX, CMD_FY = offsets("cmd", "cmd_fx", "cmd_fy", start="cmd_fx")
+(SAC_XM_X, SAC_XM_Y, SAC_XM_VX, SAC_XM_VY, SAC_YM_X, SAC_YM_Y, SAC_EY_X, SAC_EY_Y,
+ SAC_KIE_TRACE) = offsets(
+    "sac", "sac_xm_x", "sac_xm_y", "sac_xm_vx", "sac_xm_vy", "sac_ym_x", "sac_ym_y",
+    "sac_ey_x", "sac_ey_y", "sac_kie_trace")
+# K = [K_e K_x K_u], row-major (2, 8), one row per force component, its columns in the
+# order of r = (e_y, x_m, u_m). The loop writes row x from SAC_KE_XX on and row y from
+# SAC_KE_YX on, and K_I (``_ki``) is laid out as this block: so the 16 fields must be
+# consecutive, in this order.
+_K_BLOCK = offsets(
+    "sac", "sac_ke_xx", "sac_ke_xy", "sac_kx_x_x", "sac_kx_x_y", "sac_kx_x_vx", "sac_kx_x_vy",
+    "sac_ku_xx", "sac_ku_xy",
+    "sac_ke_yx", "sac_ke_yy", "sac_kx_y_x", "sac_kx_y_y", "sac_kx_y_vx", "sac_kx_y_vy",
+    "sac_ku_yx", "sac_ku_yy")
+_N_K = len(_K_BLOCK)                 # 16
+SAC_KE_XX = _K_BLOCK[0]              # row x of K
+SAC_KE_YX = _K_BLOCK[_N_K // 2]      # row y of K
+if _K_BLOCK != tuple(range(SAC_KE_XX, SAC_KE_XX + _N_K)):
+    raise ImportError("flightsw.tick.control.sac: the record's K fields (sac_ke_xx .. "
+                      "sac_ku_yy) are not 16 consecutive fields in row-major order")
+# K_I's entries of the trace of K_Ie (row x column e_x, row y column e_y), K_I being laid
+# out as the K block: offsets in the block, from sac_ke_xx.
+_KI_E_XX, _KI_E_YY = offsets("sac", "sac_ke_xx", "sac_ke_yy", start="sac_ke_xx")
 _N_OUT = len(GROUPS["sac"])
 
 
@@ -80,21 +111,15 @@ class SAC:
         self._force = force_out
         self._out = sac_out
         self._r = [0.0] * 8
-        self._ki = [0.0] * 16       # K_I, row-major (2, 8)
+        self._ki = [0.0] * _N_K     # K_I, row-major (2, 8), as the record's K block
         self._xm = [0.0] * 4
         self._t_prev = 0.0
 
     def reset(self) -> None:
-        i = 0
-        while i < 16:
-            self._ki[i] = 0.0
-            i += 1
-        i = 0
-        while i < 25:
-            self._out[i] = 0.0
-            i += 1
-        self._force[0] = 0.0
-        self._force[1] = 0.0
+        fill(self._ki, _N_K, 0.0)
+        fill(self._out, _N_OUT, 0.0)
+        self._force[CMD_FX] = 0.0
+        self._force[CMD_FY] = 0.0
 
     def start(self, t0: float, x0: float, y0: float) -> None:
         """Begin at tick time ``t0`` with the plant at (x0, y0) m: x_m(0) = (x0, y0, 0, 0)."""
@@ -137,10 +162,10 @@ class SAC:
         x2 = xm[1]
         x3 = xm[2]
         x4 = xm[3]
-        u1 = d[0] * s
-        u2 = d[1] * s
-        ey1 = am * x1 + x3 - (e[0] + e[3]) * s
-        ey2 = am * x2 + x4 - (e[1] + e[4]) * s
+        u1 = d[DES_X] * s
+        u2 = d[DES_Y] * s
+        ey1 = am * x1 + x3 - (e[EST_STATE_X] + e[EST_STATE_VX]) * s
+        ey2 = am * x2 + x4 - (e[EST_STATE_Y] + e[EST_STATE_VY]) * s
         r[0] = ey1
         r[1] = ey2
         r[2] = x1
@@ -158,7 +183,7 @@ class SAC:
         f2 = ey2 * q
 
         # K_I r, telemetry of K(t) = K_P + K_I, and the Euler step of K_I.
-        out[_KIE_TRACE] = ki[0] + ki[9]     # trace of K_Ie(t), before the step
+        out[SAC_KIE_TRACE] = ki[_KI_E_XX] + ki[_KI_E_YY]   # trace of K_Ie(t), before the step
         sig = self._sig
         j = 0
         while j < 8:
@@ -172,8 +197,8 @@ class SAC:
             f1 = f1 + kij * rj
             f2 = f2 + kyj * rj
             gpr = gp[j] * rj
-            out[_K + j] = ey1 * gpr + kij          # row x of K
-            out[_K + 8 + j] = ey2 * gpr + kyj      # row y of K
+            out[SAC_KE_XX + j] = ey1 * gpr + kij   # row x of K
+            out[SAC_KE_YX + j] = ey2 * gpr + kyj   # row y of K
             gir = dt * gi[j] * rj
             dj = decay[j]
             ki[j] = kij * dj + ey1 * gir
@@ -189,13 +214,13 @@ class SAC:
         xm[3] = x4 + dt * (wn2 * (u2 - x2) - c * x4)
 
         unit = self._unit
-        self._force[0] = f1
-        self._force[1] = f2
-        out[0] = x1 * unit
-        out[1] = x2 * unit
-        out[2] = x3 * unit
-        out[3] = x4 * unit
-        out[4] = (am * x1 + x3) * unit
-        out[5] = (am * x2 + x4) * unit
-        out[6] = ey1 * unit
-        out[7] = ey2 * unit
+        self._force[CMD_FX] = f1
+        self._force[CMD_FY] = f2
+        out[SAC_XM_X] = x1 * unit
+        out[SAC_XM_Y] = x2 * unit
+        out[SAC_XM_VX] = x3 * unit
+        out[SAC_XM_VY] = x4 * unit
+        out[SAC_YM_X] = (am * x1 + x3) * unit
+        out[SAC_YM_Y] = (am * x2 + x4) * unit
+        out[SAC_EY_X] = ey1 * unit
+        out[SAC_EY_Y] = ey2 * unit

@@ -77,11 +77,8 @@ def test_a_build_whose_valves_stay_open_in_safe_fails(tmp_path):
     valves = site / "flightsw" / "tick" / "valves.py"
     text = valves.read_text()
     zero = """        if not self.enabled:
-            i = 0
-            while i < n:
-                out[i] = 0.0
-                self._carry[i] = 0.0
-                i += 1
+            self._fill(out, n, 0.0)
+            self._fill(self._carry, n, 0.0)
             self._fresh = True
             return"""
     assert zero in text

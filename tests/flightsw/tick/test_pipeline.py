@@ -141,3 +141,32 @@ def test_interface_document_lists_every_record_field_in_order():
     assert documented == [f.name for f in FIELDS]
     offsets = [int(r[1]) for r in rows if r[1].strip().isdigit()]
     assert offsets == list(range(len(FIELDS)))
+
+
+def test_offsets_are_named_from_the_record_and_checked():
+    from flightsw.tick.record import offsets
+
+    assert offsets("est", "est_x", "pose_invalid") == (1, 10)
+    # within a slice that starts inside its group (the controllers' est, from est_x)
+    assert offsets("est", "est_x", "est_theta", "est_omega", start="est_x") == (0, 2, 5)
+    with pytest.raises(KeyError, match="est_z: not in the record's 'est' group"):
+        offsets("est", "est_x", "est_z")
+    with pytest.raises(KeyError, match="des_x: not in the record's 'est' group"):
+        offsets("est", "est_x", start="des_x")
+    with pytest.raises(KeyError, match="est_valid: before 'est_x'"):
+        offsets("est", "est_valid", start="est_x")
+
+
+def test_a_group_of_the_pipeline_is_a_view_of_its_record(cfg):
+    from flightsw.tick.record import offsets
+
+    p = Pipeline(cfg, LockstepPoses(), controller="pd")
+    loop = p.group("loop")
+    i = p.layout.index
+    assert len(loop) == len(GROUPS["loop"])
+    (slips,) = offsets("loop", "slips")
+    loop[slips] = 7.0
+    assert p.values[i["slips"]] == 7.0
+    p.tick(0.25)
+    assert p.group("time")[0] == 0.25 == p.values[i["t"]]
+    assert len(p.group("valve")) == p.thruster_layout.n
