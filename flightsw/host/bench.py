@@ -31,7 +31,7 @@ import numpy as np
 from flightsw.host.allocprobe import AllocProbe, excess_bytes
 from flightsw.config import FlightConfig
 from flightsw.tick.pipeline import Pipeline
-from flightsw.tick.ports import LockstepPoses
+from flightsw.tick.ports import ActuatorBase, LockstepPoses, PoseSourceBase
 from flightsw.host.rt import gc_paused
 
 __all__ = ["run_bench", "format_bench"]
@@ -243,7 +243,7 @@ def format_loop_bench(r: dict) -> str:
 # flightsw bench --watchdog: how long a stuck tick keeps the valves open
 
 
-class _StuckPoses:
+class _StuckPoses(PoseSourceBase):
     """A pose source that hovers at the start point and gets stuck in its ``stuck_at``-th
     poll: in pure Python ("loop", as the old estimator was in an unwrap loop) or in a
     blocking system call ("syscall")."""
@@ -276,7 +276,7 @@ class _StuckPoses:
         out[6] = 1.0
 
 
-class _TimedValves:
+class _TimedValves(ActuatorBase):
     """An actuator that notes when it was closed (the first time)."""
 
     def __init__(self):

@@ -248,12 +248,9 @@ class Flight:
             self._step("telemetry", self.telemetry.close)
             # (a full disk: the log kept what fitted and counted the rest; say so)
             self.cleanup_errors.extend(f"telemetry: {e}" for e in self.telemetry.errors)
-            kernel_drops = getattr(self.poses, "kernel_drops", None)
-            if kernel_drops is not None:
-                self._step("pose source", self._read_kernel_drops, kernel_drops)
-            close = getattr(self.poses, "close", None)
-            if close is not None:
-                self._step("pose source", close)
+            # (every port has these: flightsw.tick.ports, checked by the pipeline)
+            self._step("pose source", self._read_kernel_drops, self.poses.kernel_drops)
+            self._step("pose source", self.poses.close)
             if self.lockstep:
                 self._step("clock", self.clock.close)
             if self.realtime:
@@ -294,10 +291,9 @@ class Flight:
             "live_frames": int(self.telemetry.live.sent) if self.telemetry.live else 0,
             "actuator": {"sent": int(self.actuator.counters[0]),
                          "dropped": int(self.actuator.counters[1]),
-                         "errors": int(self.actuator.counters[2])}
-            if hasattr(self.actuator, "counters") else None,
+                         "errors": int(self.actuator.counters[2])},
             "realtime": rt_summary(self.rt_steps),
-            "pose_filtering": getattr(self.poses, "filtering", None),
+            "pose_filtering": self.poses.filtering,
             "pose_kernel_drops": self.pose_kernel_drops,
             "clock": "lockstep" if self.lockstep else type(self.clock).__name__,
             "watchdog": self.watchdog.summary(),

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import time
 
+from flightsw.tick.ports import ClockBase
+
 __all__ = ["MonotonicClock", "VirtualClock", "ClockError", "LockstepClock"]
 
 _MAX_DROPS = 1024      # repeated (earlier) poses a lockstep wait takes off at most
@@ -25,7 +27,7 @@ class ClockError(ValueError):
     """A virtual clock was asked to go backwards."""
 
 
-class MonotonicClock:
+class MonotonicClock(ClockBase):
     """CLOCK_MONOTONIC for deadlines, CLOCK_REALTIME for capture times.
 
     ``sleep_until`` sleeps for ``deadline - now()``: Python (3.11+) sleeps with
@@ -35,9 +37,17 @@ class MonotonicClock:
     """
 
     def __init__(self):
+        # The clock functions themselves, bound per instance (one call less a tick);
+        # the methods below are what the class says it has (the Clock port).
         self.now = time.monotonic
         self.capture_time = time.time
         self._sleep = time.sleep
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def capture_time(self) -> float:
+        return time.time()
 
     def sleep_until(self, deadline: float) -> None:
         remaining = deadline - self.now()
@@ -45,7 +55,7 @@ class MonotonicClock:
             self._sleep(remaining)
 
 
-class VirtualClock:
+class VirtualClock(ClockBase):
     """A clock that moves only when slept on or advanced, and never backwards (as
     trio's MockClock). Sleeping jumps straight to the deadline."""
 
@@ -74,7 +84,7 @@ class VirtualClock:
         self._t = float(t)
 
 
-class LockstepClock:
+class LockstepClock(ClockBase):
     """Simulated time from the simulator's pose packets (PX4-style lockstep).
 
     The simulator sends one pose per tick, stamped with its simulated time, and steps

@@ -81,6 +81,7 @@ import struct
 import termios
 
 from flightsw.config import JUMP_SLACK_M, JUMP_SLACK_RAD, PoseConfig, PoseLimits, parse_allow
+from flightsw.tick.ports import PoseSourceBase
 from flightsw.tick.record import GROUPS
 from flightsw.wire import POSE_FLAG_TRACKED, POSE_MAGIC, POSE_SIZE, POSE_VERSION
 
@@ -190,7 +191,7 @@ def _kernel_drops(sock: socket.socket) -> int | None:
     return struct.unpack("9I", info)[_SK_MEMINFO_DROPS]
 
 
-class UdpPoseSource:
+class UdpPoseSource(PoseSourceBase):
     """The PoseSource of the platform (see flightsw.tick.ports).
 
     ``cfg``: the [pose] section. ``capture_time``: a callable giving now on the time

@@ -42,6 +42,7 @@ import msgpack
 import numpy as np
 
 from flightsw.io.posein import REJECT_FIELDS
+from flightsw.tick.ports import TelemetrySinkBase
 from flightsw.tick.record import RecordLayout
 from flightsw.wire import (BLOCK_HEADER, BLOCK_MAGIC, END_MAGIC, END_RECORD, F32_MAX, LIVE_FIELDS,
                    LOG_MAGIC, LOG_MAX_BLOCK_RECORDS, LOG_VERSION, LiveFrame)
@@ -67,7 +68,7 @@ _F32_MAX = F32_MAX
 _F32_MIN = -F32_MAX        # made once: negating in the loop would make a float per value
 
 
-class LiveStream:
+class LiveStream(TelemetrySinkBase):
     """The decimated live stream. ``write(record)`` every tick."""
 
     def __init__(self, layout: RecordLayout, host: str, port: int, rate_hz: float,
@@ -612,7 +613,7 @@ def read_log(path: str | Path) -> LogData:
     return read_log_bytes(Path(path).read_bytes(), str(path))
 
 
-class Telemetry:
+class Telemetry(TelemetrySinkBase):
     """The TelemetrySink of the platform: the live stream and the log, either may be
     None. ``errors``: what went wrong closing them (strings), filled by close()."""
 

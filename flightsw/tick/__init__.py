@@ -49,12 +49,13 @@ byte) and by the numpy twins of each kernel in the stage tests.
 
 from flightsw.tick.allocation import LayoutError, ThrusterAllocator, ThrusterLayout
 from flightsw.tick.pipeline import Pipeline
-from flightsw.tick.ports import (Actuator, Clock, LockstepPoses, NullActuator, NullTelemetry,
-                                 PoseSource, TelemetrySink)
+from flightsw.tick.ports import (Actuator, ActuatorBase, Clock, ClockBase, LockstepPoses,
+                                 NullActuator, NullTelemetry, PoseSource, PoseSourceBase,
+                                 TelemetrySink, TelemetrySinkBase)
 from flightsw.tick.record import FIELDS, GROUPS, Field, RecordLayout, offsets
 from flightsw.tick.safety import Fault, SafetyMonitor, State
 
 __all__ = ["Pipeline", "RecordLayout", "Field", "FIELDS", "GROUPS", "offsets", "Fault",
            "State", "SafetyMonitor", "ThrusterLayout", "ThrusterAllocator", "LayoutError",
-           "PoseSource", "Actuator", "TelemetrySink", "Clock", "LockstepPoses",
-           "NullActuator", "NullTelemetry"]
+           "PoseSource", "Actuator", "TelemetrySink", "Clock", "PoseSourceBase", "ActuatorBase",
+           "TelemetrySinkBase", "ClockBase", "LockstepPoses", "NullActuator", "NullTelemetry"]

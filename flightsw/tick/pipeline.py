@@ -19,7 +19,7 @@ One tick, at tick time ``t`` (s since the run started):
 Until the first valid pose of a run, only clock, pose, estimate, monitor, valves,
 actuate and telemetry run, and the duties stay zero. The safety monitor opens and
 closes the valves (:attr:`Pipeline.valve_command` ``.enabled``); without one
-(in-process simulation) they stay open. The first valid pose starts the run: the guidance takes
+(benchmark, selftest) they stay open. The first valid pose starts the run: the guidance takes
 its bearing, SAC starts its ideal model there.
 
 Every stage reads and writes memoryview slices of one tick record
@@ -47,7 +47,8 @@ from flightsw.tick.control.pd import PositionPD
 from flightsw.tick.control.sac import SAC
 from flightsw.tick.estimator import Estimator
 from flightsw.tick.guidance import CircleGuidance
-from flightsw.tick.ports import NullActuator, NullTelemetry
+from flightsw.tick.ports import (Actuator, NullActuator, NullTelemetry, PoseSource, TelemetrySink,
+                                 require)
 from flightsw.tick.record import RecordLayout, offsets
 from flightsw.tick.valves import ValveCommand
 
@@ -135,12 +136,13 @@ class Pipeline:
         first_valve = self.layout.index["valve_0"]
         self.valves = mv[first_valve:first_valve + n + 1]   # n valves, then the air bearing
 
-        self._poses = poses
-        attach = getattr(poses, "attach", None)
-        if attach is not None:          # a source that counts its rejections
-            attach(g(mv, "rx"))
-        self._actuator = actuator if actuator is not None else NullActuator()
-        self._telemetry = telemetry if telemetry is not None else NullTelemetry()
+        # Ports checked against their protocols here (flightsw.tick.ports), once.
+        self._poses = require(poses, PoseSource, "Pipeline: poses")
+        poses.attach(g(mv, "rx"))       # a source that counts its rejections counts here
+        self._actuator = (require(actuator, Actuator, "Pipeline: actuator")
+                          if actuator is not None else NullActuator())
+        self._telemetry = (require(telemetry, TelemetrySink, "Pipeline: telemetry")
+                           if telemetry is not None else NullTelemetry())
 
         unit = cfg.control.gain_length_unit_m
         which = controller or cfg.control.position
@@ -206,9 +208,7 @@ class Pipeline:
         """Prepare a new run: zero the record, forget the last pose."""
         v = self.values
         v[:] = 0.0
-        reset = getattr(self._poses, "reset", None)
-        if reset is not None:
-            reset()
+        self._poses.reset()
         self.estimator.reset()
         self.guidance.reset()
         self.position.reset()

@@ -6,27 +6,39 @@ tick:
 1. the plant's pose at ``t_k`` (x, y, theta only, theta wrapped into (-pi, pi] as a
    motion-capture system sends it, plus the scenario's noise) goes to the pipeline as
    a pose packet would: sequence number ``k + 1``, capture time ``t_k``;
-2. the pipeline runs one tick (``Pipeline.tick(t_k)``), exactly the code that flies;
-3. its duty cycles command the valve model, and the plant steps to ``t_{k+1}``.
+2. the pipeline runs one tick (``Pipeline.tick(t_k)``), exactly the code that flies,
+   with its safety monitor (flightsw.tick.safety) in place, as on every host;
+3. what its valves stage commands (the record's ``valve_<i>``, then the air bearing)
+   goes through its actuator port, :class:`PlantValves`, to the valve model and the
+   plant (as ``hil serve`` applies a valve frame), and the plant steps to ``t_{k+1}``.
+   A fault closes the valves (and lands the platform unless
+   ``safety.air_bearing_in_safe``) in the tick it is raised, here as in flight.
+
+The valve model is ideal (thrust = duty x F_max, the thesis' simulations), so the
+valves stage runs as ``hil bench-run`` runs it for ideal valves
+(hil.bench.wire.bench_config): PWM at the loop rate, no minimum on-time
+(:func:`ideal_valves_config`); it then passes allocation's duties on tick by tick.
 
 This is PX4's lockstep: the simulator steps only after the flight code has answered.
 Time series go into arrays allocated before the run; the cyclic GC is off during it.
 
 Requirements (tests/hil/test_runner.py): RUN-1 deterministic (same inputs, identical
 arrays); RUN-2 the flight code receives only x, y, theta; RUN-3 gc does not run
-during a run.
+during a run; RUN-4 the plant receives exactly what the valves stage commands, and a
+fault closes the valves.
 """
 
 from __future__ import annotations
 
+import array
 import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from flightsw.config import FlightConfig
-from flightsw.tick import Pipeline
+from flightsw.config import FlightConfig, with_overrides
+from flightsw.tick import ActuatorBase, Fault, Pipeline, SafetyMonitor, State
 from flightsw.tick import LockstepPoses
 from flightsw.host import gc_paused
 
@@ -35,7 +47,8 @@ from hil.model.plant import Perturbation, Plant
 from hil.model.scenario import PoseNoise, Scenario
 from hil.model.valves import IdealValves
 
-__all__ = ["RunResult", "run_scenario", "TRUE_STATE_NAMES", "make_plant"]
+__all__ = ["RunResult", "run_scenario", "TRUE_STATE_NAMES", "make_plant", "PlantValves",
+           "ideal_valves_config"]
 
 TRUE_STATE_NAMES = ("x", "y", "theta", "vx", "vy", "omega")
 _TWO_PI = 2.0 * math.pi
@@ -58,6 +71,9 @@ class RunResult:
         error_m: (N,) tracking error R_e, eq. (4.4), of the true position, m
         metrics: transient and steady-state statistics of error_m
         wall_s: wall-clock time of the loop, s
+        info: ``impulse_ns`` (the nozzles' total impulse, N s), ``state`` and
+              ``faults`` (the safety monitor's at the end: "running" unless a fault
+              ended the run; fault names), ``t_safe`` (tick time of SAFE, or None)
     """
 
     scenario: Scenario
@@ -100,6 +116,42 @@ def make_plant(cfg: FlightConfig, scenario: Scenario, valves, substeps: int = 1)
     return plant
 
 
+class PlantValves(ActuatorBase):
+    """The in-process host's actuator port: the plant's end of the valves.
+
+    ``write(command)`` (the pipeline's actuate stage, every tick: the valves stage's n
+    duties in %, then the air bearing) commands ``model`` at :attr:`t` and floats or
+    lands ``plant``; ``close()`` closes every valve and lands it. ``counters``:
+    commands taken, 0, 0.
+    """
+
+    def __init__(self, model, plant: Plant, n: int):
+        self._command = model.command
+        self._close = model.close
+        self._plant = plant
+        self._n = n
+        self.t = 0.0                 # tick time of the next command, set by the host
+        self.counters = array.array("d", bytes(24))
+
+    def write(self, command) -> None:
+        self._command(self.t, command)
+        self._plant.floating = command[self._n] >= 0.5
+        c = self.counters
+        c[0] = c[0] + 1.0
+
+    def close(self) -> None:
+        self._close()
+        self._plant.floating = False
+
+
+def ideal_valves_config(cfg: FlightConfig) -> FlightConfig:
+    """``cfg`` with the valves stage set for ideal valves, as ``hil bench-run`` sets it:
+    PWM at the loop rate, no minimum on-time (the duties then go on tick by tick,
+    clamped to [0, duty_max])."""
+    return with_overrides(cfg, **{"actuator.pwm_hz": cfg.loop.rate_hz,
+                                  "actuator.min_on_time_s": 0.0})
+
+
 def _noise(noise: PoseNoise | None, n: int) -> tuple[list, list, list]:
     if noise is None:
         z = [0.0] * n
@@ -117,18 +169,26 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     """Fly ``scenario`` with ``cfg`` (``controller`` overrides ``control.position``).
 
     ``pose_noise`` overrides the scenario's pose noise; ``substeps`` splits each plant
-    step; ``valves`` names the valve model (only "ideal" here).
+    step; ``valves`` names the valve model (only "ideal" here; the valves stage is set
+    for it, :func:`ideal_valves_config`). The run lasts ``duration_s`` (default: the
+    scenario's) unless a fault ends it in SAFE first; the ticks after that still run
+    (valves closed), as the plant goes on.
     """
     if valves != "ideal":
         raise ValueError(f"run_scenario: valves: expected 'ideal', got {valves!r}")
+    cfg = ideal_valves_config(cfg)
     dt = cfg.period_s
     duration = duration_s if duration_s is not None else scenario.duration(cfg)
     n = int(round(duration / dt))
     poses = LockstepPoses()
-    pipe = Pipeline(cfg, poses, controller=controller)
     max_thrust = [nz.max_thrust_n * scenario.thrust_scale for nz in cfg.thrusters.nozzle]
     model = IdealValves(max_thrust)
     plant = make_plant(cfg, scenario, model, substeps)
+    actuator = PlantValves(model, plant, len(max_thrust))
+    pipe = Pipeline(cfg, poses, actuator, controller=controller)
+    # The run's length is the loop's (n ticks): the monitor watches for faults only.
+    monitor = SafetyMonitor(cfg, pipe, None)
+    pipe.set_monitor(monitor)
     nx, ny, nth = _noise(pose_noise if pose_noise is not None else scenario.pose_noise, n)
 
     width = pipe.layout.size
@@ -141,10 +201,8 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     state_np = plant.state_np
     force_np = np.frombuffer(plant.force, dtype=np.float64)
     values = pipe.values
-    duties = pipe.duties
     put = poses.put
     tick = pipe.tick
-    command = model.command
     step = plant.step
     remainder = math.remainder
 
@@ -154,22 +212,25 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
             t = k * dt
             put(k + 1, t, state[0] + nx[k], state[1] + ny[k],
                 remainder(state[2] + nth[k], _TWO_PI))
-            tick(t)
+            actuator.t = t
+            tick(t)                  # its actuate stage commands the valve model
             true[k] = state_np
             record[k] = values
-            command(t, duties)
             step(t, dt)
             force[k] = force_np
     wall = time.perf_counter() - t0
+    actuator.close()                 # every way out of a run, as on every host
 
     c = cfg.guidance.center_m
     err = tracking_error(true[:, 0], true[:, 1], c, cfg.guidance.radius_m)
-    # The nozzles' total impulse (N s): what the valve model was commanded, at the
-    # true thrust; the air a run costs.
-    first = pipe.layout.index["duty_0"]
+    # The nozzles' total impulse (N s): what the valve model was commanded (the valves
+    # stage's command), at the true thrust; the air a run costs.
+    first = pipe.layout.index["valve_0"]
     impulse = float((record[:, first:first + len(max_thrust)] @ np.asarray(max_thrust))
                     .sum() * dt / 100.0)
+    info = {"impulse_ns": impulse, "state": State(monitor.state).name.lower(),
+            "faults": Fault.names(monitor.faults), "t_safe": monitor.t_safe}
     return RunResult(scenario=scenario, controller=pipe.controller, dt=dt, t=t_arr,
                      true=true, force=force, record=record, names=pipe.layout.names,
                      error_m=err, metrics=tracking_metrics(t_arr, err), wall_s=wall,
-                     info={"impulse_ns": impulse})
+                     info=info)

@@ -1,4 +1,4 @@
-"""RUN-1..2: the in-process lockstep runner."""
+"""RUN-1, RUN-2, RUN-4: the in-process lockstep runner."""
 
 from __future__ import annotations
 
@@ -71,3 +71,101 @@ def test_result_columns(short):
 def test_unknown_valve_model(cfg):
     with pytest.raises(ValueError, match=r"^run_scenario: valves: expected 'ideal', got 'pwm'$"):
         run_scenario(cfg, builtin_scenarios()["nominal"], "pd", duration_s=1.0, valves="pwm")
+
+
+# RUN-4: the in-process host flies what the valves stage commands, with the safety
+# monitor in place (as flightsw run and hil serve do).
+
+def _recorded_commands(monkeypatch):
+    """What the plant's valve model is commanded, tick by tick: (t, n duties)."""
+    import hil.lockstep.runner as runner
+
+    got = []
+
+    class Recording(runner.IdealValves):
+        def command(self, t, duties):
+            got.append([t, *duties[:self.n]])
+            super().command(t, duties)
+
+    monkeypatch.setattr(runner, "IdealValves", Recording)
+    return got
+
+
+def _cols(r, first, n):
+    i = r.names.index(first)
+    return r.record[:, i:i + n]
+
+
+def test_the_plant_gets_exactly_the_valves_stage_command(cfg, monkeypatch):
+    got = _recorded_commands(monkeypatch)
+    r = run_scenario(cfg, builtin_scenarios()["perturbation"], "sac", duration_s=6.0)
+    n = len(cfg.thrusters.nozzle)
+    cmd = np.array(got)
+    assert cmd.shape == (len(r.t), n + 1)                 # one command a tick
+    np.testing.assert_array_equal(cmd[:, 0], r.t)
+    valves = _cols(r, "valve_0", n)
+    np.testing.assert_array_equal(cmd[:, 1:], valves)     # the record's valve_<i>, exactly
+    assert np.all(r.column("air_bearing") == 1.0)
+    assert r.info["state"] == "running" and r.info["faults"] == [] and r.info["t_safe"] is None
+    # ideal valves: the valves stage runs at the loop rate without a minimum on-time,
+    # so it passes allocation's duties on (to the last bits of a float)
+    duties = _cols(r, "duty_0", n)
+    assert valves.max() > 50.0
+    np.testing.assert_allclose(valves, duties, rtol=0.0, atol=1e-12)
+    first = r.names.index("valve_0")
+    max_thrust = np.array([nz.max_thrust_n for nz in cfg.thrusters.nozzle])
+    assert r.info["impulse_ns"] == pytest.approx(
+        float((r.record[:, first:first + n] @ max_thrust).sum() * r.dt / 100.0))
+
+
+def _closed_from(r, got, k_safe, n):
+    """From tick ``k_safe`` on: SAFE in the record, every valve commanded shut (the
+    plant's model and the record agree), though allocation still asks for thrust; the
+    air bearing off (safety.air_bearing_in_safe is false): the platform has landed."""
+    cmd = np.array(got)[:, 1:]
+    assert np.all(r.column("state")[:k_safe] != 3.0) and np.all(r.column("state")[k_safe:] == 3.0)
+    assert np.all(cmd[k_safe:] == 0.0) and np.all(_cols(r, "valve_0", n)[k_safe:] == 0.0)
+    assert np.any(cmd[:k_safe] > 0.0)
+    assert np.all(r.column("air_bearing")[k_safe:] == 0.0)
+    assert np.all(r.true[k_safe + 1:, 3:] == 0.0)
+
+
+def test_a_geofence_breach_closes_the_valves_in_process(cfg, monkeypatch):
+    """Flying out towards the x = 0 edge of the table: SAFE when the estimate is
+    within safety.geofence_margin_m (0.2 m) of it, every valve shut in that tick."""
+    from hil.model.scenario import Scenario
+
+    got = _recorded_commands(monkeypatch)
+    edge = Scenario(name="edge", initial_position_m=(0.35, 1.206), initial_attitude_deg=90.0,
+                    initial_velocity_mps=(-0.3, 0.0))
+    r = run_scenario(cfg, edge, "pd", duration_s=3.0)
+    assert r.info["state"] == "safe" and r.info["faults"] == ["geofence"]
+    k = int(round(r.info["t_safe"] / r.dt))
+    x = r.column("est_x")
+    assert x[k - 1] >= cfg.safety.geofence_margin_m > x[k]
+    n = len(cfg.thrusters.nozzle)
+    assert np.any(_cols(r, "duty_0", n)[k:] > 0.0)         # allocation still asks
+    _closed_from(r, got, k, n)
+
+
+def test_a_nan_pose_storm_closes_the_valves_in_process(cfg, monkeypatch):
+    """From 2 s on every pose is NaN: each is refused (pose_invalid), and pose.timeout_s
+    (0.1 s) after the last accepted one the run is SAFE, every valve shut."""
+    import hil.lockstep.runner as runner
+
+    got = _recorded_commands(monkeypatch)
+    real = runner._noise
+
+    def storm(noise, n):
+        nx, ny, nth = real(noise, n)
+        nx = list(nx)
+        nx[1000:] = [math.nan] * (n - 1000)
+        return nx, ny, nth
+
+    monkeypatch.setattr(runner, "_noise", storm)
+    r = run_scenario(cfg, builtin_scenarios()["nominal"], "pd", duration_s=4.0)
+    assert r.info["state"] == "safe" and r.info["faults"] == ["pose_timeout"]
+    assert r.info["t_safe"] == pytest.approx(1.998 + cfg.pose.timeout_s + r.dt, abs=1e-9)
+    assert r.last("pose_invalid") > 0 and r.column("pose_accepted")[999] == r.last("pose_accepted")
+    k = int(round(r.info["t_safe"] / r.dt))
+    _closed_from(r, got, k, len(cfg.thrusters.nozzle))

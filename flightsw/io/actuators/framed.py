@@ -8,12 +8,13 @@ import array
 import math
 import threading
 
+from flightsw.tick.ports import ActuatorBase
 from flightsw.wire import FrameWriter
 
 __all__ = ["FramedValves"]
 
 
-class FramedValves:
+class FramedValves(ActuatorBase):
     """Subclasses send ``self._frame`` (a FrameWriter) in ``_send(command)``.
 
     ``counters``: frames sent, dropped (the transport was full), errors.

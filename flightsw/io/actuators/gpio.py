@@ -24,10 +24,12 @@ from __future__ import annotations
 import array
 import threading
 
+from flightsw.tick.ports import ActuatorBase
+
 __all__ = ["GpioValves"]
 
 
-class GpioValves:
+class GpioValves(ActuatorBase):
     def __init__(self, cfg, n: int):
         import RPi.GPIO as GPIO   # rpi-lgpio: only on a Pi (or with a stand-in lgpio)
 

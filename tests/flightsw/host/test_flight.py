@@ -19,11 +19,12 @@ import pytest
 import flightsw.io.telemetry as tel
 from flightsw.io.clock import VirtualClock
 from flightsw.host.flight import Flight
+from flightsw.tick.ports import ActuatorBase, PoseSourceBase
 from flightsw.tick.record import RecordLayout
 from flightsw.io.telemetry import read_log
 
 
-class Valves:
+class Valves(ActuatorBase):
     def __init__(self, log, fail=False):
         self.log = log
         self.fail = fail
@@ -39,7 +40,7 @@ class Valves:
             raise OSError(errno.EIO, "the board went away")
 
 
-class Poses:
+class Poses(PoseSourceBase):
     """Hovers 30 mm outside the circle's start point, one pose a tick."""
 
     def __init__(self, clock, log, fail=False, nan_after=None):

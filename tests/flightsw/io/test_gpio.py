@@ -33,6 +33,7 @@ from flightsw.io.actuators import make_actuator
 from flightsw.io.clock import VirtualClock
 from flightsw.config import with_overrides
 from flightsw.host.flight import Flight
+from flightsw.tick.ports import PoseSourceBase
 from flightsw.tick.safety import State
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))   # tests/, for gpio_kit
@@ -345,7 +346,7 @@ def test_close_twice_is_harmless_and_write_after_close_does_nothing(lgpio, gpio_
 # Ways out of a run: Flight on a VirtualClock, the real GpioValves made by Flight
 
 
-class ScriptedPoses:
+class ScriptedPoses(PoseSourceBase):
     """Poses of the platform at (x, y) + (vx, vy) t, theta pi/2, one fresh pose per
     poll, stamped with the virtual clock. ``until``: none after that time;
     ``none``: never any; ``on_poll(n)``: called at the n-th poll (1, 2, ...), before

@@ -20,7 +20,7 @@ import pytest
 
 from flightsw.host.allocprobe import AllocProbe
 from flightsw.tick.pipeline import Pipeline
-from flightsw.tick.ports import LockstepPoses
+from flightsw.tick.ports import LockstepPoses, PoseSourceBase
 from flightsw.host.rt import gc_paused
 
 N = 10_000
@@ -40,7 +40,7 @@ def _poses(n):
     return ts, xs, ys, ths
 
 
-class ReplayPoses:
+class ReplayPoses(PoseSourceBase):
     """A pose source that replays prepared poses, one per poll, allocating nothing:
     rows are ``array('d')`` made beforehand and walked with one iterator."""
 
