@@ -1,4 +1,5 @@
-"""RUN-1, RUN-2, RUN-4: the in-process lockstep runner."""
+"""RUN-1, RUN-2, RUN-4: the in-process lockstep runner. (RUN-3, no GC during a run, is in
+tests/flightsw/tick/test_hot_path.py, with the tick's own GC tests.)"""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ def short(cfg):
 
 
 def test_deterministic(cfg, short):
+    """RUN-1: the same inputs give identical arrays; another noise seed does not."""
     again = run_scenario(cfg, builtin_scenarios()["perturbation"], "sac", duration_s=8.0,
                          pose_noise=PoseNoise(position_m=(1e-4, 1e-4), attitude_rad=1e-3, seed=3))
     assert np.array_equal(short.record, again.record)
@@ -29,8 +31,8 @@ def test_deterministic(cfg, short):
 
 
 def test_flight_code_gets_only_the_pose(cfg, short):
-    """The pose fields are the true x, y, theta (+ noise, theta wrapped); the rates the
-    flight code uses are its own estimates."""
+    """RUN-2: the pose fields are the true x, y, theta (+ noise, theta wrapped); the
+    rates the flight code uses are its own estimates."""
     r = short
     n = len(r.t)
     assert r.column("pose_seq")[-1] == n
