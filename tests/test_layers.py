@@ -4,6 +4,7 @@ runs it again on a copy with one forbidden import added, which it must refuse.""
 
 from __future__ import annotations
 
+import ast
 import os
 import shutil
 import subprocess
@@ -71,3 +72,56 @@ def test_a_forbidden_import_is_refused(tmp_path, module, line, contracts):
     assert r.returncode != 0, r.stdout
     broken = {ln[:-len(" BROKEN")] for ln in r.stdout.splitlines() if ln.endswith(" BROKEN")}
     assert broken == contracts, r.stdout
+
+
+# What import-linter cannot see: an import by name at run time, and the standard
+# library (it checks only imports between the project's own packages).
+
+# The one import by name the project makes: the selftest imports every module of the
+# release it checks.
+DYNAMIC_ALLOWED = {("flightsw/service/selftest.py", "importlib.import_module")}
+# What the tick may take from the standard library: computation only (no sockets,
+# files, clocks, threads, processes or signals).
+TICK_STDLIB = {"__future__", "array", "dataclasses", "enum", "itertools", "math", "typing"}
+
+
+def _imports(path: Path):
+    tree = ast.parse(path.read_text(), str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                yield node.lineno, a.name
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            yield node.lineno, node.module
+
+
+def test_no_import_by_name_outside_the_selftest():
+    found = set()
+    for pkg in ("flightsw", "hil", "ground"):
+        for path in sorted((REPO / pkg).rglob("*.py")):
+            tree = ast.parse(path.read_text(), str(path))
+            rel = str(path.relative_to(REPO))
+            for node in ast.walk(tree):
+                if isinstance(node, ast.Call):
+                    f = node.func
+                    name = (f.id if isinstance(f, ast.Name) else
+                            f"{getattr(f.value, 'id', '?')}.{f.attr}"
+                            if isinstance(f, ast.Attribute) else "")
+                    if name in ("__import__", "importlib.import_module",
+                                "importlib.__import__", "import_module"):
+                        found.add((rel, name))
+                if isinstance(node, ast.Name) and node.id == "TYPE_CHECKING":
+                    found.add((rel, "TYPE_CHECKING"))   # (would hide an import)
+    assert found == DYNAMIC_ALLOWED
+
+
+def test_the_tick_uses_no_io_from_the_standard_library():
+    bad = []
+    for path in sorted((REPO / "flightsw" / "tick").rglob("*.py")):
+        for line, mod in _imports(path):
+            top = mod.split(".")[0]
+            if top in ("flightsw", "numpy"):
+                continue
+            if top not in TICK_STDLIB:
+                bad.append(f"{path.relative_to(REPO)}:{line} imports {mod}")
+    assert not bad, "; ".join(bad)

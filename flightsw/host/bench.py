@@ -29,6 +29,8 @@ import time
 import numpy as np
 
 from flightsw.host.allocprobe import AllocProbe, excess_bytes
+from flightsw.tick.ports import (POSE_FRESH, POSE_QUALITY, POSE_SEQ, POSE_THETA, POSE_TIME,
+                                 POSE_X, POSE_Y)
 from flightsw.config import FlightConfig
 from flightsw.tick.pipeline import Pipeline
 from flightsw.tick.ports import ActuatorBase, LockstepPoses, PoseSourceBase
@@ -267,13 +269,13 @@ class _StuckPoses(PoseSourceBase):
                     x = x - 2.0 * math.pi
             else:
                 time.sleep(3600.0)
-        out[0] = 1.0
-        out[1] = float(self.k)
-        out[2] = self.k * 0.002
-        out[3] = self._x
-        out[4] = self._y
-        out[5] = math.pi / 2
-        out[6] = 1.0
+        out[POSE_FRESH] = 1.0
+        out[POSE_SEQ] = float(self.k)
+        out[POSE_TIME] = self.k * 0.002
+        out[POSE_X] = self._x
+        out[POSE_Y] = self._y
+        out[POSE_THETA] = math.pi / 2
+        out[POSE_QUALITY] = 1.0
 
 
 class _TimedValves(ActuatorBase):

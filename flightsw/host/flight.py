@@ -58,6 +58,7 @@ __all__ = ["Flight", "new_run_id"]
 
 # The loop's statistics, written into the record's "loop" group before every tick
 # (offsets bound from the record: a field missing from the group fails at import).
+(RECORD_T,) = offsets("time", "t")          # the record starts with its "time" group
 LOOP_LATE, LOOP_COMPUTE_PREV, LOOP_COMPUTE_MAX, LOOP_SLIPS = offsets(
     "loop", "late", "compute_prev", "compute_max", "slips")
 
@@ -235,11 +236,11 @@ class Flight:
             with gc_paused():
                 self.loop.run(self._tick)
         except TickOverrun:                 # the watchdog's: its fault is requested
-            self.monitor.update(float(self.pipeline.values[0]))
+            self.monitor.update(float(self.pipeline.values[RECORD_T]))
         except BaseException as exc:        # an exception in the tick
             self.error = exc
             self.monitor.request(Fault.EXCEPTION)
-            self.monitor.update(float(self.pipeline.values[0]))
+            self.monitor.update(float(self.pipeline.values[RECORD_T]))
         finally:
             # every way out: valves closed first, then each step whatever the last did
             self._step("watchdog", wd.stop)

@@ -81,7 +81,8 @@ import struct
 import termios
 
 from flightsw.config import JUMP_SLACK_M, JUMP_SLACK_RAD, PoseConfig, PoseLimits, parse_allow
-from flightsw.tick.ports import PoseSourceBase
+from flightsw.tick.ports import (POSE_FRESH, POSE_QUALITY, POSE_SEQ, POSE_THETA, POSE_TIME,
+                                 POSE_X, POSE_Y, PoseSourceBase)
 from flightsw.tick.record import GROUPS
 from flightsw.wire import POSE_FLAG_TRACKED, POSE_MAGIC, POSE_SIZE, POSE_VERSION
 
@@ -567,7 +568,7 @@ class UdpPoseSource(PoseSourceBase):
         """The end of a poll: the best pose of it into ``out``, or nothing new."""
         c = self.counters
         if not have:
-            out[0] = 0.0
+            out[POSE_FRESH] = 0.0
             return
         best = self._best
         self._last_seq = best[0]
@@ -578,12 +579,12 @@ class UdpPoseSource(PoseSourceBase):
         c[_ACCEPTED] = c[_ACCEPTED] + 1.0
         if self._resync:
             self._resync = False
-            out[0] = 2.0
+            out[POSE_FRESH] = 2.0
         else:
-            out[0] = 1.0
-        out[1] = best[0]
-        out[2] = best[1]
-        out[3] = best[2]
-        out[4] = best[3]
-        out[5] = best[4]
-        out[6] = best[5]
+            out[POSE_FRESH] = 1.0
+        out[POSE_SEQ] = best[0]
+        out[POSE_TIME] = best[1]
+        out[POSE_X] = best[2]
+        out[POSE_Y] = best[3]
+        out[POSE_THETA] = best[4]
+        out[POSE_QUALITY] = best[5]

@@ -110,7 +110,7 @@ from flightsw.service.sdnotify import until_stopped
 __all__ = ["DaemonConfig", "PlatformDaemon", "load_daemon_config", "RUN_NAME", "REQUESTS",
            "MAX_DURATION_S"]
 
-log = logging.getLogger("flightsw.service.daemon")
+log = logging.getLogger("flightsw.daemon")   # (the name operators grep the journal for)
 
 RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,95}")
 CHUNK = 256 * 1024

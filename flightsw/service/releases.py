@@ -75,7 +75,7 @@ from pathlib import Path
 
 __all__ = ["Releases", "ReleaseError"]
 
-log = logging.getLogger("flightsw.service.releases")
+log = logging.getLogger("flightsw.releases")   # (the name operators grep the journal for)
 
 _WHEEL = re.compile(r"^(?P<name>[A-Za-z0-9_.]+)-(?P<version>[A-Za-z0-9_.+!]+)-[^-]+-[^-]+-[^-]+\.whl$")
 

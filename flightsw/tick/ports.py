@@ -64,6 +64,14 @@ from __future__ import annotations
 import array
 from typing import Protocol, runtime_checkable
 
+from flightsw.tick.record import offsets
+
+# What a PoseSource writes: the record's "pose" group, by name (a reordered group
+# fails at import, not in flight). Every pose source in the package uses these.
+POSE_FRESH, POSE_SEQ, POSE_TIME, POSE_X, POSE_Y, POSE_THETA, POSE_QUALITY = offsets(
+    "pose", "pose_fresh", "pose_seq", "pose_time", "pose_x", "pose_y", "pose_theta",
+    "pose_quality")
+
 __all__ = ["PoseSource", "Actuator", "TelemetrySink", "Clock", "PoseSourceBase",
            "ActuatorBase", "TelemetrySinkBase", "ClockBase", "LockstepPoses", "NullActuator",
            "NullTelemetry", "members", "missing", "require"]
@@ -212,16 +220,16 @@ class LockstepPoses(PoseSourceBase):
 
     def poll(self, out) -> None:
         if not self._pending:
-            out[0] = 0.0
+            out[POSE_FRESH] = 0.0
             return
         s = self._slot
-        out[0] = 1.0
-        out[1] = s[0]
-        out[2] = s[1]
-        out[3] = s[2]
-        out[4] = s[3]
-        out[5] = s[4]
-        out[6] = s[5]
+        out[POSE_FRESH] = 1.0
+        out[POSE_SEQ] = s[0]
+        out[POSE_TIME] = s[1]
+        out[POSE_X] = s[2]
+        out[POSE_Y] = s[3]
+        out[POSE_THETA] = s[4]
+        out[POSE_QUALITY] = s[5]
         self._pending = False
 
 

@@ -92,7 +92,25 @@ def test_the_same_seed_gives_the_same_bytes(tmp_path):
                       run_id="same-seed", ports=ports)
         assert s["shim_ended"] == "duration"
         runs.append(s)
-    assert _sha(runs[0]["flight_log"]) == _sha(runs[1]["flight_log"])
+    # Byte for byte, but for what the pose socket saw at the start: the shim sends its
+    # first pose again every 50 ms until the flight answers, so a flight slow to start
+    # (a loaded machine) counts copies (rx_datagrams, rx_superseded), and stray
+    # datagrams on the same ports at the start are counted too (rx_not_allowed,
+    # rx_bad_size: seen under load). The socket's counters (rx_*, but rx_accepted) may
+    # differ by a constant from 1 s on; every other value
+    # of every tick (the estimate, the commands, the valves, the state) is identical.
+    a, b = read_log(runs[0]["flight_log"]), read_log(runs[1]["flight_log"])
+    fields = list(a.fields)
+    assert a.header == b.header and fields == list(b.fields)
+    assert a.records.shape == b.records.shape
+    wire = [j for j, n in enumerate(fields) if n.startswith("rx_") and n != "rx_accepted"]
+    rest = [j for j in range(len(fields)) if j not in wire]
+    differ = [fields[j] for j in rest if not np.array_equal(a.records[:, j], b.records[:, j])]
+    assert not differ, differ
+    later = a.column("t") >= 1.0
+    for j in wire:
+        d = (a.records[:, j] - b.records[:, j])[later]
+        assert np.all(d == d[0]), (fields[j], np.unique(d))
     assert _sha(runs[0]["shim_log"]) == _sha(runs[1]["shim_log"])
     other = bench_run(default_config(), OFF, "sac", transport="udp", timing="lockstep",
                       duration_s=20.0, noise=PoseNoise(position_m=(1e-4, 1e-4),
