@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -205,8 +206,15 @@ def cmd_log(args) -> int:
         raise ConfigError(f"{args.out}: expected a file to write the CSV to, got "
                           f"{type(exc).__name__}: {exc.strerror or exc}") from None
     try:
-        np.savetxt(out, log.records, delimiter=",", fmt="%.10g", header=",".join(log.fields),
+        # %.17g: every float64 back exactly (%.10g cut a Unix capture time to 0.1 s:
+        # 10 distinct pose_time values in 4,536 rows)
+        np.savetxt(out, log.records, delimiter=",", fmt="%.17g", header=",".join(log.fields),
                    comments="")
+    except BrokenPipeError:
+        # the reader went away (``flightsw log csv FILE | head``): no traceback; what
+        # is still buffered goes nowhere (Python's own advice for SIGPIPE)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     finally:
         if args.out:
             out.close()

@@ -819,3 +819,37 @@ def test_flightsw_log_show_and_csv(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err == (f"flightsw: {tmp_path / 'no' / 'a.csv'}: expected a file to write the CSV "
                    f"to, got FileNotFoundError: No such file or directory\n")
+
+
+def test_flightsw_log_csv_keeps_every_value_to_the_bit(tmp_path):
+    """The CSV gives back every float64 of the log exactly: a Unix capture time
+    (1.7e9 s, 2 ms apart) too, which %.10g cut to 0.1 s (10 distinct values in 4,536
+    rows before)."""
+    data = records(600)
+    i = LAYOUT.index
+    data[:, i["pose_time"]] = 1.7e9 + 0.002 * np.arange(600) + 1e-7
+    data[:, i["est_x"]] = np.pi * np.arange(600) / 7.0
+    write_log(tmp_path / "a.fswlog", data, block=100)
+    assert flightsw_main(["log", "csv", str(tmp_path / "a.fswlog"),
+                          "--out", str(tmp_path / "a.csv")]) == 0
+    rows = np.loadtxt(tmp_path / "a.csv", delimiter=",", skiprows=1)
+    assert rows.shape == data.shape
+    assert np.array_equal(rows, data)                      # to the bit
+    assert len(np.unique(rows[:, i["pose_time"]])) == 600
+
+
+def test_flightsw_log_csv_into_a_closed_pipe_ends_quietly(tmp_path):
+    """``flightsw log csv FILE | head -1``: when the reader goes away, no
+    BrokenPipeError traceback; exit status 1, nothing on stderr."""
+    import subprocess
+    import sys
+
+    write_log(tmp_path / "a.fswlog", records(3000), block=100)
+    proc = subprocess.Popen([sys.executable, "-m", "flightsw", "log", "csv",
+                             str(tmp_path / "a.fswlog")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    first = proc.stdout.readline()
+    proc.stdout.close()                                    # as head does
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 1
+    assert first.startswith(b"t,") and err == b"", err
