@@ -60,7 +60,8 @@ def _parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="time the tick stage by stage, or the loop's lateness")
     b.add_argument("--controller", choices=("pd", "sac"), help="default: control.position")
     b.add_argument("--config", type=Path, help="configuration (default: shipped Table 4.1)")
-    b.add_argument("--ticks", type=int, default=50_000, help="timed ticks (default 50000)")
+    b.add_argument("--ticks", type=int, default=50_000,
+                   help="timed ticks, at least 20000 (default 50000)")
     b.add_argument("--loop", action="store_true",
                    help="measure the scheduler alone at loop.rate_hz: wake-up lateness")
     b.add_argument("--seconds", type=float, default=10.0, help="with --loop: how long (default 10)")

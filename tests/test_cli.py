@@ -76,6 +76,9 @@ def test_flightsw_bench_rejects_short_runs(capsys):
 
     assert main(["bench", "--ticks", "100"]) == 2
     assert capsys.readouterr().err == "flightsw: --ticks: expected an integer >= 20000, got 100\n"
+    # and --help says so before anyone tries
+    p = run("flightsw", "bench", "--help")
+    assert p.returncode == 0 and "at least 20000 (default 50000)" in " ".join(p.stdout.split())
 
 
 def test_versions():
