@@ -61,7 +61,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--noise-rad", type=float, metavar="SIGMA", help="Gaussian attitude noise, rad")
     r.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     r.add_argument("--substeps", type=int, default=1, help="plant Euler sub-steps per tick")
-    r.add_argument("--out", type=Path, help="write summary.json, the CSV and a figure here")
+    r.add_argument("--out", type=Path,
+                   help="write SCENARIO-CONTROLLER.json (the summary), .csv (the record) "
+                        "and .png (a figure, with the figures extra) into this folder")
     r.add_argument("--csv-every", type=int, default=25, metavar="N",
                    help="write every N-th tick to the CSV (default 25: 20 Hz)")
 

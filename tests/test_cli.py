@@ -27,6 +27,9 @@ def test_hil_run_json_and_outputs(tmp_path):
     assert 0 < row["steady_rms_mm"] <= row["steady_max_mm"] < 20
     assert json.loads((tmp_path / "perturbation-pd.json").read_text()) == row
     assert (tmp_path / "perturbation-pd.csv").stat().st_size > 0
+    # and --help names what it writes (it promised a summary.json that never came)
+    h = " ".join(run("hil", "run", "--help").stdout.split())
+    assert "SCENARIO-CONTROLLER.json (the summary)" in h and "summary.json" not in h
 
 
 def test_hil_run_table(capsys):
