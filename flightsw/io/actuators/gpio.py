@@ -24,6 +24,7 @@ from __future__ import annotations
 import array
 import threading
 
+from flightsw.schema import ConfigError
 from flightsw.tick.ports import ActuatorBase
 
 __all__ = ["GpioValves"]
@@ -31,7 +32,15 @@ __all__ = ["GpioValves"]
 
 class GpioValves(ActuatorBase):
     def __init__(self, cfg, n: int):
-        import RPi.GPIO as GPIO   # rpi-lgpio: only on a Pi (or with a stand-in lgpio)
+        try:
+            import RPi.GPIO as GPIO   # rpi-lgpio: only on a Pi (or with a stand-in lgpio)
+        except ImportError as exc:
+            # One line and exit status 2 (the CLI's ConfigError), not a traceback.
+            raise ConfigError(
+                f"actuator.kind: 'gpio' needs rpi-lgpio, which does not import here "
+                f"({type(exc).__name__}: {exc}): install it with pip install "
+                f"'flightsw[pi]' (README: Flying a real platform), or use the 'serial' or "
+                f"'udp' actuator") from None
 
         g = cfg.gpio
         if len(g.pins) != n:
