@@ -50,22 +50,27 @@ def _parser() -> argparse.ArgumentParser:
                    default=Path(os.environ.get("FLIGHTSW_GROUND_CONFIG", DEFAULT_CONFIG)),
                    help=f"ground configuration (default: $FLIGHTSW_GROUND_CONFIG or {DEFAULT_CONFIG})")
     p.add_argument("--json", action="store_true", help="print the answer as JSON")
+    # --json after the command too (``ground runs --json``): each command takes it, and
+    # leaves the one given before the command alone when it is not repeated.
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
+                        help="print the answer as JSON")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    sub.add_parser("daemon", help="run the ground station's service")
-    k = sub.add_parser("keygen", help="a new pre-shared key for a platform")
+    sub.add_parser("daemon", parents=[common], help="run the ground station's service")
+    k = sub.add_parser("keygen", parents=[common], help="a new pre-shared key for a platform")
     k.add_argument("--out", type=Path, help="write it here (mode 0600) instead of printing")
-    sub.add_parser("platforms", help="the platforms and their links")
-    sub.add_parser("runs", help="the runs on record")
+    sub.add_parser("platforms", parents=[common], help="the platforms and their links")
+    sub.add_parser("runs", parents=[common], help="the runs on record")
     for name, helptext in (("status", "a platform's state, release and health"),
                            ("releases", "the builds installed on a platform"),
                            ("rollback", "back to the previous build that passed its selftest"),
                            ("abort", "end the running run: SAFE, valves closed")):
-        sp = sub.add_parser(name, help=helptext)
+        sp = sub.add_parser(name, parents=[common], help=helptext)
         sp.add_argument("platform")
-    d = sub.add_parser("deploy", help="send a build, selftest it, switch to it")
+    d = sub.add_parser("deploy", parents=[common], help="send a build, selftest it, switch to it")
     d.add_argument("platform")
     d.add_argument("wheel", nargs="?", type=Path, help="default: build one of this checkout")
-    r = sub.add_parser("run", help="start a run")
+    r = sub.add_parser("run", parents=[common], help="start a run")
     r.add_argument("platform")
     r.add_argument("--controller", choices=("pd", "sac"), required=True)
     r.add_argument("--scenario", default="", help="what was set up (recorded with the run)")
@@ -73,17 +78,17 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--flight-config", type=Path, metavar="FILE",
                    help="the flight configuration (default: the platform's in the ground config)")
     r.add_argument("--wait", action="store_true", help="until the run ends and its log is in")
-    w = sub.add_parser("watch", help="the live telemetry of a platform")
+    w = sub.add_parser("watch", parents=[common], help="the live telemetry of a platform")
     w.add_argument("platform")
     w.add_argument("--once", action="store_true", help="one reading, then exit")
     w.add_argument("--interval", type=float, default=0.2, help="refresh period, s")
-    lg = sub.add_parser("logs", help="onboard logs")
+    lg = sub.add_parser("logs", parents=[common], help="onboard logs")
     lsub = lg.add_subparsers(dest="action", required=True, metavar="ACTION")
-    ll = lsub.add_parser("list", help="the logs on a platform")
+    ll = lsub.add_parser("list", parents=[common], help="the logs on a platform")
     ll.add_argument("platform")
-    lf = lsub.add_parser("fetch", help="collect (or finish collecting) a run's log")
+    lf = lsub.add_parser("fetch", parents=[common], help="collect (or finish collecting) a run's log")
     lf.add_argument("run")
-    rp = sub.add_parser("report", help="the metrics of a collected run")
+    rp = sub.add_parser("report", parents=[common], help="the metrics of a collected run")
     rp.add_argument("run")
     rp.add_argument("--figures", action="store_true", help="also draw them (matplotlib)")
     return p
