@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 from pathlib import Path
 
 TESTS = Path(__file__).resolve().parent
@@ -108,3 +109,23 @@ def open_sequence(pwm_hz: float = 5.0, valves=VALVE_GPIOS, air=AIR_GPIO) -> list
         out.append(("gpio_claim_output", air, 0))
     out += [("tx_pwm", g, float(pwm_hz), 0.0) for g in valves]
     return out
+
+
+def stand_in_lgpio(monkeypatch):
+    """The body of an ``lgpio`` fixture (``yield from stand_in_lgpio(monkeypatch)``): a
+    new stand-in lgpio in sys.modules["lgpio"], and no cached RPi.GPIO, so that
+    GpioValves' ``import RPi.GPIO`` runs rpi-lgpio's real module against it, with module
+    state (_chip, _mode, _pwms) of its own; the modules of before put back after."""
+    for key, value in RPI_ENV.items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.delenv("FAKE_LGPIO_LOG", raising=False)
+    names = ("RPi", "RPi.GPIO", "lgpio")
+    saved = {k: sys.modules.pop(k) for k in names if k in sys.modules}
+    fake = load_fake_lgpio()
+    sys.modules["lgpio"] = fake
+    try:
+        yield fake
+    finally:
+        for k in names:
+            sys.modules.pop(k, None)
+        sys.modules.update(saved)

@@ -26,7 +26,6 @@ from __future__ import annotations
 import array
 import binascii
 import os
-import select
 import struct
 import sys
 import threading
@@ -42,8 +41,9 @@ from flightsw.config import default_config, with_overrides
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))   # tests/, for gpio_kit
 
-from gpio_kit import (ALL_GPIOS, RPI_ENV, VALVE_GPIOS, close_sequence,  # noqa: E402
-                      is_low, last_call, load_fake_lgpio)
+from pty_kit import read_all  # noqa: E402
+from gpio_kit import (ALL_GPIOS, VALVE_GPIOS, close_sequence, is_low, last_call,
+                      stand_in_lgpio)  # noqa: E402
 
 N = 8
 LOOP_HZ = 500.0
@@ -144,26 +144,6 @@ def watch_shut_down(v, events: list, hold=None):
 # The serial back-end on a pseudo-terminal
 
 
-def read_all(fd: int, quiet: float = 0.2, limit: float = 10.0) -> bytes:
-    """Everything that arrives on ``fd`` until nothing has come for ``quiet`` s."""
-    data = bytearray()
-    deadline = time.monotonic() + limit
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([fd], [], [], quiet)
-        if not ready:
-            break
-        try:
-            chunk = os.read(fd, 65536)
-        except BlockingIOError:
-            continue
-        except OSError:
-            break
-        if not chunk:
-            break
-        data += chunk
-    return bytes(data)
-
-
 @pytest.fixture
 def pty_pair():
     master, slave = os.openpty()
@@ -207,7 +187,7 @@ def open_serial(pty_pair, framing: str) -> SerialValves:
     v = SerialValves(cfg.actuator.serial, n=N, loop_rate_hz=LOOP_HZ)
     pty_pair["valves"].append(v)
     # the closed frame of the start, and the first write() sends (decimation)
-    assert read_all(pty_pair["master"]) == frame(framing, CLOSED, False, 0)
+    assert read_all(pty_pair["master"], quiet=0.2) == frame(framing, CLOSED, False, 0)
     assert v._count == v._every - 1
     return v
 
@@ -258,7 +238,7 @@ def test_serial_close_waits_for_the_frame_in_flight_then_closes_every_valve(pty_
     # On the wire: the closed frames last. (The frame before them was written whole,
     # but close's tcflush may discard what the pty had not passed on yet: stale
     # commands are dropped on purpose. Whatever of it is left comes before them.)
-    data = read_all(m)
+    data = read_all(m, quiet=0.2)
     closed = closed_frames(framing, 2)
     assert data.endswith(closed) and sent.startswith(data[:-len(closed)]), data
     assert not v.port.is_open
@@ -295,7 +275,7 @@ def test_serial_a_write_taking_the_lock_after_close_began_sends_nothing(pty_pair
     assert busy.waited.is_set()
     assert events == [("shut_down", 1), ("shut_down_done", 1)]     # no frame written
     assert list(v.counters) == [4.0, 0.0, 0.0]
-    assert read_all(m) == closed_frames(framing, 1)
+    assert read_all(m, quiet=0.2) == closed_frames(framing, 1)
     assert not v.port.is_open
     assert_nothing_after_close(v, m, 4.0)
 
@@ -328,7 +308,7 @@ def test_serial_a_second_close_waits_for_the_first(pty_pair, framing):
     assert events == [("shut_down", 1), ("shut_down_done", 1), "second returned"]
     assert closing.waited.is_set()                      # (the second did wait)
     assert list(v.counters) == [4.0, 0.0, 0.0]
-    assert read_all(m) == closed_frames(framing, 1)
+    assert read_all(m, quiet=0.2) == closed_frames(framing, 1)
     assert not v.port.is_open
     assert_nothing_after_close(v, m, 4.0)
 
@@ -342,19 +322,7 @@ def lgpio(monkeypatch):
     """A new stand-in lgpio in sys.modules["lgpio"] and no cached RPi.GPIO, so that
     GpioValves' ``import RPi.GPIO`` runs rpi-lgpio's real module against it (as in
     tests/flightsw/io/test_gpio.py)."""
-    for key, value in RPI_ENV.items():
-        monkeypatch.setenv(key, value)
-    monkeypatch.delenv("FAKE_LGPIO_LOG", raising=False)
-    names = ("RPi", "RPi.GPIO", "lgpio")
-    saved = {k: sys.modules.pop(k) for k in names if k in sys.modules}
-    fake = load_fake_lgpio()
-    sys.modules["lgpio"] = fake
-    try:
-        yield fake
-    finally:
-        for k in names:
-            sys.modules.pop(k, None)
-        sys.modules.update(saved)
+    yield from stand_in_lgpio(monkeypatch)
 
 
 @pytest.fixture

@@ -38,9 +38,9 @@ from flightsw.tick.safety import State
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))   # tests/, for gpio_kit
 
-from gpio_kit import (AIR_GPIO, AIR_PIN, ALL_GPIOS, RPI_ENV, VALVE_GPIOS,  # noqa: E402
-                      VALVE_PINS, close_sequence, is_low, last_call, load_fake_lgpio,
-                      open_calls, open_sequence)
+from gpio_kit import (AIR_GPIO, AIR_PIN, ALL_GPIOS, VALVE_GPIOS, VALVE_PINS,
+                      close_sequence, is_low, last_call, open_calls, open_sequence,
+                      stand_in_lgpio)  # noqa: E402
 
 PERIOD = 0.002                     # loop.rate_hz = 500
 START = (1.752, 0.406)             # where the circle starts for a pose on this bearing
@@ -57,19 +57,7 @@ def lgpio(monkeypatch):
     GpioValves' ``import RPi.GPIO`` runs rpi-lgpio's real module against it, with module
     state (_chip, _mode, _pwms) of its own. Objects of an earlier test (whose PWMs stop
     themselves when collected) still talk to that test's instance, not to this one."""
-    for key, value in RPI_ENV.items():
-        monkeypatch.setenv(key, value)
-    monkeypatch.delenv("FAKE_LGPIO_LOG", raising=False)
-    names = ("RPi", "RPi.GPIO", "lgpio")
-    saved = {k: sys.modules.pop(k) for k in names if k in sys.modules}
-    fake = load_fake_lgpio()
-    sys.modules["lgpio"] = fake
-    try:
-        yield fake
-    finally:
-        for k in names:
-            sys.modules.pop(k, None)
-        sys.modules.update(saved)
+    yield from stand_in_lgpio(monkeypatch)
 
 
 class Timeline:

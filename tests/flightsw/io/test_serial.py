@@ -15,10 +15,12 @@ import os
 import select
 import socket
 import struct
+import sys
 import termios
 import threading
 import time
 import tty
+from pathlib import Path
 
 import pytest
 
@@ -27,6 +29,9 @@ from flightsw.io.actuators.serial_board import SerialValves
 from flightsw.io.actuators.udp import UdpValves
 from flightsw.config import default_config, with_overrides
 from flightsw.wire import CheckedReader, SpotReader, ValveFrame
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))   # tests/, for pty_kit
+from pty_kit import read_all  # noqa: E402
 
 LOOP_HZ = 500.0
 N = 8
@@ -85,26 +90,6 @@ def read_exact(fd: int, n: int, timeout: float = 3.0) -> bytes:
         except BlockingIOError:
             continue
         except OSError:       # EIO: the other side is gone and nothing is left
-            break
-        if not chunk:
-            break
-        data += chunk
-    return bytes(data)
-
-
-def read_all(fd: int, quiet: float = 0.1, limit: float = 10.0) -> bytes:
-    """Everything that arrives on ``fd`` until nothing has come for ``quiet`` s."""
-    data = bytearray()
-    deadline = time.monotonic() + limit
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([fd], [], [], quiet)
-        if not ready:
-            break
-        try:
-            chunk = os.read(fd, 65536)
-        except BlockingIOError:
-            continue
-        except OSError:
             break
         if not chunk:
             break
