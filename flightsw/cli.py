@@ -7,6 +7,7 @@
     flightsw daemon --config FILE   the platform service (systemd)
     flightsw selftest               check this release
     flightsw log show FILE | flightsw log csv FILE [--out CSV]
+    flightsw log export FILE --format csv|npz|mat|parquet [-o OUT] [--force]
     flightsw config show            print the shipped configuration (Table 4.1)
     flightsw config check FILE      validate a configuration file
 
@@ -89,6 +90,14 @@ def _parser() -> argparse.ArgumentParser:
     lc = lsub.add_parser("csv", help="a log as CSV")
     lc.add_argument("file", type=Path)
     lc.add_argument("--out", type=Path, help="CSV file (default: standard output)")
+    le = lsub.add_parser("export", help="a log as CSV, NPZ, MATLAB .mat or Parquet: every "
+                         "value to the bit, with units and the configuration")
+    le.add_argument("file", type=Path)
+    le.add_argument("--format", required=True, metavar="csv|npz|mat|parquet",
+                    help="mat and parquet need the export extra: pip install 'flightsw[export]'")
+    le.add_argument("-o", "--out", type=Path,
+                    help="output file (default: FILE with the format's suffix)")
+    le.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
 
     c = sub.add_parser("config", help="show or check a configuration")
     csub = c.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -185,6 +194,8 @@ def cmd_log(args) -> int:
     on stderr (the file and the reason) and exit status 2, through ConfigError."""
     from flightsw.io.telemetry import LogFormatError, read_log
 
+    if args.action == "export":
+        return cmd_log_export(args)
     try:
         log = read_log(args.file)
     except LogFormatError as exc:       # its message starts with the file's name
@@ -222,6 +233,25 @@ def cmd_log(args) -> int:
     return 0
 
 
+def cmd_log_export(args) -> int:
+    """``log export``: the log read once, written in one format (flightsw.io.logexport).
+    A bad format, a missing extra, an existing OUT (without --force), a log that
+    cannot be read: one line, exit status 2."""
+    from flightsw.io import ExportError, export, export_path, log_columns, require_extra
+
+    try:
+        require_extra(args.format)       # before reading anything
+        out = args.out or export_path(args.file, args.format)
+        done = export(log_columns(args.file), args.format, out, force=args.force,
+                      source=args.file)
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
+    for old, new in done.renamed.items():
+        print(f"flightsw: field {old!r} saved as {new!r} ({done.format} names)", file=sys.stderr)
+    print(f"{done.path}: {done.records} records x {done.fields} fields ({done.format})")
+    return 0
+
+
 def cmd_config(args) -> int:
     if args.action == "show":
         sys.stdout.write(default_config_text())
@@ -239,6 +269,11 @@ def cmd_config(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    # numpy's OpenBLAS starts a thread per CPU at import (each with its 8 MiB stack and
+    # buffers, all locked by the real-time set-up); the tick's small algebra wants
+    # none. Only what is set before numpy is imported counts; the daemon's runs
+    # inherit it (flightsw.host.rtsetup: the memory the loop locks).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     try:
         return {"run": cmd_run, "bench": cmd_bench, "valves-off": cmd_valves_off,
                 "log": cmd_log, "config": cmd_config, "daemon": cmd_daemon,

@@ -6,6 +6,9 @@
 - :mod:`.actuators`: the valves: GPIO PWM through rpi-lgpio, a PWM board over serial
   (pyserial), or UDP frames to the simulator.
 - :mod:`.telemetry`: the live msgpack stream and the onboard log (writer and reader).
+- :mod:`.logexport`: a log (or a simulation's series) out as CSV, NPZ, MATLAB .mat or
+  Parquet, every value to the bit, with units and configuration (scipy and pyarrow
+  imported only when asked for: the ``export`` extra).
 
 Byte layouts are not here but in :mod:`flightsw.wire` (one module, documented in
 docs/interfaces.md). Nothing here imports :mod:`flightsw.host` or
@@ -15,7 +18,10 @@ docs/interfaces.md). Nothing here imports :mod:`flightsw.host` or
 from flightsw.io.clock import ClockError, LockstepClock, MonotonicClock, VirtualClock
 from flightsw.io.telemetry import (LiveStream, LogData, LogError, LogFormatError, LogWriter,
                                    Telemetry, read_log, read_log_bytes)
+from flightsw.io.logexport import (EXPORT_FORMATS, Columns, Exported, ExportError, export,
+                                   export_path, log_columns, require_extra)
 
 __all__ = ["MonotonicClock", "VirtualClock", "LockstepClock", "ClockError", "LiveStream",
            "LogWriter", "LogError", "LogData", "LogFormatError", "Telemetry", "read_log",
-           "read_log_bytes"]
+           "read_log_bytes", "EXPORT_FORMATS", "Columns", "Exported", "ExportError", "export",
+           "export_path", "log_columns", "require_extra"]

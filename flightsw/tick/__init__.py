@@ -52,10 +52,11 @@ from flightsw.tick.pipeline import Pipeline
 from flightsw.tick.ports import (Actuator, ActuatorBase, Clock, ClockBase, LockstepPoses,
                                  NullActuator, NullTelemetry, PoseSource, PoseSourceBase,
                                  TelemetrySink, TelemetrySinkBase)
-from flightsw.tick.record import FIELDS, GROUPS, Field, RecordLayout, offsets
+from flightsw.tick.record import FIELDS, GROUPS, UNITS, Field, RecordLayout, offsets, si_unit
 from flightsw.tick.safety import Fault, SafetyMonitor, State
 
-__all__ = ["Pipeline", "RecordLayout", "Field", "FIELDS", "GROUPS", "offsets", "Fault",
+__all__ = ["Pipeline", "RecordLayout", "Field", "FIELDS", "GROUPS", "UNITS", "si_unit",
+           "offsets", "Fault",
            "State", "SafetyMonitor", "ThrusterLayout", "ThrusterAllocator", "LayoutError",
            "PoseSource", "Actuator", "TelemetrySink", "Clock", "PoseSourceBase", "ActuatorBase",
            "TelemetrySinkBase", "ClockBase", "LockstepPoses", "NullActuator", "NullTelemetry"]

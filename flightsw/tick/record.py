@@ -10,6 +10,13 @@ Fields are SI (m, rad, s, N, N m, %) except where the unit column says otherwise
 Counters are cumulative since the run started and are stored as floats (exact to
 2**53) so that incrementing them allocates nothing.
 
+Units: every field's unit is one of :data:`UNITS`, the one table of what each unit
+string means (a field whose unit is not in it fails at import). The SAC gains act on
+lengths in the gain length unit (``control.gain_length_unit_m``): their unit is
+written ``N/unit``, and :func:`si_unit` states it in metres for a given configuration
+(``N/(0.001 m)`` for the thesis' millimetres). The onboard log's header and every
+export (flightsw.io.logexport) carry these strings.
+
 The layout depends on the number of nozzles: ``thrust_<i>``, ``duty_<i>`` (what
 allocation asked for) and ``valve_<i>`` (what the valves were commanded, after the
 minimum on-time and the PWM period) come last, one per nozzle, in the order of the
@@ -23,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GROUPS", "FIELDS", "RecordLayout", "Field", "offsets"]
+__all__ = ["GROUPS", "FIELDS", "UNITS", "RecordLayout", "Field", "offsets", "si_unit"]
 
 
 @dataclass(frozen=True)
@@ -161,6 +168,39 @@ GROUPS: dict[str, tuple[Field, ...]] = {
 }
 
 FIELDS: tuple[Field, ...] = tuple(f for group in GROUPS.values() for f in group)
+
+# The units table: every unit string a field of the record (or a series exported with
+# it: hil's true state and forces) carries, and what it means. One place: the log
+# header, docs/interfaces.md and the exports (.csv units row, .mat units struct, .npz
+# and Parquet metadata) all use these strings.
+UNITS: dict[str, str] = {
+    "s": "second",
+    "m": "metre",
+    "m/s": "metre per second",
+    "rad": "radian",
+    "rad/s": "radian per second",
+    "N": "newton",
+    "N m": "newton metre",
+    "%": "percent of the valve's PWM period (0 to 100): a duty cycle",
+    "1": "dimensionless: a flag (0 or 1), a state, fault bits, a ratio or a sequence number",
+    "count": "dimensionless: events counted since the run started",
+    "N/unit": "newton per gain length unit (control.gain_length_unit_m metres; the "
+              "thesis: 1 mm)",
+    "N s/unit": "newton second per gain length unit (control.gain_length_unit_m metres)",
+}
+
+_NO_UNIT = [f.name for f in FIELDS if f.unit not in UNITS]
+if _NO_UNIT:      # a new field must say its unit in the table
+    raise AssertionError(f"record fields without a unit in UNITS: {', '.join(_NO_UNIT)}")
+
+
+def si_unit(unit: str, gain_length_unit_m: float | None) -> str:
+    """``unit`` in SI terms: the gain length unit written in metres (``N/unit`` with
+    ``gain_length_unit_m = 0.001``: ``N/(0.001 m)``); any other unit as it is, and
+    ``unit`` as it is when ``gain_length_unit_m`` is None (not known)."""
+    if gain_length_unit_m is None or not unit.endswith("/unit"):
+        return unit
+    return f"{unit[:-len('unit')]}({gain_length_unit_m:g} m)"
 
 
 def offsets(group: str, *names: str, start: str | None = None) -> tuple[int, ...]:
