@@ -9,7 +9,8 @@
                [--config FLIGHT.toml] [--wait]
     ground watch PLATFORM [--once] [--interval S]
     ground logs list PLATFORM | ground logs fetch RUN
-    ground report RUN [--figures]
+    ground logs export RUN --format csv|npz|mat|parquet [-o OUT] [--force]
+    ground report RUN [--figures] [--format png|pdf|svg]
 
 Every command but ``daemon``, ``keygen`` and ``report`` talks to the daemon over its
 Unix socket. ``--config`` (default ``$FLIGHTSW_GROUND_CONFIG`` or
@@ -40,11 +41,33 @@ DEFAULT_CONFIG = "/etc/flightsw/ground.toml"
 
 
 class Failed(Exception):
-    """The operation failed: exit 1 with this reason."""
+    """The operation failed: exit 1 with this reason; ``code`` names it for ``--json``
+    (the platform's or the ground daemon's code when they gave one)."""
+
+    def __init__(self, message: str, code: str = "failed"):
+        super().__init__(message)
+        self.code = code
+
+
+class UsageError(SystemExit):
+    """A command line argparse refuses: exit 2. Raised instead of printing, so that
+    ``main`` can say it as JSON when ``--json`` was asked for."""
+
+    def __init__(self, message: str, usage: str):
+        super().__init__(2)
+        self.message = message
+        self.usage = usage
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, its errors raised (UsageError), its subparsers the same."""
+
+    def error(self, message: str):
+        raise UsageError(message, self.format_usage())
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ground", description="Ground station for flightsw platforms.")
+    p = _Parser(prog="ground", description="Ground station for flightsw platforms.")
     p.add_argument("--version", action="version", version=f"ground (flightsw) {__version__}")
     p.add_argument("--config", type=Path,
                    default=Path(os.environ.get("FLIGHTSW_GROUND_CONFIG", DEFAULT_CONFIG)),
@@ -88,9 +111,22 @@ def _parser() -> argparse.ArgumentParser:
     ll.add_argument("platform")
     lf = lsub.add_parser("fetch", parents=[common], help="collect (or finish collecting) a run's log")
     lf.add_argument("run")
+    lf.add_argument("--force", action="store_true",
+                    help="fetch it again even when the log here is the platform's")
+    le = lsub.add_parser("export", parents=[common],
+                         help="a collected run's log as CSV, NPZ, MATLAB .mat or Parquet")
+    le.add_argument("run")
+    le.add_argument("--format", required=True, metavar="csv|npz|mat|parquet",
+                    help="mat and parquet need the export extra: pip install 'flightsw[export]'")
+    le.add_argument("-o", "--out", type=Path,
+                    help="output file (default: RUN with the format's suffix, here)")
+    le.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     rp = sub.add_parser("report", parents=[common], help="the metrics of a collected run")
     rp.add_argument("run")
     rp.add_argument("--figures", action="store_true", help="also draw them (matplotlib)")
+    rp.add_argument("--format", action="append", metavar="png|pdf|svg",
+                    help="figure format (implies --figures): repeatable or a comma list "
+                         "(default png)")
     return p
 
 
@@ -109,30 +145,41 @@ def call(args, op: str, **params) -> dict:
         s.connect(cfg.ground.socket)
     except OSError as exc:
         raise Failed(f"the ground daemon is not running ({cfg.ground.socket}: "
-                     f"{exc.strerror})") from None
-    with s, s.makefile("rwb") as f:
-        f.write((json.dumps({"op": op, **params}) + "\n").encode())
-        f.flush()
-        for line in f:
-            msg = json.loads(line)
-            if "progress" in msg:
-                _progress(msg, args)
-                continue
-            if not msg.get("ok"):
-                raise Failed(msg.get("error") or "failed")
-            return msg
-    raise Failed("the ground daemon closed the connection")
+                     f"{exc.strerror})", "no_daemon") from None
+    from ground.progress import Transfers
+
+    transfers = Transfers()
+    try:
+        with s, s.makefile("rwb") as f:
+            f.write((json.dumps({"op": op, **params}) + "\n").encode())
+            f.flush()
+            for line in f:
+                try:
+                    msg = json.loads(line)
+                except ValueError:
+                    raise Failed(f"the ground daemon answered something else than JSON: "
+                                 f"{line[:80]!r}", "bad_answer") from None
+                if "progress" in msg:
+                    _progress(msg, args, transfers)
+                    continue
+                if not msg.get("ok"):
+                    raise Failed(msg.get("error") or "failed", msg.get("code") or "failed")
+                return msg
+    except OSError as exc:              # the daemon went away mid-answer
+        raise Failed(f"the ground daemon closed the connection ({exc.strerror or exc})",
+                     "no_daemon") from None
+    finally:
+        transfers.close()
+    raise Failed("the ground daemon closed the connection", "no_daemon")
 
 
-def _progress(msg: dict, args) -> None:
+def _progress(msg: dict, args, transfers) -> None:
+    """A progress message of the daemon's: on stderr, bars on a terminal only
+    (ground.progress); nothing with --json."""
     if args.json:
         return
     if "total" in msg:
-        pct = 100.0 * msg["done"] / max(1, msg["total"])
-        print(f"\r{msg['progress']}: {msg['done']}/{msg['total']} bytes ({pct:.0f} %)",
-              end="", file=sys.stderr, flush=True)
-        if msg["done"] >= msg["total"]:
-            print(file=sys.stderr)
+        transfers.update(msg["progress"], msg["done"], msg["total"])
     else:
         print(f"{msg['progress']}: {msg.get('detail') or msg.get('run', '')}", file=sys.stderr)
 
@@ -159,15 +206,25 @@ def cmd_keygen(args) -> int:
 
 def cmd_platforms(args) -> int:
     r = call(args, "platforms")
-    lines = [f"{p['name']:<12}{p['address']:<24}"
-             + ("connected" if p["connected"] else f"not connected ({p['error']})")
-             for p in r["platforms"]]
+    lines = [f"{p['name']:<12}{p['address']:<24}" + _link_state(p) for p in r["platforms"]]
     t = r["telemetry"]
     lines = lines or ["no platforms configured"]
     lines.append(f"live telemetry on UDP {t['port']}: {t['malformed']} malformed datagrams, "
                  f"{t['unknown_run']} frames of no run of ours")
     _out(args, r["platforms"], "\n".join(lines))
     return 0
+
+
+def _link_state(p: dict) -> str:
+    """``connected since T``, ``disconnected since T (why)`` or ``not connected (why)``
+    (never yet)."""
+    state = p.get("state") or ("connected" if p["connected"] else "disconnected")
+    since = f" since {p['since']}" if p.get("since") else ""
+    if state == "connected":
+        return f"connected{since}"
+    if state == "disconnected":
+        return f"disconnected{since} ({p['error']})"
+    return f"not connected ({p['error']})"
 
 
 def cmd_status(args) -> int:
@@ -367,16 +424,56 @@ def cmd_logs(args) -> int:
         _out(args, r["logs"], "\n".join(f"{x['run']:<40}{x['size']:>12} bytes"
                                         for x in r["logs"]) or "no logs")
         return 0
+    if args.action == "export":
+        return cmd_logs_export(args)
     r = call(args, "fetch", run=args.run)
     _out(args, r, f"{args.run}: {r['log']['size']} bytes, sha256 {r['log']['sha256']}")
     return 0
 
 
+def cmd_logs_export(args) -> int:
+    """``logs export RUN``: the run's collected log (RUNS_DIR/RUN/flight.fswlog), read
+    here, not through the daemon, written by flightsw's export (flightsw.io.logexport)
+    into OUT (default ./RUN.<format>). Every user error: one line, exit status 2."""
+    from flightsw.io import ExportError, export, export_path, log_columns, require_extra
+
+    try:
+        require_extra(args.format)                 # before anything is read
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
+    if args.run in ("", ".", "..") or "/" in args.run:
+        raise ConfigError(f"run: expected the name of a run on record, got {args.run!r}")
+    folder = Path(_ground_config(args).ground.runs_dir) / args.run
+    if not (folder / "run.json").is_file():
+        raise ConfigError(f"run: expected a run on record, got {args.run!r}")
+    log = folder / "flight.fswlog"
+    if not log.is_file():
+        state = json.loads((folder / "run.json").read_text()).get("state")
+        raise ConfigError(f"run {args.run}: expected its log collected (state {state}), "
+                          f"got none yet")
+    try:
+        out = args.out or export_path(f"{args.run}.fswlog", args.format)
+        done = export(log_columns(log), args.format, out, force=args.force, source=log)
+    except ExportError as exc:
+        raise ConfigError(str(exc)) from None
+    if not args.json:
+        for old, new in done.renamed.items():
+            print(f"ground: field {old!r} saved as {new!r} ({done.format} names)",
+                  file=sys.stderr)
+    _out(args, {"run": args.run, "file": str(done.path), "format": done.format,
+                "records": done.records, "fields": done.fields, "renamed": done.renamed},
+         f"{done.path}: {done.records} records x {done.fields} fields ({done.format})")
+    return 0
+
+
 def cmd_report(args) -> int:
+    from ground.figstyle import parse_formats
     from ground.report import report
 
+    formats = parse_formats(args.format)
     cfg = _ground_config(args)
-    r = report(Path(cfg.ground.runs_dir) / args.run, figures=args.figures)
+    r = report(Path(cfg.ground.runs_dir) / args.run, figures=args.figures or bool(args.format),
+               formats=formats)
     from ground.report import format_report
 
     _out(args, r, format_report(r))
