@@ -8,7 +8,9 @@ and aborts runs, receives telemetry and collects logs.
     runs.py        a run's record, its states and their changes; the runs directory
     config.py      ground.toml
     report.py      ``ground report``: what a collected run shows
+    figstyle.py    the figures' one style, ground report's and hil's (matplotlib lazily)
 
 Each imports only those below it (cli > daemon > collector > link | runs > config;
-import-linter, the contract "ground-layers" in pyproject.toml).
+import-linter, the contract "ground-layers" in pyproject.toml); report and figstyle
+stand beside the layers, figstyle importing no other ground module.
 """

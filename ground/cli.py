@@ -1,6 +1,7 @@
 """``ground``: the ground station's command line.
 
     ground daemon --config FILE          the ground station's service
+    ground install-service [--dry-run] [--root DIR] [...]   ground.service for this venv
     ground keygen [--out FILE]           a new pre-shared key (64 hex digits)
     ground platforms | runs
     ground status PLATFORM | releases PLATFORM | rollback PLATFORM | abort PLATFORM
@@ -8,15 +9,19 @@
     ground run PLATFORM --controller pd|sac [--scenario NAME] [--duration S]
                [--config FLIGHT.toml] [--wait]
     ground watch PLATFORM [--once] [--interval S]
-    ground logs list PLATFORM | ground logs fetch RUN
+    ground logs list PLATFORM | ground logs fetch RUN [--force]
     ground logs export RUN --format csv|npz|mat|parquet [-o OUT] [--force]
     ground report RUN [--figures] [--format png|pdf|svg]
 
 Every command but ``daemon``, ``keygen`` and ``report`` talks to the daemon over its
 Unix socket. ``--config`` (default ``$FLIGHTSW_GROUND_CONFIG`` or
-/etc/flightsw/ground.toml) says where that is. ``--json`` prints the answer as one
-JSON document. Exit status: 0 on success; 1 when the operation failed (the reason in
-one line on stderr); 2 for a usage or configuration error.
+/etc/flightsw/ground.toml) says where that is. ``--json`` (before or after the
+command) prints the answer as one JSON document, and every error as one JSON object on
+stdout, ``{"ok": false, "error": ..., "code": ...}``. Exit status, with --json or
+without: 0 on success; 1 when the operation failed (the reason in one line on stderr);
+2 for a usage or configuration error. Progress (uploads, fetches) goes to stderr as
+tqdm bars on a terminal only (ground.progress); ``watch`` rewrites its line in place
+on a terminal only.
 """
 
 from __future__ import annotations
@@ -80,6 +85,10 @@ def _parser() -> argparse.ArgumentParser:
                         help="print the answer as JSON")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     sub.add_parser("daemon", parents=[common], help="run the ground station's service")
+    from ground.install import add_arguments as install_arguments
+
+    install_arguments(sub.add_parser("install-service", help="write ground.service for this "
+                                     "venv, add its user and folders"))
     k = sub.add_parser("keygen", parents=[common], help="a new pre-shared key for a platform")
     k.add_argument("--out", type=Path, help="write it here (mode 0600) instead of printing")
     sub.add_parser("platforms", parents=[common], help="the platforms and their links")
@@ -390,21 +399,39 @@ def _watch_line(r: dict) -> str:
 
     valves = " ".join(f"{v:5.1f}" for v in f["valves"])
     live = r.get("live") or {}
-    return (f"{r['run']}  t {f['t']:7.2f} s  {states.get(int(f['state']), '?'):<7} "
-            f"faults {','.join(Fault.names(int(f['faults']))) or '-'}  "
+    state = states.get(int(f["state"]), "?")
+    faults = Fault.names(int(f["faults"]))
+    if r.get("state") not in (None, "started", "running"):
+        # over: the run's own state (its last frame still says "running"), and the
+        # faults it ended with (its summary's)
+        faults = r.get("faults") or faults
+        state = (f"{r['state']}{' (aborted)' if 'abort' in faults else ''}, "
+                 f"exit {r.get('exit')}")
+    return (f"{r['run']}  t {f['t']:7.2f} s  {state:<7} "
+            f"faults {','.join(faults) or '-'}  "
             f"x {f['x']:.4f} y {f['y']:.4f} th {f['theta']:+.3f}  "
             f"err {f['track_err'] * 1000:6.2f} mm  slips {int(f['slips'])}  "
             f"valves [{valves}]  lost {live.get('lost', 0)}")
 
 
 def cmd_watch(args) -> int:
+    """On a terminal one line, rewritten in place; elsewhere (a pipe, a file) a line
+    per reading that differs from the one before, and never a carriage return."""
+    from ground.progress import is_terminal
+
+    in_place = not args.once and not args.json and is_terminal(sys.stdout)
+    last = None
     while True:
         r = call(args, "watch", platform=args.platform)
         if args.json:
             print(json.dumps(r), flush=True)
+        elif in_place:
+            print("\r" + _watch_line(r) + "\x1b[K", end="", flush=True)
         else:
-            print("\r" + _watch_line(r) if not args.once else _watch_line(r),
-                  end="" if not args.once else "\n", flush=True)
+            line = _watch_line(r)
+            if line != last:
+                print(line, flush=True)
+            last = line
         if args.once:
             return 0
         time.sleep(args.interval)
@@ -426,8 +453,15 @@ def cmd_logs(args) -> int:
         return 0
     if args.action == "export":
         return cmd_logs_export(args)
-    r = call(args, "fetch", run=args.run)
-    _out(args, r, f"{args.run}: {r['log']['size']} bytes, sha256 {r['log']['sha256']}")
+    r = call(args, "fetch", run=args.run, force=args.force)
+    if r.get("already_collected"):
+        text = (f"{args.run}: collected already, {r['log']['size']} bytes, sha256 "
+                f"{r['log']['sha256']} (the platform's): nothing transferred "
+                f"(--force fetches it again)")
+    else:
+        text = (f"{args.run}: {r['log']['size']} bytes, sha256 {r['log']['sha256']} "
+                f"({r.get('transferred', 0)} bytes transferred)")
+    _out(args, r, text)
     return 0
 
 
@@ -486,23 +520,49 @@ def cmd_daemon(args) -> int:
     return daemon_main(str(args.config))
 
 
+def cmd_install_service(args) -> int:
+    from ground.install import main as install_main
+
+    return install_main(args)
+
+
+def _error(as_json: bool, message: str, code: str, status: int) -> int:
+    """A command's error: one line on stderr, or with --json one JSON object on stdout
+    (``{"ok": false, "error", "code"}``); the exit status is the same either way."""
+    if as_json:
+        print(json.dumps({"ok": False, "error": message, "code": code}), flush=True)
+    else:
+        print(f"ground: {message}", file=sys.stderr)
+    return status
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = _parser().parse_args(argv)
+    except UsageError as exc:
+        # --json anywhere before a "--" (parsing stopped at the error: look at the words)
+        if "--json" in (argv[:argv.index("--")] if "--" in argv else argv):
+            return _error(True, exc.message, "usage", 2)
+        print(exc.usage, end="", file=sys.stderr)
+        print(f"ground: error: {exc.message}", file=sys.stderr)
+        return 2
     handlers = {"daemon": cmd_daemon, "keygen": cmd_keygen, "platforms": cmd_platforms,
                 "status": cmd_status, "releases": cmd_releases, "rollback": cmd_rollback,
                 "abort": cmd_abort, "deploy": cmd_deploy, "run": cmd_run, "watch": cmd_watch,
-                "runs": cmd_runs, "logs": cmd_logs, "report": cmd_report}
+                "runs": cmd_runs, "logs": cmd_logs, "report": cmd_report,
+                "install-service": cmd_install_service}
     try:
         return handlers[args.command](args)
     except ConfigError as exc:
-        print(f"ground: {exc}", file=sys.stderr)
-        return 2
+        return _error(args.json, str(exc), "config", 2)
     except Failed as exc:
-        print(f"ground: {exc}", file=sys.stderr)
-        return 1
+        return _error(args.json, str(exc), exc.code, 1)
     except FileExistsError as exc:
-        print(f"ground: {exc.filename}: exists already", file=sys.stderr)
-        return 1
+        return _error(args.json, f"{exc.filename}: exists already", "exists", 1)
+    except OSError as exc:              # a file of the command's (keygen --out DIR/...)
+        where = f"{exc.filename}: " if exc.filename else ""
+        return _error(args.json, f"{where}{exc.strerror or exc}", "os_error", 1)
     except KeyboardInterrupt:
         print(file=sys.stderr)
         return 130

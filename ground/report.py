@@ -4,8 +4,9 @@ From the onboard log: the tracking error of the estimate (eq. 4.4: the record's
 ``track_err``) over the transient (the first 15 s of RUNNING) and the steady state
 (from 30 s), the run's end (state, faults), loop figures (slips, lateness), pose
 counts, saturation; and from ``run.json`` the live stream's counts. With matplotlib,
-``report.png`` in the run's folder: the trajectory against the circle and the error
-against time.
+``report.png`` (or .pdf, .svg: ``formats``) in the run's folder: the trajectory of the
+estimate against the circle and the error against time, the steady state shaded, in
+the style of hil's figures (:mod:`ground.figstyle`).
 """
 
 from __future__ import annotations
@@ -19,10 +20,23 @@ from flightsw.config import ConfigError, load_config_text
 from flightsw.tick import Fault
 from flightsw.io import read_log
 
-__all__ = ["report", "format_report"]
+from ground import figstyle
+
+__all__ = ["report", "format_report", "report_figure", "TRANSIENT_END_S", "STEADY_START_S"]
+
+# The windows of the statistics (s from the start of RUNNING): the transient [0, 15),
+# the steady state [30, end], as the simulator's (hil.model.metrics, which ground may
+# not import; tests/hil/test_figure_style.py holds the two equal). The figure marks
+# the steady state from here too.
+TRANSIENT_END_S = 15.0
+STEADY_START_S = 30.0
+
+# The figure's samples: at most this rate (a 500 Hz log decimated; a PDF or SVG of
+# every tick of a 180 s run would be megabytes of points no one can see).
+_FIGURE_RATE_HZ = 100.0
 
 
-def report(folder: Path, figures: bool = False) -> dict:
+def report(folder: Path, figures: bool = False, formats=("png",)) -> dict:
     folder = Path(folder)
     if not (folder / "run.json").is_file():
         raise ConfigError(f"run: expected a run on record, got {folder.name!r}")
@@ -44,7 +58,8 @@ def report(folder: Path, figures: bool = False) -> dict:
         t0 = t[running][0]
         tr = t[running] - t0
         err = log.column("track_err")[running] * 1000.0
-        for name, sel in (("transient", tr < 15.0), ("steady", tr >= 30.0 - 1e-9)):
+        for name, sel in (("transient", tr < TRANSIENT_END_S),
+                          ("steady", tr >= STEADY_START_S - 1e-9)):
             e = err[sel]
             out[f"{name}_max_mm"] = round(float(e.max()), 3) if e.size else None
             out[f"{name}_rms_mm"] = round(float(np.sqrt(np.mean(e * e))), 3) if e.size else None
@@ -58,45 +73,45 @@ def report(folder: Path, figures: bool = False) -> dict:
     out["pose_missing_ticks"] = int(last[idx["pose_missing"]])
     out["force_saturated_ticks"] = int(last[idx["sat_force"]])
     if figures:
-        out["figure"] = _figure(folder, log, meta)
+        paths = _figures(folder, log, meta, formats)
+        out["figure"] = paths[0] if paths else None       # the first (as before: the PNG)
+        out["figures"] = paths
     return out
 
 
-def _figure(folder: Path, log, meta) -> str | None:
+def report_figure(folder: Path, log, meta: dict):
+    """The run's figure (a matplotlib Figure, not saved), or None if it never ran:
+    the estimate's trajectory against the circle of the run's ``config.toml`` (none
+    drawn without one) and its tracking error from the end of the transient, the
+    steady state shaded; ``log`` a LogData, ``meta`` the run's run.json."""
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
-    try:
-        cfg = load_config_text((folder / "config.toml").read_text())
-        (cx, cy), r = cfg.guidance.center_m, cfg.guidance.radius_m
+        cfg = load_config_text((Path(folder) / "config.toml").read_text())
+        center, r = cfg.guidance.center_m, cfg.guidance.radius_m
     except (OSError, ConfigError):
-        (cx, cy), r = (0.0, 0.0), 0.0
+        center, r = (0.0, 0.0), 0.0
     running = log.column("state") == 2.0
-    x, y = log.column("est_x")[running], log.column("est_y")[running]
+    if not running.any():
+        return None
     t = log.column("t")[running]
-    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 5))
-    phi = np.linspace(0, 2 * np.pi, 721)
-    a.plot(r * np.sin(phi), r * np.cos(phi), "k--", lw=1, label="desired")
-    a.plot(y - cy, x - cx, lw=1.2, label=meta["controller"].upper())
-    a.invert_yaxis()
-    a.set_aspect("equal")
-    a.set_xlabel("y relative to target [m]")
-    a.set_ylabel("x relative to target [m]")
-    a.legend()
-    b.plot(t - t[0], log.column("track_err")[running] * 1000.0, lw=0.8)
-    b.set_xlabel("time [s]")
-    b.set_ylabel("tracking error [mm]")
-    b.set_ylim(0, None)
-    fig.suptitle(f"{meta['run']} ({meta.get('scenario') or 'no scenario'})")
-    fig.tight_layout()
-    path = folder / "report.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    every = max(1, int(round(1.0 / (_FIGURE_RATE_HZ * dt)))) if dt > 0 else 1
+    sel = slice(None, None, every)
+    track = figstyle.Track(meta["controller"], (t - t[0])[sel], log.column("est_x")[running][sel],
+                           log.column("est_y")[running][sel],
+                           log.column("track_err")[running][sel])
+    return figstyle.tracking_figure(f"{meta['run']} ({meta.get('scenario') or 'no scenario'})",
+                                    [track], center, r, panel_start_s=TRANSIENT_END_S,
+                                    steady_start_s=STEADY_START_S)
+
+
+def _figures(folder: Path, log, meta, formats) -> list[str]:
+    """report.<format> written for each of ``formats``; none without matplotlib."""
+    if not figstyle.available():
+        return []
+    fig = report_figure(folder, log, meta)
+    if fig is None:
+        return []
+    return [str(p) for p in figstyle.save(fig, Path(folder) / "report", formats)]
 
 
 def format_report(r: dict) -> str:
@@ -105,14 +120,16 @@ def format_report(r: dict) -> str:
              f"  {r['ticks']} ticks, running {r.get('running_s', 0)} s, faults "
              f"{', '.join(r['faults']) or 'none'}, {r['slips']} slips"]
     if r.get("steady_max_mm") is not None:
-        lines.append(f"  tracking error from 30 s: max {r['steady_max_mm']:.2f} mm, "
-                     f"RMS {r['steady_rms_mm']:.2f} mm")
+        lines.append(f"  tracking error from {STEADY_START_S:g} s: "
+                     f"max {r['steady_max_mm']:.2f} mm, RMS {r['steady_rms_mm']:.2f} mm")
     if r.get("transient_max_mm") is not None:
-        lines.append(f"  first 15 s: max {r['transient_max_mm']:.1f} mm")
+        lines.append(f"  first {TRANSIENT_END_S:g} s: max {r['transient_max_mm']:.1f} mm")
     live = r.get("live") or {}
     sent = f" of {live['sent']} sent ({live['missing']} missing)" if "sent" in live else ""
     lines.append(f"  live telemetry: {live.get('frames', 0)} frames{sent}, "
                  f"{live.get('lost', 0)} lost in {live.get('gaps', 0)} gaps")
-    if r.get("figure"):
-        lines.append(f"  figure: {r['figure']}")
+    if r.get("figures"):
+        lines.append(f"  figure{'s' if len(r['figures']) > 1 else ''}: {', '.join(r['figures'])}")
+    elif r.get("figures") == [] and not figstyle.available():
+        lines.append(f"  figures: none: {figstyle.missing_message()}")
     return "\n".join(lines)

@@ -1,9 +1,10 @@
 """``hil``: the simulated plant in place of the real one.
 
     hil thesis [--out DIR] [--json] [--jobs N] [--csv-every N] [--no-figures] [--config FILE]
+               [--format png|pdf|svg] [--mat DIR]
     hil run --scenario NAME|FILE[:NAME] --controller pd|sac [--config FILE] [--json]
             [--duration S] [--noise-m SIGMA] [--noise-rad SIGMA] [--seed N]
-            [--substeps N] [--out DIR]
+            [--substeps N] [--out DIR] [--format png|pdf|svg] [--mat FILE]
     hil serve --platform HOST:PORT [--transport serial|udp] [--device DEV] [--udp-port P]
               [--framing spot|checked] [--timing lockstep|realtime] [--valves ideal|pwm]
               [--scenario NAME|FILE] [--duration S] [--config FILE] [...]
@@ -27,7 +28,9 @@ from flightsw import __version__
 from flightsw.config import ConfigError, load_config
 
 from hil.study import figures
+from hil.study.progress import Follow, open_bar
 from hil.study.results import format_table, summary, write_csv, write_json
+from hil.model.metrics import mm_text
 from hil.model.scenario import PoseNoise, builtin_scenarios, get_scenario
 
 __all__ = ["main"]
@@ -47,6 +50,11 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--csv-every", type=int, default=25, metavar="N",
                    help="write every N-th tick to the CSV time series (default 25: 20 Hz)")
     t.add_argument("--no-figures", action="store_true", help="do not draw figures")
+    t.add_argument("--mat", type=Path, metavar="DIR",
+                   help="also write each run's every tick as DIR/SCENARIO-CONTROLLER.mat "
+                        "(MATLAB; needs pip install 'flightsw[export]')")
+    t.add_argument("--format", action="append", metavar="png|pdf|svg",
+                   help="figure format: repeatable or a comma list (default png)")
     t.add_argument("--config", type=Path, help="flight configuration (default: shipped Table 4.1)")
 
     r = sub.add_parser("run", help="one scenario with one controller")
@@ -64,8 +72,13 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", type=Path,
                    help="write SCENARIO-CONTROLLER.json (the summary), .csv (the record) "
                         "and .png (a figure, with the figures extra) into this folder")
+    r.add_argument("--format", action="append", metavar="png|pdf|svg",
+                   help="figure format with --out: repeatable or a comma list (default png)")
     r.add_argument("--csv-every", type=int, default=25, metavar="N",
                    help="write every N-th tick to the CSV (default 25: 20 Hz)")
+    r.add_argument("--mat", type=Path, metavar="FILE",
+                   help="write the run's every tick as MATLAB .mat (the layout of flightsw "
+                        "log export; needs pip install 'flightsw[export]')")
 
     def wire_options(q, bench: bool):
         q.add_argument("--scenario", default="nominal" if not bench else None, required=bench,
@@ -97,6 +110,10 @@ def _parser() -> argparse.ArgumentParser:
     wire_options(b, bench=True)
     b.add_argument("--controller", choices=("pd", "sac"), required=True)
     b.add_argument("--out", type=Path, help="output folder (default: hil-results/bench-run/...)")
+    b.add_argument("--max-slips", type=int, metavar="N",
+                   help="safety.max_consecutive_slips for this run: deadlines missed in a row "
+                        "before SAFE (a loaded machine's stalls end a real-time run with "
+                        "'slips' at the configured 5)")
 
     sv = sub.add_parser("serve", help="the simulated plant for a flight process elsewhere")
     wire_options(sv, bench=False)
@@ -104,8 +121,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="where the pose packets go (the flight config's pose.port)")
     sv.add_argument("--udp-port", type=int, default=0, help="with --transport udp: the board's port")
     sv.add_argument("--log", type=Path, help="the shim's log (true state every tick)")
-    sv.add_argument("--start-timeout", type=float, default=60.0, metavar="S",
-                    help="lockstep: how long to wait for the flight process (default 60)")
+    sv.add_argument("--start-timeout", type=float, default=None, metavar="S",
+                    help="how long to wait for the flight process's first valve frame "
+                         "(default: until interrupted)")
 
     gb = sub.add_parser("bench-ground", help="deploy round trip and live-telemetry loss "
                                              "of a ground station on loopback")
@@ -131,17 +149,42 @@ def _positive(name: str, value, minimum=0.0, strict=True):
                           f"{minimum:g}, got {value!r}")
 
 
+def _need_mat(where) -> None:
+    """With --mat: scipy importable, checked before the simulation (one line, exit 2)."""
+    if where is None:
+        return
+    from flightsw.io import ExportError, require_extra
+
+    try:
+        require_extra("mat")
+    except ExportError as exc:
+        raise ConfigError(f"--mat: {exc}") from None
+
+
 def cmd_thesis(args) -> int:
+    from flightsw.io import ExportError
+
     from hil.study.thesis import run_thesis, stderr_progress
 
     _positive("jobs", args.jobs)
     _positive("csv-every", args.csv_every)
+    formats = figures.parse_formats(args.format)
+    _need_mat(args.mat)
     cfg = load_config(args.config)
     if not args.no_figures and not figures.available():
         print("hil: matplotlib is not installed: no figures (pip install 'flightsw[figures]')",
               file=sys.stderr)
-    out = run_thesis(cfg, args.out, jobs=args.jobs, csv_every=args.csv_every,
-                     make_figures=not args.no_figures, progress=stderr_progress)
+    bar = open_bar(None, "hil thesis")       # a terminal only (hil.study.progress)
+    try:
+        out = run_thesis(cfg, args.out, jobs=args.jobs, csv_every=args.csv_every,
+                         make_figures=not args.no_figures,
+                         progress=bar.write if bar else stderr_progress, formats=formats,
+                         ticks=bar.set if bar else None, mat_dir=args.mat)
+    except ExportError as exc:       # --mat DIR that cannot be written (from a worker)
+        raise ConfigError(f"--mat: {exc}") from None
+    finally:
+        if bar:
+            bar.close()
     if args.json:
         print(json.dumps(out.rows, indent=2))
     else:
@@ -158,14 +201,22 @@ def cmd_run(args) -> int:
     _positive("noise-rad", args.noise_rad, strict=False)
     _positive("substeps", args.substeps)
     _positive("csv-every", args.csv_every)
+    formats = figures.parse_formats(args.format)
+    _need_mat(args.mat)
     cfg = load_config(args.config)
     scen = get_scenario(args.scenario)
     noise = None
     if args.noise_m is not None or args.noise_rad is not None:
         s = args.noise_m or 0.0
         noise = PoseNoise(position_m=(s, s), attitude_rad=args.noise_rad or 0.0, seed=args.seed)
-    res = run_scenario(cfg, scen, args.controller, duration_s=args.duration, pose_noise=noise,
-                       substeps=args.substeps)
+    bar = open_bar(None, f"{scen.name}")     # a terminal only (hil.study.progress)
+    try:
+        res = run_scenario(cfg, scen, args.controller, duration_s=args.duration,
+                           pose_noise=noise, substeps=args.substeps,
+                           progress=bar.set if bar else None)
+    finally:
+        if bar:
+            bar.close()
     row = summary(res)
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
@@ -173,9 +224,20 @@ def cmd_run(args) -> int:
         write_json(row, args.out / f"{stem}.json")
         write_csv(res, args.out / f"{stem}.csv", args.csv_every)
         if figures.available():
-            figures.scenario_figure(args.out / f"{stem}.png", f"{scen.name}: {res.controller.upper()}",
-                                    [figures.Trace.of(res)], cfg.guidance.center_m,
-                                    cfg.guidance.radius_m)
+            figures.save(figures.scenario_figure(f"{scen.name}: {res.controller.upper()}",
+                                                 [figures.Trace.of(res)], cfg.guidance.center_m,
+                                                 cfg.guidance.radius_m),
+                         args.out / stem, formats)
+    if args.mat is not None:
+        from flightsw.io import ExportError
+
+        from hil.study.results import write_mat
+
+        args.mat.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            write_mat(res, cfg, args.mat)
+        except ExportError as exc:
+            raise ConfigError(f"--mat: {exc}") from None
     if args.json:
         print(json.dumps(row, indent=2))
     else:
@@ -212,24 +274,52 @@ def _wire_common(args):
 def cmd_bench_run(args) -> int:
     from hil.bench.wire import bench_run
 
+    from flightsw.config import with_overrides
+
     cfg, scen, noise, dropouts = _wire_common(args)
+    if args.max_slips is not None:       # the key's own check (bounds, an integer)
+        try:
+            cfg = with_overrides(cfg, **{"safety.max_consecutive_slips": args.max_slips})
+        except ConfigError as exc:
+            raise ConfigError("--max-slips: " + str(exc).removeprefix("override: ")) from None
     out = args.out or Path("hil-results/bench-run") / (
         f"{scen.name}-{args.controller}-{args.transport}-{args.timing}-{args.valves}")
-    summary = bench_run(cfg, scen, args.controller, transport=args.transport,
-                        framing=args.framing, timing=args.timing, valves=args.valves,
-                        pwm_hz=args.pwm_hz, duration_s=args.duration, out_dir=out,
-                        noise=noise, seed=args.seed, latency_s=args.latency, drop=args.drop,
-                        dropouts=dropouts, dropout_silent=args.dropout_silent,
-                        device=args.device, garbage=args.garbage,
-                        progress=lambda line: print(line, file=sys.stderr, flush=True))
+    bar = open_bar(None, f"{scen.name} {args.controller}")   # a terminal only
+    follow = []
+
+    def on_start(proc, shim):            # the shim counts its ticks: follow them
+        follow.append(Follow(bar, lambda: shim.ticks, lambda: shim.ticks_total))
+
+    try:
+        summary = bench_run(cfg, scen, args.controller, transport=args.transport,
+                            framing=args.framing, timing=args.timing, valves=args.valves,
+                            pwm_hz=args.pwm_hz, duration_s=args.duration, out_dir=out,
+                            noise=noise, seed=args.seed, latency_s=args.latency,
+                            drop=args.drop, dropouts=dropouts,
+                            dropout_silent=args.dropout_silent, device=args.device,
+                            garbage=args.garbage, on_start=on_start,
+                            progress=bar.write if bar else
+                            (lambda line: print(line, file=sys.stderr, flush=True)))
+    finally:
+        for f in follow:
+            f.close()
+        if bar:
+            bar.close()
+    if args.timing == "realtime" and "slips" in (summary["flight_faults"] or ()):
+        print(f"hil bench-run: the flight missed {cfg.safety.max_consecutive_slips} deadlines "
+              f"in a row (safety.max_consecutive_slips); on a loaded machine raise it for the "
+              f"run with --max-slips N", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         print(f"{summary['scenario']} {summary['controller'].upper()}, {summary['timing']} over "
               f"{summary['transport']}, {summary['valves']} valves "
               f"({summary['pwm_hz']:g} Hz PWM)")
-        print(f"  tracking error (true state, from 30 s): max {summary['steady_max_mm']} mm, "
-              f"RMS {summary['steady_rms_mm']} mm")
+        if summary["steady_max_mm"] is None:
+            print(f"  tracking error (true state): max {mm_text(None)}")
+        else:
+            print(f"  tracking error (true state, from 30 s): max "
+                  f"{mm_text(summary['steady_max_mm'])}, RMS {mm_text(summary['steady_rms_mm'])}")
         print(f"  {summary['ticks']} ticks in {summary['wall_s']:.1f} s; flight: "
               f"{summary['flight_state']}, faults {summary['flight_faults']}, "
               f"{summary['slips']} slips; shim: {summary['shim_ended']}")
@@ -274,12 +364,17 @@ def cmd_serve(args) -> int:
                   udp_port=args.udp_port, garbage=args.garbage, seed=args.seed)
     where = (f"serial {board.device} ({args.framing} framing)" if args.transport == "serial"
              else f"udp {board.address[0]}:{board.address[1]} (checked framing)")
+    _positive("start-timeout", args.start_timeout)
     print(f"hil serve: valves on {where}; poses to {host}:{port}; {args.timing}, "
-          f"{args.valves} valves; scenario {scen.name}", flush=True)
+          f"{args.valves} valves; scenario {scen.name}; waiting for the flight code's "
+          f"first valve frame", flush=True)
+    # Real time: the clock starts at the flight's first frame and the serving ends when
+    # the flight has ended (hil.wire.serve: the two-terminal recipe, either order).
     shim = Shim(cfg, scen, board, (host, int(port)), timing=args.timing, valves=args.valves,
                 duration_s=args.duration, latency_s=args.latency, noise=noise, drop=args.drop,
                 dropouts=dropouts, dropout_silent=args.dropout_silent, seed=args.seed,
-                log=args.log, start_timeout_s=args.start_timeout)
+                log=args.log, start_timeout_s=args.start_timeout, start_on_frame=True,
+                until_flight_ends=True)
     signal.signal(signal.SIGTERM, lambda *a: shim.stop())
     signal.signal(signal.SIGINT, lambda *a: shim.stop())
     try:
@@ -291,9 +386,12 @@ def cmd_serve(args) -> int:
            "frames": res.frames, "bad_frames": res.bad_frames,
            "watchdog_trips": res.watchdog_trips, "wall_s": round(res.wall_s, 3),
            "log": str(res.log) if res.log else None}
+    if row["steady_max_mm"] != row["steady_max_mm"]:    # NaN: null in the JSON
+        row["steady_max_mm"] = row["steady_rms_mm"] = None
     print(json.dumps(row, indent=2) if args.json else
-          f"hil serve: {res.ended} after {res.ticks} ticks; tracking error from 30 s: max "
-          f"{row['steady_max_mm']:.2f} mm; {res.frames} frames ({res.bad_frames} bad), "
+          f"hil serve: {res.ended} after {res.ticks} ticks; tracking error"
+          f"{' from 30 s' if row['steady_max_mm'] is not None else ''}: max "
+          f"{mm_text(row['steady_max_mm'])}; {res.frames} frames ({res.bad_frames} bad), "
           f"{res.watchdog_trips} watchdog trips")
     return 0
 

@@ -2,25 +2,34 @@
 tracking error against time, PD and SAC together. Needs matplotlib (the ``figures``
 extra); :func:`available` says whether it is installed.
 
-Positions are plotted relative to the target, as in the thesis (target at (0, 0)),
-with table x pointing down and y to the right.
+The look (fonts, colours, sizes, the steady-state window, the desired circle over
+the tracks, the formats) is ``ground report``'s too: both draw through
+:mod:`ground.figstyle`. The windows are the metrics' (:mod:`hil.model.metrics`): the
+error panel starts where the transient ends and shades the steady state from where
+its statistics begin.
+
+Each ``*_figure`` returns the matplotlib Figure; :func:`save` writes it in each
+format asked for (``--format png|pdf|svg``) and closes it.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-__all__ = ["available", "scenario_figure", "transient_figure", "Trace"]
+from ground import figstyle
+from hil.model.metrics import STEADY_START_S, TRANSIENT_END_S
 
+__all__ = ["available", "scenario_figure", "transient_figure", "save", "Trace", "FORMATS",
+           "parse_formats"]
 
-def available() -> bool:
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        return False
-    return True
+FORMATS = figstyle.FORMATS
+available = figstyle.available
+parse_formats = figstyle.parse_formats
+save = figstyle.save
+
+# How much of the steady state the transient figure shows past the start of its
+# window: enough to see the start marked and the error settled.
+_TRANSIENT_TAIL_S = 10.0
 
 
 class Trace:
@@ -39,68 +48,17 @@ class Trace:
                    res.error_m[::every])
 
 
-_STYLE = {"pd": dict(color="tab:blue", label="PD"), "sac": dict(color="tab:red", label="SAC")}
+def scenario_figure(title: str, traces: list[Trace], center, radius: float):
+    """(a) trajectory and desired circle (``center`` (2,) m, ``radius`` m), relative to
+    the target; (b) tracking error in mm from the end of the transient, the steady
+    state shaded. Returns the Figure."""
+    return figstyle.tracking_figure(title, traces, center, radius,
+                                    panel_start_s=TRANSIENT_END_S,
+                                    steady_start_s=STEADY_START_S)
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def scenario_figure(path: Path, title: str, traces: list[Trace], center, radius: float,
-                    steady_start_s: float = 15.0) -> Path:
-    """(a) trajectory and desired circle, relative to the target; (b) tracking error
-    from ``steady_start_s`` on, in mm."""
-    plt = _plt()
-    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1, 1.4]})
-    phi = np.linspace(0, 2 * np.pi, 721)
-    # Table frame: x down, y right. Plot y on the horizontal axis, x downwards.
-    ax0.plot(radius * np.sin(phi), radius * np.cos(phi), "k--", lw=1, label="desired")
-    for tr in traces:
-        st = _STYLE.get(tr.controller, dict(label=tr.controller))
-        ax0.plot(tr.y - center[1], tr.x - center[0], lw=1.2, **st)
-    ax0.plot([0], [0], "ks", ms=6, label="target")
-    ax0.set_xlabel("y relative to target [m]")
-    ax0.set_ylabel("x relative to target [m]")
-    ax0.invert_yaxis()
-    ax0.set_aspect("equal")
-    ax0.grid(alpha=0.3)
-    ax0.legend(loc="center", bbox_to_anchor=(0.5, 0.32), fontsize=8)
-    ax0.set_title("(a) trajectory")
-    for tr in traces:
-        st = _STYLE.get(tr.controller, dict(label=tr.controller))
-        keep = tr.t >= steady_start_s
-        ax1.plot(tr.t[keep], tr.error_m[keep] * 1000.0, lw=0.9, **st)
-    ax1.set_xlabel("time [s]")
-    ax1.set_ylabel("tracking error $R_e$ [mm]")
-    ax1.grid(alpha=0.3)
-    ax1.legend(fontsize=8)
-    ax1.set_title(f"(b) tracking error, t >= {steady_start_s:g} s")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def transient_figure(path: Path, title: str, traces: list[Trace], end_s: float = 15.0) -> Path:
-    """Tracking error during the transient (Fig. 4.4a)."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    for tr in traces:
-        st = _STYLE.get(tr.controller, dict(label=tr.controller))
-        keep = tr.t <= end_s
-        ax.plot(tr.t[keep], tr.error_m[keep] * 1000.0, lw=1.2, **st)
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("tracking error $R_e$ [mm]")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+def transient_figure(title: str, traces: list[Trace]):
+    """Tracking error from the start (Fig. 4.4a), on a logarithmic axis (0.35 m down
+    to millimetres), into the steady state, whose start is marked. Returns the Figure."""
+    return figstyle.error_figure(title, traces, end_s=STEADY_START_S + _TRANSIENT_TAIL_S,
+                                 steady_start_s=STEADY_START_S, log_y=True)

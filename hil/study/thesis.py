@@ -7,8 +7,12 @@ Output folder::
 
     summary.json              list of run summaries (hil.study.results.summary)
     <scenario>-<pd|sac>.csv   time series, every ``csv_every``-th tick
-    <scenario>.png            trajectory and tracking error, PD and SAC (matplotlib)
-    nominal-transient.png     the first 15 s of the nominal runs (Fig. 4.4a)
+    <scenario>.png            trajectory and tracking error, PD and SAC (matplotlib;
+                              .pdf, .svg as well or instead with formats=)
+    nominal-transient.png     the nominal runs' transient into the steady state (Fig. 4.4a)
+
+and with ``mat_dir`` (``hil thesis --mat DIR``) ``<scenario>-<pd|sac>.mat`` there: every
+tick, in the layout of ``flightsw log export --format mat`` (hil.study.results.write_mat).
 """
 
 from __future__ import annotations
@@ -24,8 +28,9 @@ from typing import Callable
 from flightsw.config import FlightConfig
 
 from hil.study import figures
-from hil.study.results import summary, write_csv, write_json
+from hil.study.results import summary, write_csv, write_json, write_mat
 from hil.lockstep.runner import run_scenario
+from hil.model.metrics import mm_text
 from hil.model.scenario import SCENARIO_NAMES, builtin_scenarios
 
 __all__ = ["RUNS", "ThesisOutcome", "run_thesis", "run_one"]
@@ -41,25 +46,59 @@ class ThesisOutcome:
     wall_s: float
 
 
+# A worker's view of the ticks done per run (a shared array, handed over when the worker
+# starts: see run_thesis), or None.
+_ticks_done = None
+
+
+def _init_worker(ticks_done) -> None:
+    global _ticks_done
+    _ticks_done = ticks_done
+
+
 def run_one(cfg: FlightConfig, scenario_name: str, controller: str, out_dir: Path | None,
-            csv_every: int) -> tuple[dict, figures.Trace, list[Path]]:
-    """One run; writes its CSV when ``out_dir`` is given. Returns what the parent needs
-    (summary, a decimated trace for the figures, files written)."""
+            csv_every: int, slot: int | None = None, mat_dir: Path | None = None
+            ) -> tuple[dict, figures.Trace, list[Path]]:
+    """One run; writes its CSV when ``out_dir`` is given, its every tick as
+    ``mat_dir``/SCENARIO-CONTROLLER.mat when that is. Returns what the parent needs
+    (summary, a decimated trace for the figures, files written). With ``slot`` (and a
+    shared array from run_thesis) it counts its ticks done there as it flies."""
     scen = builtin_scenarios()[scenario_name]
-    res = run_scenario(cfg, scen, controller)
+    counts = _ticks_done
+
+    def moved(k, n):
+        counts[slot] = k
+
+    res = run_scenario(cfg, scen, controller,
+                       progress=moved if counts is not None and slot is not None else None)
     files = []
     if out_dir is not None:
         files.append(write_csv(res, out_dir / f"{scenario_name}-{controller}.csv", csv_every))
+    if mat_dir is not None:      # here, in the worker: the parent never holds the series
+        files.append(write_mat(res, cfg, mat_dir / f"{scenario_name}-{controller}.mat"))
     return summary(res), figures.Trace.of(res), files
 
 
 def run_thesis(cfg: FlightConfig, out_dir: Path | None = None, *, jobs: int | None = None,
                csv_every: int = 25, make_figures: bool = True,
-               progress: Callable[[str], None] | None = None) -> ThesisOutcome:
-    """Run the eight simulations; write results into ``out_dir`` if given."""
+               progress: Callable[[str], None] | None = None,
+               formats: tuple[str, ...] = ("png",),
+               ticks: Callable[[int, int], None] | None = None,
+               mat_dir: Path | None = None) -> ThesisOutcome:
+    """Run the eight simulations; write results into ``out_dir`` if given (figures in
+    each of ``formats``: png, pdf, svg); with ``mat_dir``, each run's every tick as
+    .mat there (hil.study.results.write_mat).
+
+    ``progress(line)``: one line per run done. ``ticks(done, total)``: the ticks flown
+    so far over all eight runs, about every 0.2 s from a thread of this process (the
+    workers count into a shared array; without ``ticks`` nothing is counted).
+    """
+    global _ticks_done
     t0 = time.perf_counter()
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
+    if mat_dir is not None:
+        mat_dir.mkdir(parents=True, exist_ok=True)
     jobs = jobs or min(len(RUNS), os.cpu_count() or 1)
     results: dict[tuple[str, str], tuple[dict, figures.Trace, list[Path]]] = {}
     say = progress or (lambda line: None)
@@ -67,18 +106,46 @@ def run_thesis(cfg: FlightConfig, out_dir: Path | None = None, *, jobs: int | No
     def done(key, value):
         results[key] = value
         row = value[0]
-        say(f"[{len(results)}/{len(RUNS)}] {key[0]:<13} {key[1]:<4} steady max "
-            f"{row['steady_max_mm']:6.2f} mm  RMS {row['steady_rms_mm']:5.2f} mm  "
+        steady = (f"steady max {mm_text(row['steady_max_mm']):>9}  RMS "
+                  f"{mm_text(row['steady_rms_mm']):>8}" if row["steady_max_mm"] is not None
+                  else f"steady {mm_text(None)}")
+        say(f"[{len(results)}/{len(RUNS)}] {key[0]:<13} {key[1]:<4} {steady}  "
             f"({row['wall_s']:.1f} s)")
 
-    if jobs == 1:
-        for key in RUNS:
-            done(key, run_one(cfg, *key, out_dir, csv_every))
-    else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {pool.submit(run_one, cfg, *key, out_dir, csv_every): key for key in RUNS}
-            for fut in as_completed(futures):
-                done(futures[fut], fut.result())
+    counts = follower = None
+    if ticks is not None:
+        import multiprocessing
+        import threading
+
+        counts = multiprocessing.RawArray("q", len(RUNS))
+        total = sum(int(round(builtin_scenarios()[s].duration(cfg) / cfg.period_s))
+                    for s, _ in RUNS)
+        stop = threading.Event()
+
+        def follow():
+            while not stop.wait(0.2):
+                ticks(sum(counts), total)
+
+        follower = threading.Thread(target=follow, name="thesis-progress", daemon=True)
+        follower.start()
+    try:
+        if jobs == 1:
+            _ticks_done = counts
+            for i, key in enumerate(RUNS):
+                done(key, run_one(cfg, *key, out_dir, csv_every, i, mat_dir))
+        else:
+            with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker,
+                                     initargs=(counts,)) as pool:
+                futures = {pool.submit(run_one, cfg, *key, out_dir, csv_every, i, mat_dir): key
+                           for i, key in enumerate(RUNS)}
+                for fut in as_completed(futures):
+                    done(futures[fut], fut.result())
+    finally:
+        _ticks_done = None
+        if follower is not None:
+            stop.set()
+            follower.join()
+            ticks(sum(counts), total)
 
     rows = [results[key][0] for key in RUNS]
     files = [f for key in RUNS for f in results[key][2]]
@@ -89,11 +156,11 @@ def run_thesis(cfg: FlightConfig, out_dir: Path | None = None, *, jobs: int | No
             for scen in SCENARIO_NAMES:
                 traces = [results[(scen, ctl)][1] for ctl in ("pd", "sac")]
                 desc = builtin_scenarios()[scen].description
-                files.append(figures.scenario_figure(out_dir / f"{scen}.png",
-                                                     f"{scen}: {desc}", traces, c, r))
+                files += figures.save(figures.scenario_figure(f"{scen}: {desc}", traces, c, r),
+                                      out_dir / scen, formats)
             traces = [results[("nominal", ctl)][1] for ctl in ("pd", "sac")]
-            files.append(figures.transient_figure(out_dir / "nominal-transient.png",
-                                                  "nominal: transient", traces))
+            files += figures.save(figures.transient_figure("nominal: transient", traces),
+                                  out_dir / "nominal-transient", formats)
     return ThesisOutcome(rows, out_dir, files, time.perf_counter() - t0)
 
 
