@@ -482,12 +482,21 @@ class PlatformDaemon:
                     if self.run is None:
                         break
                     await asyncio.sleep(0.05)
-            # Connections end by being closed, not cancelled (no traceback at every
-            # stop): each handler sees its connection go and returns.
+            # Connections end by being closed: each handler sees its connection go and
+            # returns. One still busy after 2 s (a command in a thread: a deploy's
+            # selftest) is cancelled here and awaited, its cancellation swallowed in
+            # _client: left to asyncio.run, Python 3.11's streams log every handler
+            # that ends cancelled as an error with a CancelledError traceback.
             for writer in list(self._clients.values()):
                 writer.transport.abort()
             if self._clients:
                 await asyncio.wait(list(self._clients), timeout=2.0)
+            busy = list(self._clients)
+            if busy:
+                log.info("stopping: %d connections still busy, cancelled", len(busy))
+                for t in busy:
+                    t.cancel()
+                await asyncio.gather(*busy, return_exceptions=True)
             for t in list(self._tasks):
                 t.cancel()
             await asyncio.gather(*self._tasks, return_exceptions=True)
@@ -599,6 +608,11 @@ class PlatformDaemon:
         self._clients[task] = writer
         try:
             await self._serve_client(reader, writer)
+        except asyncio.CancelledError:
+            if not self._stopping:
+                raise
+            # the daemon stopping: the expected end of a connection, not an error
+            writer.transport.abort()
         finally:
             self._clients.pop(task, None)
 
@@ -1177,7 +1191,7 @@ class PlatformDaemon:
     async def cmd_abort(self, req) -> dict:
         run = self.run
         if run is None:
-            return {"ok": False, "error": "no run in progress"}
+            return {"ok": False, "error": "no run in progress", "code": "no_run"}
         if run.abort_at is None:
             run.abort_at = time.monotonic()
             log.info("abort of run %s%s", run.name,
