@@ -156,9 +156,9 @@ def _need_mat(where) -> None:
     from flightsw.io import ExportError, require_extra
 
     try:
-        require_extra("mat")
+        require_extra("mat", "--mat")
     except ExportError as exc:
-        raise ConfigError(f"--mat: {exc}") from None
+        raise ConfigError(str(exc)) from None
 
 
 def cmd_thesis(args) -> int:

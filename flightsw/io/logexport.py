@@ -61,8 +61,8 @@ import numpy as np
 from flightsw.io.telemetry import LogData, LogFormatError, read_log
 from flightsw.tick.record import RecordLayout, si_unit
 
-__all__ = ["FORMATS", "EXPORT_FORMATS", "Columns", "Exported", "ExportError", "log_columns", "export",
-           "export_path", "check_format", "matlab_names", "require_extra"]
+__all__ = ["FORMATS", "EXPORT_FORMATS", "Columns", "Exported", "ExportError", "log_columns",
+           "export", "export_path", "check_format", "matlab_names", "require_extra"]
 
 FORMATS: tuple[str, ...] = ("csv", "npz", "mat", "parquet")
 EXPORT_FORMATS = FORMATS               # (its name in flightsw.io)
@@ -192,10 +192,11 @@ def check_format(fmt: str) -> str:
     return fmt
 
 
-def require_extra(fmt: str) -> None:
+def require_extra(fmt: str, option: str | None = None) -> None:
     """Raise :class:`ExportError` (naming the install command) if ``fmt`` needs a
     package of the export extra that cannot be imported. Before any work: a caller
-    checks this before reading a log or running a simulation."""
+    checks this before reading a log or running a simulation. ``option``: what the
+    message names (default ``--format FMT``)."""
     check_format(fmt)
     try:
         if fmt == "mat":
@@ -203,8 +204,8 @@ def require_extra(fmt: str) -> None:
         elif fmt == "parquet":
             import pyarrow.parquet  # noqa: F401
     except ImportError:
-        raise ExportError(f"--format {fmt}: expected {_NEEDS[fmt]} installed, got none: "
-                          f"{EXTRA_HINT}") from None
+        raise ExportError(f"{option or f'--format {fmt}'}: expected {_NEEDS[fmt]} installed, "
+                          f"got none: {EXTRA_HINT}") from None
 
 
 def _legal(names, reserved, rule, longest: int | None = None

@@ -1,4 +1,5 @@
-"""Results of simulated runs: the summary (JSON), time series (CSV), and the table.
+"""Results of simulated runs: the summary (JSON), time series (CSV; every tick as
+MATLAB .mat through flightsw's export: :func:`write_mat`), and the table.
 
 The summary of one run is a flat JSON object whose keys scripts rely on:
 ``scenario``, ``controller``, ``steady_max_mm``, ``steady_rms_mm``,
@@ -18,9 +19,16 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.lockstep.runner import TRUE_STATE_NAMES, RunResult
+from flightsw import __version__
+from flightsw.config import FlightConfig, dumps
+from flightsw.io import Columns, export
+from flightsw.tick import RecordLayout, si_unit
 
-__all__ = ["THESIS_STEADY", "summary", "write_csv", "write_json", "format_table"]
+from hil.lockstep.runner import TRUE_STATE_NAMES, RunResult
+from hil.model.metrics import STEADY_NA
+
+__all__ = ["THESIS_STEADY", "SERIES_UNITS", "summary", "write_csv", "write_mat",
+           "series_columns", "write_json", "format_table"]
 
 # What chapter 4 reports for the steady state (read off Figs. 4.4-4.10 and the text).
 THESIS_STEADY: dict[tuple[str, str], str] = {
@@ -91,20 +99,63 @@ def write_csv(res: RunResult, path: Path, every: int = 1) -> Path:
     return path
 
 
+# The units of what a simulation adds to the tick record (flightsw.tick.UNITS' strings).
+SERIES_UNITS: dict[str, str] = {
+    "true_x": "m", "true_y": "m", "true_theta": "rad", "true_vx": "m/s", "true_vy": "m/s",
+    "true_omega": "rad/s", "force_x": "N", "force_y": "N", "force_tau": "N m", "error_m": "m"}
+
+
+def series_columns(res: RunResult, cfg: FlightConfig) -> "Columns":
+    """A run's series, every tick, as flightsw's export columns (flightsw.io.Columns):
+    the CSV's columns (:func:`csv_columns`), each a float64 array (N,), with its unit
+    (SI; the gain length unit in metres), ``cfg`` as TOML text and the run's summary
+    in ``meta``: the layout of an exported flight log plus the plant's truth."""
+    units = {f.name: f.unit for f in RecordLayout(len(cfg.thrusters.nozzle)).fields}
+    units.update(SERIES_UNITS)
+    g = cfg.control.gain_length_unit_m
+    names = csv_columns(res)
+    keep = [i for i, n in enumerate(res.names) if n != "t"]
+    data = np.column_stack([res.t, res.true, res.force, res.error_m, res.record[:, keep]])
+    meta = {"source": "hil", "release": __version__, "scenario": res.scenario.name,
+            "controller": res.controller, "dt_s": res.dt, "summary": summary(res)}
+    return Columns.from_matrix(names, data, [si_unit(units[n], g) for n in names],
+                               dumps(cfg), meta)
+
+
+def write_mat(res: RunResult, cfg: FlightConfig, path: Path) -> Path:
+    """Write the run's series, every tick, as MATLAB .mat (:func:`series_columns`,
+    through flightsw's one export: ``flightsw log export --format mat``'s layout).
+    Replaces ``path`` (as the other results do); needs the export extra (scipy)."""
+    return export(series_columns(res, cfg), "mat", path, force=True).path
+
+
 def write_json(obj, path: Path) -> Path:
     path.write_text(json.dumps(obj, indent=2) + "\n", encoding="utf-8")
     return path
 
 
 def format_table(rows: list[dict]) -> str:
-    """Steady-state tracking error beside the thesis' figures, one line per run."""
-    head = (f"{'scenario':<14}{'controller':<12}{'steady max':>12}{'steady RMS':>12}"
+    """Steady-state tracking error beside the thesis' figures, one line per run.
+
+    The scenario column is as wide as the longest name (a scenario file's names are
+    the user's). A figure a run has none of (null: the run ended before the steady
+    state's 30 s) reads ``n/a``, explained under the table; a scenario of no thesis
+    figure (not one of chapter 4's) says so in the thesis column.
+    """
+    w = max([len("scenario")] + [len(r["scenario"]) for r in rows]) + 2
+    head = (f"{'scenario':<{w}}{'controller':<12}{'steady max':>12}{'steady RMS':>12}"
             f"{'transient max':>15}   {'thesis (steady)'}")
     lines = [head, "-" * len(head)]
+
+    def cell(x, width, nd):
+        return f"{'n/a':>{width + 3}}" if x is None else f"{x:>{width}.{nd}f} mm"
+
     for r in rows:
-        thesis = r.get("thesis") or "-"
+        thesis = f"{r['thesis']} mm" if r.get("thesis") else "n/a (not in chapter 4)"
         lines.append(
-            f"{r['scenario']:<14}{r['controller'].upper():<12}"
-            f"{r['steady_max_mm']:>9.2f} mm{r['steady_rms_mm']:>9.2f} mm"
-            f"{r['transient_max_mm']:>12.1f} mm   {thesis} mm")
+            f"{r['scenario']:<{w}}{r['controller'].upper():<12}"
+            f"{cell(r['steady_max_mm'], 9, 2)}{cell(r['steady_rms_mm'], 9, 2)}"
+            f"{cell(r['transient_max_mm'], 12, 1)}   {thesis}")
+    if any(r["steady_max_mm"] is None for r in rows):
+        lines.append(f"n/a: {STEADY_NA.removeprefix('n/a (').removesuffix(')')}")
     return "\n".join(lines)
