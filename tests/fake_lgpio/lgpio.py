@@ -5,6 +5,9 @@ output is recorded in :data:`CALLS` as a tuple, e.g. ``("tx_pwm", 4, 5.0, 25.0)`
 is also appended to that file as one line (for tests that run flightsw in a
 subprocess and kill it).
 
+With ``FAKE_LGPIO_OPEN_ERROR`` set, ``gpiochip_open`` raises :class:`error` with its text
+(a chip that cannot be opened: not there, or not this user's).
+
 rpi-lgpio also needs ``RPI_LGPIO_REVISION`` (a board revision code, e.g. "c03111")
 and, to skip the sysfs lookup, ``RPI_LGPIO_CHIP`` ("0").
 """
@@ -56,6 +59,11 @@ def error_text(code):
 
 
 def gpiochip_open(n):
+    # FAKE_LGPIO_OPEN_ERROR: the chip cannot be opened, raised as the real lgpio raises
+    # it (its error, with lgpio's text, e.g. "can not open gpiochip")
+    why = os.environ.get("FAKE_LGPIO_OPEN_ERROR")
+    if why:
+        raise error(why)
     return 7
 
 

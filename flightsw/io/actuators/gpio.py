@@ -30,6 +30,16 @@ from flightsw.tick.ports import ActuatorBase
 __all__ = ["GpioValves"]
 
 
+def _chip_device(GPIO) -> str:
+    """The GPIO chip rpi-lgpio opens (/dev/gpiochipN), for a message: its own choice
+    ($RPI_LGPIO_CHIP, or the Pi's driver in sysfs), through a private function of
+    rpi-lgpio's that may change: "/dev/gpiochip*" when it cannot say."""
+    try:
+        return f"/dev/gpiochip{int(GPIO._get_gpiochip_num())}"
+    except Exception:         # noqa: BLE001 - only a message
+        return "/dev/gpiochip*"
+
+
 class GpioValves(ActuatorBase):
     def __init__(self, cfg, n: int):
         try:
@@ -41,6 +51,13 @@ class GpioValves(ActuatorBase):
                 f"({type(exc).__name__}: {exc}): install it with pip install "
                 f"'flightsw[pi]' (README: Flying a real platform), or use the 'serial' or "
                 f"'udp' actuator") from None
+        except (RuntimeError, NotImplementedError) as exc:
+            # rpi-lgpio reads the board's revision at import: not a Pi (or a Pi it
+            # does not know)
+            raise ConfigError(
+                f"actuator.kind: 'gpio': rpi-lgpio refuses this machine ({exc}); on a "
+                f"machine that is not a Raspberry Pi use the 'serial' or 'udp' "
+                f"actuator") from None
 
         g = cfg.gpio
         if len(g.pins) != n:
@@ -50,11 +67,27 @@ class GpioValves(ActuatorBase):
         self.pins = tuple(g.pins)
         self.air_pin = g.air_bearing_pin
         GPIO.setwarnings(False)
-        GPIO.setmode(GPIO.BOARD)
+        # lgpio's own error, or RuntimeError from rpi-lgpio's checks of its codes
+        gpio_errors = (getattr(getattr(GPIO, "lgpio", None), "error", RuntimeError),
+                       RuntimeError, OSError)
+        try:
+            GPIO.setmode(GPIO.BOARD)              # opens the GPIO chip
+        except gpio_errors as exc:
+            raise ConfigError(
+                f"actuator.kind: 'gpio': cannot open the GPIO chip {_chip_device(GPIO)} "
+                f"({exc}): is this a Raspberry Pi, and may this user use it (the gpio "
+                f"group, or root; README: Permissions)? $RPI_LGPIO_CHIP chooses "
+                f"another chip") from None
         # Closed before anything else: claimed as outputs, driven low.
-        GPIO.setup(list(self.pins), GPIO.OUT, initial=GPIO.LOW)
-        if self.air_pin:
-            GPIO.setup(self.air_pin, GPIO.OUT, initial=GPIO.LOW)
+        try:
+            GPIO.setup(list(self.pins), GPIO.OUT, initial=GPIO.LOW)
+            if self.air_pin:
+                GPIO.setup(self.air_pin, GPIO.OUT, initial=GPIO.LOW)
+        except gpio_errors as exc:
+            raise ConfigError(
+                f"actuator.gpio.pins: cannot claim pins {list(self.pins)} "
+                f"(air bearing {self.air_pin}) as outputs on {_chip_device(GPIO)} ({exc}): "
+                f"another process holds them?") from None
         self._pwm = [GPIO.PWM(pin, cfg.pwm_hz) for pin in self.pins]
         for p in self._pwm:
             p.start(0.0)

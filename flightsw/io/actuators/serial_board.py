@@ -21,6 +21,7 @@ a second for room) and drained before the port closes.
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import os
 import select
@@ -28,6 +29,7 @@ import termios
 import time
 
 from flightsw.io.actuators.framed import FramedValves
+from flightsw.schema import ConfigError
 
 __all__ = ["SerialValves"]
 
@@ -37,8 +39,14 @@ class SerialValves(FramedValves):
         import serial   # pyserial
 
         super().__init__(cfg.framing, n, loop_rate_hz, cfg.rate_hz)
-        self.port = port if port is not None else serial.Serial(
-            cfg.device, cfg.baud, timeout=0, write_timeout=0)
+        if port is None:
+            try:
+                port = serial.Serial(cfg.device, cfg.baud, timeout=0, write_timeout=0)
+            except (serial.SerialException, OSError) as exc:
+                # One line and exit status 2 (the CLI's ConfigError), not a traceback.
+                raise ConfigError(f"actuator.serial.device: cannot open {cfg.device!r}: "
+                                  f"{_why(exc)}") from None
+        self.port = port
         self._fd = self.port.fileno()
         self._write = os.write
         self._clock = time.perf_counter
@@ -150,3 +158,32 @@ class SerialValves(FramedValves):
             self.port.close()
         except Exception:
             pass
+
+
+_REASONS = {
+    errno.ENOENT: "no such device (is the PWM board plugged in? ls /dev/ttyUSB* /dev/ttyACM*)",
+    errno.ENXIO: "no such device (is the PWM board plugged in?)",
+    errno.ENODEV: "no such device (is the PWM board plugged in?)",
+    errno.EACCES: "permission denied (the dialout group, or root; README: Permissions)",
+    errno.EPERM: "permission denied (the dialout group, or root; README: Permissions)",
+    errno.EBUSY: "busy (another process has it open)",
+    errno.ENOTTY: "not a serial port (a terminal device is expected)",
+    errno.EISDIR: "a directory, not a serial port",
+}
+
+
+def _why(exc: Exception) -> str:
+    """Why pyserial could not open or configure a port, in words: its errno (an
+    open's; a configuration's is in the termios error it wraps), else its message."""
+    code = getattr(exc, "errno", None)
+    if code is None:
+        inner = exc.__context__
+        if isinstance(inner, termios.error) and inner.args and isinstance(inner.args[0], int):
+            code = inner.args[0]
+        elif isinstance(inner, OSError):
+            code = inner.errno
+    if code in _REASONS:
+        return _REASONS[code]
+    if code is not None:
+        return os.strerror(code)
+    return str(exc) or type(exc).__name__
