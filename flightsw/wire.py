@@ -37,7 +37,7 @@ __all__ = [
     "CheckedReader", "decode_checked", "crc16", "Crc16", "FrameWriter", "ValveFrame",
     "LIVE_VERSION", "LIVE_FIELDS", "LIVE_MAX_VALVES", "F32_MAX", "LiveFrame", "decode_live",
     "LOG_MAGIC", "LOG_VERSION", "BLOCK_MAGIC", "BLOCK_HEADER", "END_MAGIC", "END_RECORD",
-    "LOG_MAX_BLOCK_RECORDS",
+    "LOG_MAX_BLOCK_RECORDS", "RELEASE_ENV",
 ]
 
 if sys.byteorder != "little":  # pragma: no cover - every Pi and PC we target is LE
@@ -519,7 +519,10 @@ def decode_live(data: bytes) -> dict | None:
 #              "record_bytes": 8 * len(fields)   int
 #              "n_nozzles": int              0 .. 255 (optional)
 #              "block_records": int          1 .. LOG_MAX_BLOCK_RECORDS (optional)
-#              "run", "started_utc", "release", "config" (TOML text), ...: anything JSON-like
+#              "flightsw_version": str       the writer's flightsw.__version__
+#              "release": str                the release id the platform daemon ran the
+#                                            run from (RELEASE_ENV), "none" by hand
+#              "run", "started_utc", "config" (TOML text), ...: anything JSON-like
 #   blocks:  repeated:
 #            off size type   field
 #            0   4    u8[4]  magic b"BLK1"
@@ -554,3 +557,7 @@ END_MAGIC = b"END1"
 END_RECORD = struct.Struct("<4sIQQI")
 assert END_RECORD.size == 28
 LOG_MAX_BLOCK_RECORDS = 65536
+# How the platform daemon tells a run (``flightsw run``, its child) the release it
+# runs from: the release id in this environment variable (flightsw.service.releases,
+# Releases.env), written into the log header's "release".
+RELEASE_ENV = "FLIGHTSW_RELEASE"

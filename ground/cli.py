@@ -232,7 +232,9 @@ def _link_state(p: dict) -> str:
     if state == "connected":
         return f"connected{since}"
     if state == "disconnected":
-        return f"disconnected{since} ({p['error']})"
+        lost, now = p.get("lost"), p["error"]
+        why = f"{lost}; now: {now}" if lost and now and lost != now else (lost or now)
+        return f"disconnected{since} ({why})"
     return f"not connected ({p['error']})"
 
 
@@ -256,7 +258,12 @@ def cmd_status(args) -> int:
 
 def cmd_releases(args) -> int:
     r = call(args, "releases", platform=args.platform)
-    lines = [f"{'*' if x['current'] else ' '} {x['id']:<30}{x['installed_utc'][:19]}  "
+    # the version (flightsw.__version__ of the build: its commit) beside the id; a
+    # damaged record has neither version nor date
+    width = max([30] + [len(x["id"]) + 2 for x in r["releases"]])
+    lines = [f"{'*' if x['current'] else ' '} {x['id']:<{width}}"
+             f"{(x.get('installed_utc') or '-')[:19]:<19}  "
+             f"version {x.get('version') or '-'}  "
              f"selftest {'passed' if x['selftest']['ok'] else 'FAILED'}" for x in r["releases"]]
     _out(args, r, "\n".join(lines) or "no releases")
     return 0
@@ -315,23 +322,67 @@ def copy_source(checkout: Path, dest: Path) -> bool:
     return True
 
 
-def build_wheel(checkout: Path, out: Path) -> Path:
+def _git_env() -> dict:
+    """This environment without GIT_DIR, GIT_WORK_TREE... (a hook's): git finds the
+    repository of the folder it is run in."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("GIT_")}
+
+
+def give_history(checkout: Path, src: Path) -> bool:
+    """Make the copy ``src`` of ``checkout``'s files a git work tree at the checkout's
+    commit (a clone sharing its objects, its index that commit's), so that the build's
+    setuptools-scm versions the copy as it would the checkout: the same commit and
+    tags, dirty where the files differ from the commit. Nothing of the checkout is
+    written. False (nothing done) when the checkout has no commit or git fails."""
+    env = _git_env()
+
+    def git(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True,
+                              timeout=120, env=env)
+
+    try:
+        head = git("rev-parse", "--verify", "-q", "HEAD^{commit}", cwd=checkout)
+        if head.returncode != 0:
+            return False
+        # cloned beside the copy (git clones into an empty folder only), its .git moved in
+        hist = src.parent / f"{src.name}-history"
+        if git("clone", "-q", "--shared", "--no-checkout", str(checkout), str(hist),
+               cwd=src.parent).returncode != 0:
+            return False
+        os.rename(hist / ".git", src / ".git")
+        shutil.rmtree(hist, ignore_errors=True)
+        # the index at the checkout's commit, the copy's files left as they are
+        return git("reset", "-q", head.stdout.strip(), cwd=src).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+def build_wheel(checkout: Path, out: Path, version: str | None = None) -> Path:
     """A wheel of ``checkout`` in ``out``: with this environment's setuptools if it
-    can build wheels (no network), else in pip's isolated build environment.
+    has what pyproject.toml's build-system requires (no network), else in pip's
+    isolated build environment.
 
     It is built from a clean copy of the files git knows: setuptools reuses a
     ``build/`` folder in the source tree, and a module deleted from the checkout
-    would otherwise still fly."""
+    would otherwise still fly. The copy gets the checkout's git history
+    (:func:`give_history`), so the wheel's version is the checkout's
+    (``0.1.devN+gHASH``, flightsw.__version__); ``version`` gives it another one
+    instead (a copy whose history is not the checkout's)."""
     out.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    if version is not None:
+        env["SETUPTOOLS_SCM_PRETEND_VERSION_FOR_FLIGHTSW"] = version
     with tempfile.TemporaryDirectory(prefix="flightsw-src-") as tmp:
         src = Path(tmp) / "src"
-        if not copy_source(checkout, src):
+        if copy_source(checkout, src):
+            give_history(checkout, src)
+        else:
             src = checkout
         base = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out)]
-        p = subprocess.run(base + ["--no-build-isolation", str(src)], capture_output=True,
-                           text=True)
+        p = subprocess.run(base + ["--no-build-isolation", "--check-build-dependencies",
+                                   str(src)], capture_output=True, text=True, env=env)
         if p.returncode != 0:
-            p = subprocess.run(base + [str(src)], capture_output=True, text=True)
+            p = subprocess.run(base + [str(src)], capture_output=True, text=True, env=env)
     wheels = sorted(out.glob("flightsw-*.whl"), key=lambda w: w.stat().st_mtime)
     if p.returncode != 0 or not wheels:
         raise Failed(f"building a wheel of {checkout} failed: "

@@ -85,9 +85,11 @@ def test_flightsw_bench_rejects_short_runs(capsys):
 
 
 def test_versions():
-    for prog in ("flightsw", "hil"):
+    """Every command says the build's version (git's, through setuptools-scm:
+    tests/test_packaging.py checks it against the checkout's commit)."""
+    from flightsw import __version__
+
+    for prog, name in (("flightsw", "flightsw"), ("hil", "hil (flightsw)"),
+                       ("ground", "ground (flightsw)")):
         p = run(prog, "--version")
-        assert p.returncode == 0 and "0.1.0" in p.stdout
-    p = subprocess.run([sys.executable, "-c", "from ground.cli import main; main(['--version'])"],
-                       capture_output=True, text=True)
-    assert "0.1.0" in p.stdout
+        assert p.returncode == 0 and p.stdout == f"{name} {__version__}\n", p.stderr

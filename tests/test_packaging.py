@@ -5,6 +5,7 @@ for many x86 Pythons); and a GPIO actuator without it is one line, not a traceba
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import tomllib
 from pathlib import Path
@@ -65,8 +66,6 @@ def test_a_gpio_actuator_without_rpi_lgpio_is_one_line(monkeypatch):
 
 def test_valves_off_without_rpi_lgpio_exits_2_with_one_line(tmp_path):
     """The CLI: no traceback, exit status 2, the reason in one line."""
-    import subprocess
-
     site = tmp_path / "site" / "RPi"
     site.mkdir(parents=True)
     # a package RPi whose GPIO fails to import, first on the path: rpi-lgpio absent
@@ -78,3 +77,76 @@ def test_valves_off_without_rpi_lgpio_exits_2_with_one_line(tmp_path):
     assert p.returncode == 2, p.stderr
     assert p.stderr.count("\n") == 1 and "Traceback" not in p.stderr, p.stderr
     assert p.stderr.startswith("flightsw: actuator.kind: 'gpio' needs rpi-lgpio"), p.stderr
+
+
+# -- the built wheel: licence (PEP 639), version (git), the systemd units -------------
+
+def _git(*args: str) -> str:
+    return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True,
+                          check=True, timeout=60).stdout.strip()
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """One wheel of the checkout, built as ``ground deploy`` builds it (a copy of the
+    files git knows, given the checkout's history: ground.cli), with the build's
+    output kept; and the commits HEAD was at around it (other work may commit)."""
+    from ground.cli import copy_source, give_history
+
+    tmp = tmp_path_factory.mktemp("wheel")
+    heads = {_git("rev-parse", "HEAD")}
+    src = tmp / "src"
+    assert copy_source(REPO, src) and give_history(REPO, src)
+    heads.add(_git("rev-parse", "HEAD"))
+    p = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-v", "-w",
+                        str(tmp / "out"), str(src)], capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    (wheel,) = (tmp / "out").glob("flightsw-*.whl")
+    return wheel, p.stdout + p.stderr, heads
+
+
+def _metadata(wheel: Path) -> tuple[list[str], dict[str, bytes]]:
+    import zipfile
+
+    with zipfile.ZipFile(wheel) as z:
+        files = {n: z.read(n) for n in z.namelist()}
+    (meta,) = [n for n in files if n.endswith(".dist-info/METADATA")]
+    head = files[meta].decode().split("\n\n", 1)[0].splitlines()
+    return head, files
+
+
+def test_the_wheel_says_its_licence_the_pep_639_way(built):
+    wheel, log, _ = built
+    head, files = _metadata(wheel)
+    assert "License-Expression: MIT" in head and "License-File: LICENSE" in head
+    assert not [h for h in head if h.startswith("License:")]        # the old free text
+    licence = [n for n in files if n.endswith(".dist-info/licenses/LICENSE")]
+    assert len(licence) == 1 and files[licence[0]] == (REPO / "LICENSE").read_bytes()
+    assert files[licence[0]].startswith(b"MIT License\n\nCopyright (c) 2026 the flightsw authors")
+    # setuptools said nothing against the project's metadata
+    assert "project.license" not in log and "License classifiers" not in log, log
+    assert "SetuptoolsDeprecationWarning" not in log, log
+
+
+def test_the_wheels_version_is_the_checkouts_commit(built):
+    wheel, _, heads = built
+    head, files = _metadata(wheel)
+    (line,) = [h for h in head if h.startswith("Version: ")]
+    version = line.split(": ", 1)[1]
+    assert wheel.name.startswith(f"flightsw-{version}-")
+    # past a tag or not, a build of a commit names it (0.1.devN+gHASH[.dDATE]); only a
+    # clean tree exactly at a tag would not, and that is not the tree under test
+    assert "+" in version, version
+    local = version.split("+", 1)[1]
+    assert any(local.startswith(f"g{h[:7]}") for h in heads), (version, heads)
+    assert f"__version__ = version = {version!r}" in files["flightsw/_version.py"].decode()
+
+
+def test_the_wheel_carries_the_systemd_units(built):
+    """The templates flightsw install-service renders, in the wheel as in the source."""
+    _, files = _metadata(built[0])
+    for unit in ("flightsw.service", "ground.service"):
+        name = f"flightsw/data/systemd/{unit}"
+        assert files[name] == (REPO / name).read_bytes()
+        assert b"ExecStart=@PREFIX@/bin/" in files[name]

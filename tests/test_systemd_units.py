@@ -1,6 +1,8 @@
 """What the unit files must say (the issue's list), read as systemd reads them: a
 key may repeat, the last empty assignment resets. `systemd-analyze verify` runs in
-tests/e2e/test_ground.py."""
+tests/e2e/test_ground.py and tests/flightsw/service/test_install_service.py, which
+also checks that these files are the package's templates
+(flightsw/data/systemd/) rendered by `install-service` for /opt/flightsw/venv."""
 
 from __future__ import annotations
 
@@ -75,6 +77,10 @@ def test_both_units_install_and_restart(unit):
     assert one(d, "Service.Type") == "notify" and one(d, "Service.NotifyAccess") == "main"
     assert one(d, "Service.Restart") == "on-failure"
     assert one(d, "Service.SystemCallFilter") == "@system-service"
+    # no Documentation= pointing at a README no install puts there (the wheel has none:
+    # the unit's opening comment says where the manual is)
+    assert "Unit.Documentation" not in d
+    assert "Installing the services" in (UNITS / unit).read_text().split("[Unit]")[0]
 
 
 def test_the_ground_unit():

@@ -73,6 +73,8 @@ import zipfile
 import zlib
 from pathlib import Path
 
+from flightsw.wire import RELEASE_ENV
+
 __all__ = ["Releases", "ReleaseError"]
 
 log = logging.getLogger("flightsw.releases")   # (the name operators grep the journal for)
@@ -240,12 +242,16 @@ class Releases:
         return self.dir / rel / "site" if rel else None
 
     def env(self, release: str | None = None) -> dict:
-        """The environment a process of ``release`` (default: current) runs in."""
+        """The environment a process of ``release`` (default: current) runs in: its
+        packages first on the path, and its id in ``FLIGHTSW_RELEASE`` (a run writes it
+        into its log header; none without a release)."""
         env = dict(os.environ)
+        env.pop(RELEASE_ENV, None)
         site = self.site(release)
         if site is not None:
             env["PYTHONPATH"] = str(site) + (os.pathsep + env["PYTHONPATH"]
                                              if env.get("PYTHONPATH") else "")
+            env[RELEASE_ENV] = site.parent.name
         return env
 
     def list(self) -> list[dict]:

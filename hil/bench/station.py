@@ -202,8 +202,9 @@ class Station:
             p.stop()
 
 
-def checkout_wheel(dest: Path, source: Path | None = None) -> Path:
-    """A wheel built from the checkout (or a copy of it)."""
+def checkout_wheel(dest: Path, source: Path | None = None, version: str | None = None) -> Path:
+    """A wheel built from the checkout (or a copy of it; ``version``: the one to give
+    it instead of its git history's, ground.cli.build_wheel)."""
     from ground.cli import build_wheel, find_checkout
 
     checkout = source or find_checkout(Path.cwd()) or find_checkout(Path(__file__).resolve().parent)
@@ -212,4 +213,4 @@ def checkout_wheel(dest: Path, source: Path | None = None) -> Path:
 
         raise ConfigError("--wheel: expected a wheel, or to be run in a flightsw checkout "
                           "to build one, got neither")
-    return build_wheel(checkout, dest)
+    return build_wheel(checkout, dest, version)

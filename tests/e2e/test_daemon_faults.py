@@ -698,9 +698,7 @@ def two_wheels(tmp_path_factory):
     st = hostile / "flightsw" / "service" / "selftest.py"
     st.write_text(st.read_text().replace("\ndef main() -> int:", HOSTILE_SELFTEST +
                                          "\n\ndef _unused_main() -> int:"))
-    pp = hostile / "pyproject.toml"
-    pp.write_text(pp.read_text().replace('version = "0.1.0"', 'version = "0.1.0.post9"'))
-    return good, checkout_wheel(out / "hostile", hostile)
+    return good, checkout_wheel(out / "hostile", hostile, version="0.1.0.post9")
 
 
 def _deploy(c: Client, wheel: Path) -> dict:

@@ -39,10 +39,13 @@ def wheels(tmp_path_factory):
     st.write_text(st.read_text().replace('    check("imports", imports)',
                                          '    check("imports", imports)\n'
                                          '    check("broken", lambda: 1 / 0)'))
-    pp = broken / "pyproject.toml"
-    pp.write_text(pp.read_text().replace('version = "0.1.0"', 'version = "0.1.0.post1"'))
-    bad = checkout_wheel(out / "bad", broken)
+    # a copy has no history of its own: its version given (the good one's is git's)
+    bad = checkout_wheel(out / "bad", broken, version="0.1.0.post1")
     return good, bad
+
+
+def _version(wheel: Path) -> str:
+    return wheel.name.split("-")[1]
 
 
 @pytest.fixture
@@ -59,7 +62,8 @@ def test_deploy_run_collect_report(station, wheels):
     code, out, err = station.ground("deploy", "red", str(good))
     assert "selftest passed" in out and "upload" in err
     status = json.loads(station.ground("--json", "status", "red")[1])
-    assert status["release"].startswith("0.1.0-") and status["state"] == "idle"
+    assert status["release"].startswith(f"{_version(good)}-") and status["state"] == "idle"
+    assert "+g" in _version(good)           # the checkout's commit, from its git history
     serve = station.platforms["red"].serve("off-nominal", 60.0)
     code, out, _ = station.ground("--json", "run", "red", "--controller", "sac",
                                   "--scenario", "off-nominal", "--duration", "60", "--wait")
@@ -86,6 +90,9 @@ def test_deploy_run_collect_report(station, wheels):
     assert (station.runs / run / "config.toml").read_text().count("[pose]") == 1
     runs = json.loads(station.ground("--json", "runs")[1])
     assert [m["run"] for m in runs] == [run]
+    # the log says which build flew and from which release
+    head = read_log(ours).header
+    assert head["flightsw_version"] == _version(good) and head["release"] == status["release"]
 
 
 def test_a_failed_selftest_is_rolled_back(station, wheels):
@@ -96,7 +103,12 @@ def test_a_failed_selftest_is_rolled_back(station, wheels):
     code, out, err = station.ground("deploy", "red", str(bad), check=False)
     assert code == 1 and "selftest failed; current unchanged" in err
     rel = json.loads(station.ground("--json", "releases", "red")[1])
-    assert [r["version"] for r in rel["releases"]] == ["0.1.0", "0.1.0.post1"]
+    assert [r["version"] for r in rel["releases"]] == [_version(good), "0.1.0.post1"]
+    # and the plain listing shows each release's version
+    lines = station.ground("releases", "red")[1].splitlines()
+    assert len(lines) == 2 and lines[0].startswith(f"* {rel['releases'][0]['id']} ")
+    assert f"  version {_version(good)}  selftest passed" in lines[0]
+    assert lines[1].endswith("  version 0.1.0.post1  selftest FAILED")
     assert [r["selftest"]["ok"] for r in rel["releases"]] == [True, False]
     assert rel["current"] == rel["releases"][0]["id"]
     # the earlier release still runs
@@ -279,7 +291,8 @@ def test_the_wheel_holds_exactly_the_checkouts_modules(wheels):
             and f.split("/")[0] in ("flightsw", "ground", "hil")}
     with zipfile.ZipFile(wheels[0]) as z:
         have = {n for n in z.namelist() if n.endswith(".py")}
-    assert have == want
+    # and the version file the build writes (setuptools-scm; not in git)
+    assert have == want | {"flightsw/_version.py"}
 
 
 def test_hil_bench_ground(wheels, tmp_path):
