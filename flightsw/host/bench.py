@@ -183,10 +183,13 @@ def run_loop_bench(cfg: FlightConfig, seconds: float, realtime: bool = True,
     (as every flight has), the tick watchdog's thread runs beside it and watches each
     tick (its cost on the lateness is what ``--no-watchdog`` compares)."""
     from flightsw.io.clock import MonotonicClock
-    from flightsw.host.rtsetup import restore, setup_realtime, summary
+    from flightsw.host.rtsetup import (memory_status, minor_faults, prepare_threads, restore,
+                                       setup_realtime, summary, thread_stacks)
     from flightsw.host.scheduler import RateLoop
     from flightsw.host.watchdog import TickWatchdog
 
+    # before the watchdog's thread starts, as in a flight
+    steps = prepare_threads(cfg.loop) if realtime else []
     rate = cfg.loop.rate_hz
     n = int(seconds * rate)
     loop = RateLoop(MonotonicClock(), rate, cfg.loop.busy_wait_us * 1e-6, capacity=n + 10)
@@ -197,34 +200,52 @@ def run_loop_bench(cfg: FlightConfig, seconds: float, realtime: bool = True,
     begin = wd.begin if wd else (lambda: None)
     end = wd.end if wd else (lambda: None)
 
+    # The page faults of the loop after its first second (the warm-up: in a flight,
+    # the ARMED ticks), taken in the tick that ends it: a comparison per tick.
+    warm = min(n - 1, int(rate))
+    faults = [None, None]
+
     def tick(t, late):
         begin()
         left[0] -= 1
+        if left[0] == n - warm:
+            faults[0] = (minor_faults(), minor_faults(thread=True))
+        elif left[0] == 0:      # (the process's count taken around the thread's)
+            thread = minor_faults(thread=True)
+            faults[1] = (minor_faults(), thread)
         end()
         return left[0] > 0
 
-    steps = setup_realtime(cfg.loop) if realtime else []
-    if wd:
-        wd.interrupt = False
-        wd.start()
     try:
+        if wd:
+            wd.interrupt = False
+            wd.start()
+        steps += setup_realtime(cfg.loop) if realtime else []
+        stacks = thread_stacks()
         with gc_paused():
             loop.run(tick)
+        mem = memory_status()
     finally:
         if wd:
             wd.stop()
         if realtime:
             restore()
+    f0, f1 = faults
+    mem["minor_faults"] = f1[0] - f0[0] if f0 and f1 else None
+    mem["minor_faults_loop_thread"] = f1[1] - f0[1] if f0 and f1 else None
+    mem["thread_stacks"] = stacks
     s = loop.stats()
     return {"rate_hz": rate, "seconds": seconds, "ticks": s["ticks"], "slips": s["slips"],
             "lateness_p50_us": s["lateness_p50_us"], "lateness_p99_us": s["lateness_p99_us"],
             "lateness_p999_us": s["lateness_p999_us"], "lateness_max_us": s["lateness_max_us"],
-            "busy_wait_us": cfg.loop.busy_wait_us, "realtime": summary(steps),
+            "busy_wait_us": cfg.loop.busy_wait_us, "realtime": summary(steps), "memory": mem,
             "watchdog": watchdog, "watchdog_tripped": bool(wd and wd.tripped),
             "python": platform.python_version(), "machine": platform.machine()}
 
 
 def format_loop_bench(r: dict) -> str:
+    from flightsw.host.rtsetup import format_memory
+
     on = [k for k, v in r["realtime"].items() if v["ok"]]
     off = [k for k, v in r["realtime"].items() if not v["ok"]]
     return "\n".join([
@@ -238,6 +259,7 @@ def format_loop_bench(r: dict) -> str:
         f"{'on' if r.get('watchdog') else 'off'}"
         + (" (it tripped: a tick ran past loop.watchdog_s)" if r.get("watchdog_tripped")
            else ""),
+        format_memory(r["memory"], "in the loop after its first second"),
     ])
 
 

@@ -48,13 +48,17 @@ from flightsw.tick.pipeline import Pipeline
 from flightsw.io.posein import RX_FIELDS, UdpPoseSource
 from flightsw.tick.record import RecordLayout, offsets
 from flightsw.host.rt import gc_paused
-from flightsw.host.rtsetup import restore, setup_realtime, summary as rt_summary
+from flightsw.host.rtsetup import (format_memory, memory_status, minor_faults,
+                                   prepare_threads, restore, setup_realtime,
+                                   summary as rt_summary, thread_stacks)
 from flightsw.tick.safety import Fault, SafetyMonitor, State
 from flightsw.host.scheduler import RateLoop
 from flightsw.io.telemetry import LiveStream, LogWriter, Telemetry
 from flightsw.host.watchdog import TickOverrun, TickWatchdog
 
 __all__ = ["Flight", "new_run_id"]
+
+_RUNNING, _SAFE = State.RUNNING, State.SAFE
 
 # The loop's statistics, written into the record's "loop" group before every tick
 # (offsets bound from the record: a field missing from the group fails at import).
@@ -97,7 +101,11 @@ class Flight:
         self.cfg = cfg
         # 1. Valves closed before anything else happens.
         self.actuator = actuator if actuator is not None else make_actuator(cfg)
+        self.rt_steps = []
         try:
+            if realtime:
+                # before the log writer's thread starts (its stack, its malloc arena)
+                self.rt_steps = prepare_threads(cfg.loop)
             self.controller = controller or cfg.control.position
             self.run_id = run_id or new_run_id(self.controller)
             self.lockstep = clock == "lockstep"
@@ -143,6 +151,8 @@ class Flight:
                                  cfg.loop.busy_wait_us * 1e-6, min(capacity, 1 << 22))
         except BaseException:
             self.actuator.close()
+            if realtime:
+                restore()               # the thread stack size, as it was
             raise
         self.realtime = realtime
         self.status_fd = status_fd
@@ -158,7 +168,13 @@ class Flight:
         self._wd_end = self.watchdog.end
         self._loop_group = self.pipeline.group("loop")     # taken once
         self._tick_pipeline = self.pipeline.tick
-        self.rt_steps = []
+        # The flying phase's page faults and memory (the summary's "memory"), taken
+        # when the state changes: a comparison per tick, a getrusage per change.
+        self._state_seen = self.monitor.state
+        self._faults_running = None      # (process, loop thread) at RUNNING
+        self._faults_safe = None         # ... at SAFE
+        self._memory = {}                # memory_status() at SAFE
+        self._thread_stacks = {}         # the flight's threads' stacks, once they run
         self.error: BaseException | None = None
         self.cleanup_errors: list[str] = []
         self.pose_kernel_drops: dict | None = None
@@ -183,9 +199,22 @@ class Flight:
             rec[LOOP_SLIPS] = loop.slips
             self.monitor.consecutive_slips = loop.consecutive_slips
             self._tick_pipeline(t)
-            return self.monitor.state != State.SAFE
+            state = self.monitor.state
+            if state is not self._state_seen:
+                self._state_changed(state)
+            return state is not _SAFE
         finally:
             self._wd_end()
+
+    def _state_changed(self, state) -> None:
+        self._state_seen = state
+        # (the process's count taken around the thread's: it never reads fewer)
+        if state is _RUNNING:
+            self._faults_running = (minor_faults(), minor_faults(thread=True))
+        elif state is _SAFE:
+            thread = minor_faults(thread=True)
+            self._faults_safe = (minor_faults(), thread)
+            self._memory = memory_status()
 
     def _report(self, byte: bytes) -> None:
         if self.status_fd >= 0:
@@ -232,7 +261,8 @@ class Flight:
         try:
             wd.start()
             if self.realtime:
-                self.rt_steps = setup_realtime(self.cfg.loop)
+                self.rt_steps += setup_realtime(self.cfg.loop)
+            self._thread_stacks = thread_stacks()      # (the log writer's, the watchdog's)
             with gc_paused():
                 self.loop.run(self._tick)
         except TickOverrun:                 # the watchdog's: its fault is requested
@@ -245,6 +275,8 @@ class Flight:
             # every way out: valves closed first, then each step whatever the last did
             self._step("watchdog", wd.stop)
             self._step("actuator", self.actuator.close)
+            if self._state_seen is not _SAFE:     # ended outside a tick (an exception)
+                self._step("memory", self._state_changed, _SAFE)
             self._report(b"E")
             self._step("telemetry", self.telemetry.close)
             # (a full disk: the log kept what fitted and counted the rest; say so)
@@ -268,6 +300,11 @@ class Flight:
         v = self.pipeline.values
         idx = self.pipeline.layout.index
         stats = self.loop.stats()
+        mem = dict(self._memory or memory_status())
+        f0, f1 = self._faults_running, self._faults_safe
+        mem["minor_faults"] = f1[0] - f0[0] if f0 and f1 else None
+        mem["minor_faults_loop_thread"] = f1[1] - f0[1] if f0 and f1 else None
+        mem["thread_stacks"] = self._thread_stacks
         out = {
             "run": self.run_id,
             "controller": self.controller,
@@ -294,6 +331,7 @@ class Flight:
                          "dropped": int(self.actuator.counters[1]),
                          "errors": int(self.actuator.counters[2])},
             "realtime": rt_summary(self.rt_steps),
+            "memory": mem,
             "pose_filtering": self.poses.filtering,
             "pose_kernel_drops": self.pose_kernel_drops,
             "clock": "lockstep" if self.lockstep else type(self.clock).__name__,
@@ -332,6 +370,9 @@ def format_summary(s: dict) -> str:
     rt = [f"{k} {'on' if v['ok'] else 'off'}" for k, v in s["realtime"].items()]
     if rt:
         lines.append("  real-time: " + ", ".join(rt))
+    mem = s.get("memory") or {}
+    if mem:
+        lines.append("  " + format_memory(mem, "while flying"))
     wd = s.get("watchdog") or {}
     if wd.get("tripped"):
         lines.append(f"  watchdog: a tick stuck for {wd['stuck_s'] * 1000:.1f} ms"
