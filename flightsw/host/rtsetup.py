@@ -51,6 +51,17 @@ Each step is attempted once and reported: where it is not permitted (not root, n
 Linux) it is skipped with a warning, never an error. :func:`restore` undoes what can
 be undone (scheduler, affinity, switch interval, thread stack size).
 :func:`memory_status` and :func:`minor_faults` are what the summaries report.
+
+Requirements (tests/flightsw/host/test_footprint.py): MEM-1 a run (and bench --loop)
+with the real-time set-up locks at most 64 MiB (VmLck), most of what it has
+resident, and its summary says so as /proc does; MEM-2 the flight's threads run on
+stacks of THREAD_STACK_BYTES, on which a recursion to Python's limit raises
+RecursionError and the watchdog trips, and no other thread runs (no OpenBLAS
+threads); MEM-3 the summary counts the page faults while flying, and there are next
+to none; MEM-4 where MCL_ONFAULT is refused the set-up falls back with a warning
+naming it (where pagemap cannot be read, to MCL_CURRENT | MCL_FUTURE), and a finite
+LimitMEMLOCK too small is refused before anything is locked; MEM-5 what gets locked
+is what the process touched, small gaps included, and the stack pre-faulted first.
 """
 
 from __future__ import annotations
