@@ -5,7 +5,9 @@ onboard log), the pipeline, its safety monitor and the fixed-rate loop.
 Order matters and is fixed here:
 
 1. the actuator is made first: every valve driven closed before anything else;
-2. the pose socket, the telemetry, the pipeline and its monitor;
+2. with the real-time set-up, bounded thread stacks and one malloc arena before any
+   thread starts (flightsw.host.rtsetup.prepare_threads); the pose socket, the
+   telemetry (its log writer's thread), the pipeline and its monitor;
 3. signal handlers (SIGTERM, SIGINT: a SAFE request acted on at the next tick;
    SIGUSR1: an abort, the same with the abort fault; SIGUSR2: the daemon's link-loss
    failsafe, with the link_lost fault; SIGALRM: the tick watchdog's interrupt), the tick watchdog (flightsw.host.watchdog), the real-time set-up, the GC

@@ -482,7 +482,6 @@ def format_memory(mem: dict, during: str) -> str:
     faults = mem.get("minor_faults")
     stacks = mem.get("thread_stacks") or {}
     return (f"memory: {mib('locked_bytes')} locked, {mib('resident_bytes')} resident; "
-            + (f"{faults} page faults {during}" if faults is not None
-               else f"page faults {during}: not measured")
+            + f"page faults {during}: {'not measured' if faults is None else faults}"
             + (f"; thread stacks {', '.join(f'{n} {b >> 10} KiB' for n, b in stacks.items())}"
                if stacks else ""))

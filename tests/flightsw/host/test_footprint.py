@@ -144,7 +144,7 @@ def test_a_realtime_run_locks_at_most_64_mib_and_says_so(bench):
     mem_line = [x for x in line if x.startswith("  memory: ")]
     assert mem_line == [f"  memory: {mem['locked_bytes'] / MiB:.1f} MiB locked, "
                         f"{mem['resident_bytes'] / MiB:.1f} MiB resident; "
-                        f"{mem['minor_faults']} page faults while flying; thread stacks "
+                        f"page faults while flying: {mem['minor_faults']}; thread stacks "
                         + ", ".join(f"{n} {b >> 10} KiB" for n, b in stacks.items())]
 
 
@@ -164,8 +164,8 @@ def test_bench_loop_reports_the_footprint_in_json_and_text():
     t = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert t.returncode == 0, t.stderr
     last = t.stdout.splitlines()[-1]
-    m = re.fullmatch(r"memory: ([\d.]+) MiB locked, ([\d.]+) MiB resident; (\d+) page "
-                     r"faults in the loop after its first second; thread stacks "
+    m = re.fullmatch(r"memory: ([\d.]+) MiB locked, ([\d.]+) MiB resident; page faults "
+                     r"in the loop after its first second: (\d+); thread stacks "
                      r"flightsw-watchdog (\d+) KiB", last)
     assert m, last
     assert 0 < float(m[1]) <= 64 and int(m[4]) * 1024 <= THREAD_STACK_BYTES
