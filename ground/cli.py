@@ -58,17 +58,18 @@ class UsageError(SystemExit):
     """A command line argparse refuses: exit 2. Raised instead of printing, so that
     ``main`` can say it as JSON when ``--json`` was asked for."""
 
-    def __init__(self, message: str, usage: str):
+    def __init__(self, message: str, usage: str, prog: str):
         super().__init__(2)
         self.message = message
         self.usage = usage
+        self.prog = prog
 
 
 class _Parser(argparse.ArgumentParser):
     """argparse's parser, its errors raised (UsageError), its subparsers the same."""
 
     def error(self, message: str):
-        raise UsageError(message, self.format_usage())
+        raise UsageError(message, self.format_usage(), self.prog)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -595,8 +596,8 @@ def main(argv: list[str] | None = None) -> int:
         # --json anywhere before a "--" (parsing stopped at the error: look at the words)
         if "--json" in (argv[:argv.index("--")] if "--" in argv else argv):
             return _error(True, exc.message, "usage", 2)
-        print(exc.usage, end="", file=sys.stderr)
-        print(f"ground: error: {exc.message}", file=sys.stderr)
+        print(exc.usage, end="", file=sys.stderr)         # as argparse says it
+        print(f"{exc.prog}: error: {exc.message}", file=sys.stderr)
         return 2
     handlers = {"daemon": cmd_daemon, "keygen": cmd_keygen, "platforms": cmd_platforms,
                 "status": cmd_status, "releases": cmd_releases, "rollback": cmd_rollback,

@@ -5,7 +5,10 @@
   never routed;
 - their onboard logs (:class:`Collector`): once a run ends on its platform its log is
   fetched in chunks, resumed and fetched again until its sha256 is the platform's;
-  link losses and restarts only delay it (the state is the run's record, on disk).
+  link losses and restarts only delay it (the state is the run's record, on disk);
+  a log collected already, the same size and sha256 as the platform's, is not
+  fetched again (``ground logs fetch``; ``--force`` does). :attr:`Collector.fetched_bytes`
+  counts every byte of log received.
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ class Collector:
         self.runs_by_token: dict[int, RunRecord] = {}
         self.live = LiveReceiver(self.runs_by_token)
         self._tasks: dict[str, asyncio.Task] = {}
+        self.fetched_bytes = 0        # of onboard logs received, since the daemon started
 
     def follow(self, rec: RunRecord) -> None:
         """Route ``rec``'s live frames to it, and collect its log once it ends."""
@@ -106,9 +110,12 @@ class Collector:
                 delay = min(10.0, delay * 2)
 
     async def fetch_log(self, rec: RunRecord,
-                        progress: Callable[[int, int], Awaitable[None]] | None = None) -> dict:
-        """Fetch ``rec``'s onboard log into flight.fswlog (resuming flight.fswlog.part);
-        its ``log`` record ({size, sha256}). Raises ValueError when the platform has
+                        progress: Callable[[int, int], Awaitable[None]] | None = None,
+                        force: bool = False) -> dict:
+        """Fetch ``rec``'s onboard log into flight.fswlog (resuming flight.fswlog.part):
+        ``{size, sha256, transferred, already}`` (bytes received now; ``already``: it
+        was here, collected, its size and sha256 the platform's, and nothing was
+        fetched; ``force`` fetches it anyway). Raises ValueError when the platform has
         none, or its sha256 does not match after 5 attempts."""
         link = self.links[rec.meta["platform"]]
         info = await link.call({"cmd": "log_info", "run": rec.name})
@@ -118,6 +125,9 @@ class Collector:
         size, sha = info["size"], info["sha256"]
         final = rec.folder / "flight.fswlog"
         part = rec.folder / "flight.fswlog.part"
+        if not force and await self._have_already(rec, final, size, sha):
+            return {"size": size, "sha256": sha, "transferred": 0, "already": True}
+        transferred = 0
         for _attempt in range(5):
             have = part.stat().st_size if part.exists() else 0
             if have > size:
@@ -131,6 +141,8 @@ class Collector:
                         raise ValueError(r.get("error"))
                     f.write(r["data"])
                     have += len(r["data"])
+                    transferred += len(r["data"])
+                    self.fetched_bytes += len(r["data"])
                     if progress is not None:
                         await progress(have, size)
             got = await asyncio.to_thread(_sha256, part)    # the live frames keep coming
@@ -139,10 +151,25 @@ class Collector:
                 got_log = rec.collected(size, sha)
                 self._finished(rec)
                 log.info("collected %s (%d bytes)", rec.name, size)
-                return got_log
+                return {**got_log, "transferred": transferred, "already": False}
             log.warning("%s: sha256 mismatch, fetching again", rec.name)
             part.unlink()
         raise ValueError(f"{rec.name}: the log's sha256 did not match after 5 attempts")
+
+
+    @staticmethod
+    async def _have_already(rec: RunRecord, final: Path, size: int, sha: str) -> bool:
+        """Whether ``rec`` is collected and flight.fswlog is the platform's log: the
+        record's size and sha256 are the platform's, and so are the file's."""
+        if rec.state != RunState.COLLECTED or rec.meta.get("log") != {"size": size,
+                                                                      "sha256": sha}:
+            return False
+        try:
+            if final.stat().st_size != size:
+                return False
+        except OSError:
+            return False
+        return await asyncio.to_thread(_sha256, final) == sha
 
 
 async def _run_info_from_status(link: PlatformLink, run: str) -> dict:

@@ -35,11 +35,20 @@ from flightsw.service import until_stopped
 from ground.collector import Collector
 from ground.config import GroundConfig, load_ground_config
 from ground.link import PlatformLink
-from ground.runs import RunRecord, load_records, new_run_name
+from ground.runs import RunRecord, RunStateError, load_records, new_run_name
 
 __all__ = ["GroundDaemon", "main"]
 
 log = logging.getLogger("ground.daemon")
+
+
+class Refused(ValueError):
+    """A request the ground daemon itself refuses; ``code`` names why (the CLI's
+    ``--json`` error carries it)."""
+
+    def __init__(self, message: str, code: str):
+        super().__init__(message)
+        self.code = code
 
 
 class GroundDaemon:
@@ -157,14 +166,20 @@ class GroundDaemon:
                 op = req.pop("op")
                 fn = getattr(self, f"op_{op.replace('-', '_')}")
             except (ValueError, KeyError, AttributeError, TypeError):
-                await say({"ok": False, "error": f"bad request: {line[:80]!r}"})
+                await say({"ok": False, "error": f"bad request: {line[:80]!r}",
+                           "code": "bad_request"})
                 return
             try:
                 result = await fn(say=say, **req)
             except ConnectionError as exc:
-                result = {"ok": False, "error": str(exc)}
-            except (ConfigError, ValueError, KeyError, OSError) as exc:
-                result = {"ok": False, "error": str(exc)}
+                result = {"ok": False, "error": str(exc), "code": "unreachable"}
+            except ConfigError as exc:
+                result = {"ok": False, "error": str(exc), "code": "config"}
+            except (ValueError, KeyError, OSError) as exc:
+                code = getattr(exc, "code", None)     # Refused's, RunStateError: "state"
+                if not isinstance(code, str):
+                    code = "state" if isinstance(exc, RunStateError) else "failed"
+                result = {"ok": False, "error": str(exc), "code": code}
             result.setdefault("ok", True)
             await say(result)
         except (ConnectionError, BrokenPipeError):
@@ -175,24 +190,29 @@ class GroundDaemon:
     async def op_platforms(self, say) -> dict:
         return {"platforms": [
             {"name": n, "address": f"{l.entry.address}:{l.entry.port}",
-             "connected": l.link is not None, "error": l.error,
+             "connected": l.link is not None, "state": l.state,
+             "since": _utc(l.since), "error": l.error, "lost": l.lost,
              "platform": (l.hello or {}).get("platform")}
             for n, l in self.links.items()],
             "telemetry": {"port": self.cfg.ground.telemetry_port,
                           "malformed": self.collector.live.malformed,
-                          "unknown_run": self.collector.live.unknown}}
+                          "unknown_run": self.collector.live.unknown},
+            "logs": {"fetched_bytes": self.collector.fetched_bytes}}
 
     def _link(self, platform: str) -> PlatformLink:
         if platform not in self.links:
-            raise ValueError(f"platform: expected one of {', '.join(self.links)}, "
-                             f"got {platform!r}")
+            raise Refused(f"platform: expected one of {', '.join(self.links)}, "
+                          f"got {platform!r}", "unknown_platform")
         return self.links[platform]
 
     async def op_status(self, say, platform: str) -> dict:
         return await self._link(platform).call({"cmd": "status"})
 
     async def op_releases(self, say, platform: str) -> dict:
-        return await self._link(platform).call({"cmd": "releases"})
+        r = await self._link(platform).call({"cmd": "releases"})
+        for rel in r.get("releases") or ():
+            _selftest_report(rel.get("selftest"))
+        return r
 
     async def op_rollback(self, say, platform: str) -> dict:
         return await self._link(platform).call({"cmd": "rollback"}, timeout=300)
@@ -219,6 +239,7 @@ class GroundDaemon:
         t1 = time.perf_counter()
         await say({"progress": "install", "detail": "unpacking and selftest"})
         r = await link.call({"cmd": "deploy_commit", "upload": up}, timeout=600)
+        _selftest_report(r.get("selftest"))
         r["seconds"] = round(time.perf_counter() - t0, 3)
         r["upload_seconds"] = round(t1 - t0, 3)
         r["sha256"] = sha
@@ -244,28 +265,37 @@ class GroundDaemon:
     async def op_runs(self, say) -> dict:
         return {"runs": [rec.meta for rec in sorted(self.runs.values(), key=lambda r: r.name)]}
 
-    async def op_fetch(self, say, run: str) -> dict:
+    async def op_fetch(self, say, run: str, force: bool = False) -> dict:
+        """A run's onboard log; not transferred again when the one here is the
+        platform's (size and sha256), unless ``force``."""
         rec = self.runs.get(run)
         if rec is None:
-            raise ValueError(f"run: expected one of the runs on record, got {run!r}")
+            raise Refused(f"run: expected one of the runs on record, got {run!r}",
+                          "unknown_run")
 
         async def progress(have, total):
             await say({"progress": "fetch", "done": have, "total": total})
 
-        got = await self.collector.fetch_log(rec, progress)
-        return {"run": run, "log": got}
+        got = await self.collector.fetch_log(rec, progress, force=bool(force))
+        return {"run": run, "log": {"size": got["size"], "sha256": got["sha256"]},
+                "transferred": got["transferred"], "already_collected": got["already"]}
 
     async def op_watch(self, say, platform: str) -> dict:
         self._link(platform)
-        frame = None
+        latest = None
         for rec in self.runs.values():
             if rec.meta["platform"] == platform and rec.last_frame is not None:
-                if frame is None or rec.meta.get("started_utc", "") >= frame[0]:
-                    frame = (rec.meta.get("started_utc", ""), rec.name, rec.last_frame,
-                             rec.meta.get("live"))
-        if frame is None:
+                if latest is None or (rec.meta.get("started_utc", "")
+                                      >= latest.meta.get("started_utc", "")):
+                    latest = rec
+        if latest is None:
             return {"frame": None}
-        return {"run": frame[1], "frame": frame[2], "live": frame[3]}
+        # the record's state, not only the last frame's: once the run is over its
+        # last frame still says "running"
+        meta = latest.meta
+        return {"run": latest.name, "frame": latest.last_frame, "live": meta.get("live"),
+                "state": meta["state"], "exit": meta.get("exit"),
+                "faults": (meta.get("summary") or {}).get("faults")}
 
     async def op_logs(self, say, platform: str) -> dict:
         return await self._link(platform).call({"cmd": "logs"})
@@ -276,6 +306,44 @@ def main(config: str) -> int:
     cfg = load_ground_config(config)
     asyncio.run(GroundDaemon(cfg).serve())
     return 0
+
+
+def _utc(t: float | None) -> str | None:
+    """Unix time ``t`` as ISO 8601 UTC to the second (``2026-12-17T22:30:01Z``)."""
+    if t is None:
+        return None
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t))
+
+
+def _selftest_report(selftest: dict | None) -> None:
+    """A release's selftest as the platform records it: ``detail`` is the selftest's
+    output, its JSON report as text (after the qualification's verdict when that
+    failed: "the installer's own flight ... failed: closes_in; {...}"). Parsed here,
+    once, where the ground reads it, into ``report`` (an object); ``detail`` is left
+    the line of text before it, or one made of the checks. A detail that is no JSON
+    object (a release's own words, a report cut at 2000 characters) stays as it is."""
+    if not isinstance(selftest, dict) or "report" in selftest:
+        return
+    detail = selftest.get("detail")
+    start = detail.find("{") if isinstance(detail, str) else -1
+    if start < 0:
+        return
+    try:
+        report = json.loads(detail[start:])
+    except (ValueError, RecursionError):
+        return
+    if isinstance(report, dict):
+        selftest["report"] = report
+        selftest["detail"] = detail[:start].rstrip("; ") or _checks_line(report)
+
+
+def _checks_line(report: dict) -> str:
+    """One line of a selftest report: which checks passed or failed."""
+    checks = report.get("checks") if isinstance(report.get("checks"), dict) else {}
+    failed = [k for k, c in checks.items() if not (isinstance(c, dict) and c.get("ok"))]
+    if failed:
+        return f"failed: {', '.join(failed)}"
+    return f"passed: {', '.join(checks)}" if checks else "no checks"
 
 
 def _listening(path: Path) -> bool:

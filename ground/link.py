@@ -1,6 +1,13 @@
 """The ground's connection to one platform: a command link (flightsw.service.link),
 authenticated with the platform's key and under its name, kept up with backoff
 (0.5 s doubling to 10 s), pinged when idle, one request at a time.
+
+A link that goes is noticed without waiting for the next request: the connection's
+transport reads all the time, so a platform daemon that exits or is killed (its
+kernel closes the socket: FIN or RST) shows as the end of the stream within
+``WATCH_S``; a platform that vanishes without a word (its cable, its power) fails
+the ping, every ``PING_S``, within its 5 s timeout. Either way ``since`` says when
+(``ground platforms``: "disconnected since T").
 """
 
 from __future__ import annotations
@@ -43,6 +50,11 @@ class PlatformLink:
         self.hello: dict | None = None
         self.local_address: str | None = None
         self.error: str | None = None
+        # Unix time of the last change of state (connected, or lost); until the first
+        # connection, of the first attempt that failed
+        self.since: float | None = None
+        self.ever_connected = False
+        self.lost: str | None = None     # why the last link ended (``error``: the latest)
         self._lock = asyncio.Lock()
         self._task: asyncio.Task | None = None
         self.connected = asyncio.Event()
@@ -63,11 +75,37 @@ class PlatformLink:
             raise
         self.local_address = writer.get_extra_info("sockname")[0]
         self.error = None
+        self.since = time.time()
+        self.ever_connected = True
         self.connected.set()
         log.info("%s: connected (%s)", self.entry.name, self.hello.get("platform"))
 
     PING_S = 5.0        # an idle link is pinged: a platform gone is noticed, and the
                         # platform's idle timeout (120 s by default) never closes it
+    WATCH_S = 0.2       # how often an idle link is looked at for its end (a closed stream)
+
+    @property
+    def state(self) -> str:
+        """"connected", "disconnected" (it was, and is no more) or "connecting"
+        (never yet)."""
+        if self.link is not None:
+            return "connected"
+        return "disconnected" if self.ever_connected else "connecting"
+
+    def _closed_by_peer(self) -> str | None:
+        """Why the link is over, seen without reading from it, or None while it is up.
+        The platform sends nothing unasked, so anything at the end of the stream is
+        its end: EOF (the peer's FIN), an error (RST), a transport closing."""
+        link = self.link
+        if link is None:
+            return None
+        reader, writer = link.reader, link.writer
+        exc = reader.exception()
+        if exc is not None:
+            return f"the platform reset the link ({exc or type(exc).__name__})"
+        if reader.at_eof() or writer.is_closing():
+            return "the platform closed the link"
+        return None
 
     async def _keep_connected(self) -> None:
         backoff = 0.5
@@ -80,10 +118,17 @@ class PlatformLink:
                     last = time.monotonic()
                 except (OSError, LinkError, asyncio.TimeoutError) as exc:
                     self.error = str(exc) or type(exc).__name__
+                    if self.since is None:
+                        self.since = time.time()
                     await asyncio.sleep(backoff)
                     backoff = min(10.0, backoff * 2)
                     continue
-            await asyncio.sleep(0.5)
+            await asyncio.sleep(self.WATCH_S)
+            if self.link is not None and not self._lock.locked():
+                gone = self._closed_by_peer()
+                if gone is not None:
+                    self._drop(gone)          # reconnect on the next turn
+                    continue
             if self.link is not None and not self._lock.locked() \
                     and time.monotonic() - last > self.PING_S:
                 last = time.monotonic()
@@ -95,6 +140,8 @@ class PlatformLink:
     def _drop(self, why: str) -> None:
         if self.link is not None:
             self.link.close()
+            self.since = time.time()
+            self.lost = why
         self.link = None
         self.connected.clear()
         self.error = why

@@ -208,7 +208,7 @@ def test_a_platform_that_is_down(station):
         code, _, err = ground(station.config, "status", "red")
         assert code == 1 and one_line(err).startswith("ground: red is not reachable (")
         code, out, _ = ground(station.config, "platforms")
-        assert code == 0 and "not connected" in out
+        assert code == 0 and "disconnected since " in out
     finally:
         p.start()
         wait_for(lambda: json.loads(ground(station.config, "--json", "platforms")[1])[0]

@@ -196,10 +196,37 @@ def test_a_fetch_resumes_what_it_has(tmp_path):
     async def progress(have, total):
         seen.append((have, total))
 
-    got = run(Collector({"red": p}).fetch_log(rec, progress))
-    assert got == {"size": 100, "sha256": hashlib.sha256(log).hexdigest()} == rec.meta["log"]
-    assert p.reads() == [(42, 58)] and seen == [(100, 100)]
+    collector = Collector({"red": p})
+    got = run(collector.fetch_log(rec, progress))
+    assert rec.meta["log"] == {"size": 100, "sha256": hashlib.sha256(log).hexdigest()}
+    assert got == {**rec.meta["log"], "transferred": 58, "already": False}
+    assert p.reads() == [(42, 58)] and seen == [(100, 100)] and collector.fetched_bytes == 58
     assert (rec.folder / "flight.fswlog").read_bytes() == log
+
+
+def test_a_log_collected_already_is_not_fetched_again(tmp_path):
+    """``ground logs fetch`` of a collected run: its log here, the platform's size and
+    sha256 on record and in the file, is not transferred again (it re-downloaded
+    16.6 MB); ``force`` fetches it anyway; a file here that differs is fetched."""
+    log = bytes(range(256)) * 3
+    p = FakePlatform(log=log)
+    rec = record(tmp_path, RunState.STARTED)
+    rec.ended(EXIT)
+    collector = Collector({"red": p})
+    first = run(collector.fetch_log(rec))
+    assert first["transferred"] == 768 and first["already"] is False
+    again = run(collector.fetch_log(rec))
+    assert again == {**rec.meta["log"], "transferred": 0, "already": True}
+    assert p.reads() == [(0, 768)] and collector.fetched_bytes == 768
+    forced = run(collector.fetch_log(rec, force=True))
+    assert forced["transferred"] == 768 and forced["already"] is False
+    assert p.reads() == [(0, 768), (0, 768)] and collector.fetched_bytes == 2 * 768
+    (rec.folder / "flight.fswlog").write_bytes(bytes(768))      # same size, not the log
+    damaged = run(collector.fetch_log(rec))
+    assert damaged["transferred"] == 768 and len(p.reads()) == 3
+    assert (rec.folder / "flight.fswlog").read_bytes() == log
+    p.log = log + b"more"                  # the platform's log is not what was collected
+    assert run(collector.fetch_log(rec))["transferred"] == 772
 
 
 def test_a_part_longer_than_the_log_is_fetched_again(tmp_path):

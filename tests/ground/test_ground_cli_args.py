@@ -3,6 +3,8 @@ was refused: only ``ground --json runs`` worked)."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from ground.cli import _parser
@@ -34,4 +36,5 @@ def test_after_the_command_the_answer_is_the_same(tmp_path, capsys):
     b = main(["--config", str(cfg), "runs", "--json"])
     second = capsys.readouterr()
     assert a == b and a != 0
-    assert first == second and first.err
+    # the refusal itself is JSON, on stdout (test_ground_json.py has the rest)
+    assert first == second and json.loads(first.out)["code"] == "no_daemon"
