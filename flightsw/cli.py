@@ -6,6 +6,7 @@
     flightsw valves-off [--config FILE]
     flightsw daemon --config FILE   the platform service (systemd)
     flightsw selftest               check this release
+    flightsw install-service [--dry-run] [--root DIR] [...]   the systemd unit for this venv
     flightsw log show FILE | flightsw log csv FILE [--out CSV]
     flightsw log export FILE --format csv|npz|mat|parquet [-o OUT] [--force]
     flightsw config show            print the shipped configuration (Table 4.1)
@@ -78,6 +79,22 @@ def _parser() -> argparse.ArgumentParser:
     d = sub.add_parser("daemon", help="the platform service: the ground's command link")
     d.add_argument("--config", type=Path, required=True, help="daemon configuration (TOML)")
     sub.add_parser("selftest", help="check this release: imports, configuration, a short flight")
+    ins = sub.add_parser("install-service", help="write the systemd unit for this venv, add "
+                         "its user, groups and folders (flightsw.service.install)")
+    # flightsw.service.install.add_install_arguments' options, written here: building
+    # the parser must not import the service layer (asyncio, ssl) into every run
+    ins.add_argument("--prefix", metavar="VENV", help="the venv whose bin/flightsw the unit "
+                     f"runs (default: this one, {sys.prefix})")
+    ins.add_argument("--root", metavar="DIR", help="install under DIR (an image or a scratch "
+                     "root): every path there, the user added to DIR/etc/passwd, no systemctl")
+    ins.add_argument("--dry-run", action="store_true",
+                     help="print every action (the unit's text too) and do nothing")
+    ins.add_argument("--user", metavar="NAME", help="the service's system user (default flightsw)")
+    ins.add_argument("--config", metavar="FILE", dest="service_config",
+                     help="the daemon configuration the service "
+                     "reads (default /etc/flightsw/daemon.toml)")
+    ins.add_argument("--force", action="store_true", help="replace a unit that is there and differs")
+    ins.add_argument("--enable", action="store_true", help="also systemctl enable --now the service")
 
     v = sub.add_parser("valves-off", help="drive every valve and the air bearing closed")
     v.add_argument("--config", type=Path, help="configuration (default: shipped)")
@@ -129,7 +146,8 @@ def cmd_run(args) -> int:
                         realtime=not args.no_realtime and not lockstep, config_text=text,
                         clock="lockstep" if lockstep else None,
                         lockstep_timeout_s=args.lockstep_timeout,
-                        telemetry_token=args.telemetry_token, status_fd=args.status_fd)
+                        telemetry_token=args.telemetry_token, status_fd=args.status_fd,
+                        status_line=sys.stderr.isatty())   # a terminal only: quiet otherwise
     except LogError as exc:        # nothing moved: the valves were closed and stay so
         raise ConfigError(f"telemetry.log_dir: {exc}") from None
     summary = flight.run()
@@ -177,6 +195,12 @@ def cmd_selftest(args) -> int:
     from flightsw.service.selftest import main as selftest_main
 
     return selftest_main()
+
+
+def cmd_install_service(args) -> int:
+    from flightsw.service import FLIGHTSW_SERVICE, install_command
+
+    return install_command(FLIGHTSW_SERVICE, args)
 
 
 def cmd_valves_off(args) -> int:
@@ -277,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return {"run": cmd_run, "bench": cmd_bench, "valves-off": cmd_valves_off,
                 "log": cmd_log, "config": cmd_config, "daemon": cmd_daemon,
-                "selftest": cmd_selftest}[args.command](args)
+                "selftest": cmd_selftest, "install-service": cmd_install_service,
+                }[args.command](args)
     except ConfigError as exc:
         for line in str(exc).splitlines() or [""]:    # every error, each on its line
             print(f"flightsw: {line}", file=sys.stderr)

@@ -9,7 +9,8 @@
               [--framing spot|checked] [--timing lockstep|realtime] [--valves ideal|pwm]
               [--scenario NAME|FILE] [--duration S] [--config FILE] [...]
     hil bench-run --scenario NAME --controller pd|sac [--transport serial|udp]
-                  [--timing lockstep|realtime] [--valves ideal|pwm] [--json] [...]
+                  [--timing lockstep|realtime] [--valves ideal|pwm] [--max-slips N]
+                  [--json] [...]
     hil bench-ground [--wheel WHEEL] [--deploys N] [--rates 50,500] [--duration S]
                      [--keep DIR] [--json]
     hil scenarios

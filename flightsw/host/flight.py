@@ -42,10 +42,10 @@ import signal
 import time
 from pathlib import Path
 
-from flightsw import __version__
 from flightsw.io.actuators import make_actuator
 from flightsw.io.clock import LockstepClock, MonotonicClock
 from flightsw.config import FlightConfig
+from flightsw.wire import RELEASE_ENV
 from flightsw.tick.pipeline import Pipeline
 from flightsw.io.posein import RX_FIELDS, UdpPoseSource
 from flightsw.tick.record import RecordLayout, offsets
@@ -92,6 +92,8 @@ class Flight:
         realtime: apply the real-time set-up (SCHED_FIFO, mlockall, affinity).
         config_text: the configuration file's text, stored in the log header.
         status_fd: a pipe to report on (see the module docstring), or -1.
+        status_line: show the run's state on stderr (a terminal: flightsw.host.status),
+            from a thread of its own; the tick does nothing for it.
     """
 
     def __init__(self, cfg: FlightConfig, *, controller: str | None = None,
@@ -99,7 +101,7 @@ class Flight:
                  clock=None, actuator=None, poses=None, log_dir=None, live: bool = True,
                  realtime: bool = True, run_id: str | None = None,
                  config_text: str | None = None, lockstep_timeout_s: float = 5.0,
-                 telemetry_token: int = 0, status_fd: int = -1):
+                 telemetry_token: int = 0, status_fd: int = -1, status_line: bool = False):
         self.cfg = cfg
         # 1. Valves closed before anything else happens.
         self.actuator = actuator if actuator is not None else make_actuator(cfg)
@@ -131,7 +133,11 @@ class Flight:
             if log_dir is not False:
                 folder = Path(log_dir if log_dir is not None else cfg.telemetry.log_dir)
                 self.log_path = folder / f"{self.run_id}.fswlog"
-                header = {"run": self.run_id, "release": __version__,
+                # the release the platform daemon ran this from (its id, through the
+                # environment: a release built before the variable ignores it); "none"
+                # for a run started by hand. LogWriter adds flightsw_version.
+                header = {"run": self.run_id,
+                          "release": os.environ.get(RELEASE_ENV) or "none",
                           "controller": self.controller, "rate_hz": cfg.loop.rate_hz,
                           "clock": "lockstep" if self.lockstep else "monotonic",
                           "config": config_text or ""}
@@ -158,6 +164,14 @@ class Flight:
             raise
         self.realtime = realtime
         self.status_fd = status_fd
+        self.status_line = None
+        if status_line:
+            from flightsw.host.status import StatusLine
+
+            idx = self.pipeline.layout.index
+            self.status_line = StatusLine(self.monitor, self.pipeline.values, RECORD_T,
+                                          idx["track_err"], f"{cfg.pose.bind}:{cfg.pose.port}",
+                                          self.duration, cfg.pose.start_timeout_s)
         if status_fd >= 0:
             os.set_blocking(status_fd, False)     # a report never stops the loop
         # The watchdog's thread runs above the loop's SCHED_FIFO priority, when the loop
@@ -262,6 +276,8 @@ class Flight:
         self._report(b"R")
         try:
             wd.start()
+            if self.status_line is not None:     # before SCHED_FIFO: it must not inherit it
+                self.status_line.start()
             if self.realtime:
                 self.rt_steps += setup_realtime(self.cfg.loop)
             self._thread_stacks = thread_stacks()      # (the log writer's, the watchdog's)
@@ -277,6 +293,8 @@ class Flight:
             # every way out: valves closed first, then each step whatever the last did
             self._step("watchdog", wd.stop)
             self._step("actuator", self.actuator.close)
+            if self.status_line is not None:     # erased before the summary is printed
+                self._step("status line", self.status_line.stop)
             if self._state_seen is not _SAFE:     # ended outside a tick (an exception)
                 self._step("memory", self._state_changed, _SAFE)
             self._report(b"E")

@@ -34,6 +34,7 @@ import array
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -165,7 +166,8 @@ def _noise(noise: PoseNoise | None, n: int) -> tuple[list, list, list]:
 
 def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None = None, *,
                  duration_s: float | None = None, pose_noise: PoseNoise | None = None,
-                 substeps: int = 1, valves: str = "ideal") -> RunResult:
+                 substeps: int = 1, valves: str = "ideal",
+                 progress: Callable[[int, int], None] | None = None) -> RunResult:
     """Fly ``scenario`` with ``cfg`` (``controller`` overrides ``control.position``).
 
     ``pose_noise`` overrides the scenario's pose noise; ``substeps`` splits each plant
@@ -173,6 +175,10 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     for it, :func:`ideal_valves_config`). The run lasts ``duration_s`` (default: the
     scenario's) unless a fault ends it in SAFE first; the ticks after that still run
     (valves closed), as the plant goes on.
+
+    ``progress(k, n)`` is called after every 500 ticks (1 s simulated at 500 Hz) and at
+    the end, with the ticks done and the run's; it costs nothing per tick (the loop runs
+    in chunks between calls).
     """
     if valves != "ideal":
         raise ValueError(f"run_scenario: valves: expected 'ideal', got {valves!r}")
@@ -206,18 +212,22 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     step = plant.step
     remainder = math.remainder
 
+    chunk = 500 if progress is not None else max(n, 1)
     t0 = time.perf_counter()
     with gc_paused():
-        for k in range(n):
-            t = k * dt
-            put(k + 1, t, state[0] + nx[k], state[1] + ny[k],
-                remainder(state[2] + nth[k], _TWO_PI))
-            actuator.t = t
-            tick(t)                  # its actuate stage commands the valve model
-            true[k] = state_np
-            record[k] = values
-            step(t, dt)
-            force[k] = force_np
+        for first in range(0, n, chunk):
+            for k in range(first, min(n, first + chunk)):
+                t = k * dt
+                put(k + 1, t, state[0] + nx[k], state[1] + ny[k],
+                    remainder(state[2] + nth[k], _TWO_PI))
+                actuator.t = t
+                tick(t)                  # its actuate stage commands the valve model
+                true[k] = state_np
+                record[k] = values
+                step(t, dt)
+                force[k] = force_np
+            if progress is not None:
+                progress(min(n, first + chunk), n)
     wall = time.perf_counter() - t0
     actuator.close()                 # every way out of a run, as on every host
 

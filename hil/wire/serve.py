@@ -23,6 +23,28 @@ Two timings:
 
 In lockstep a pose dropout is sent as packets flagged untracked (the flight code's
 time moves on, its pose does not); in real time it may also be silence.
+
+**By hand** (``hil serve`` in one terminal, ``flightsw run`` in another, started in
+either order, with any wait between them): the flight process's run lasts
+``run.duration_s`` from its first pose, after it waited ARMED up to
+``pose.start_timeout_s``; the simulator cannot know that duration (its configuration
+may not be the flight's) nor when the other terminal starts. So in real time, with
+``start_on_frame`` and ``until_flight_ends`` (what ``hil serve`` uses):
+
+- the shim's clock, and with it the scenario (its time origin, its perturbation), starts
+  at the flight code's first valve frame: its actuator sends a closed frame as it
+  starts and one every ``actuator.*.rate_hz`` period from then on, ARMED included, so
+  a flight that is already waiting is seen at once and one still starting is waited
+  for (as long as it takes, or ``start_timeout_s``);
+- it then serves until the flight has ended: no frame for the board's watchdog
+  (2 s) plus 0.5 s, whatever either configuration says the duration is (a frame a
+  period is the flight loop's own sign of life, ARMED, RUNNING or in a pose dropout);
+  or until :meth:`Shim.stop` (SIGINT, SIGTERM); a ``duration_s`` given is a cap
+  counted from the first frame, plus ``FLIGHT_START_MARGIN_S`` for the flight's
+  start-up between its first frame and its first pose.
+
+A poses-first design (counting from the shim's own start) ended the recipe in
+``pose_timeout``: the simulator stopped sending before the flight's duration was up.
 """
 
 from __future__ import annotations
@@ -47,7 +69,12 @@ from hil.lockstep.runner import make_plant
 from hil.model.scenario import PoseNoise, Scenario
 from hil.model.valves import make_valves
 
-__all__ = ["Shim", "ShimResult", "ShimLayout"]
+__all__ = ["Shim", "ShimResult", "ShimLayout", "FLIGHT_START_MARGIN_S"]
+
+# Real time, started on the flight's first frame: the flight process may take this long
+# from that frame (its actuator is made first) to its first pose, from which its run's
+# duration counts; a capped shim flies this much longer than the duration it was given.
+FLIGHT_START_MARGIN_S = 2.0
 
 
 class ShimLayout:
@@ -114,6 +141,16 @@ class Shim:
         log: path of the shim's log (the true state every tick), or None.
         answer_timeout_s: lockstep: real seconds to wait for an answer.
         alive: a callable that says whether the flight process still runs.
+        start_timeout_s: real seconds to wait for the flight code's first frame (None:
+            until :meth:`stop`).
+        start_on_frame: real time: start the clock at the flight's first frame (see
+            the module docstring), not at once.
+        until_flight_ends: real time: serve until the flight's frames stop (board
+            watchdog + 0.5 s); ``duration_s`` (None: no cap) then caps the run at
+            ``duration_s + FLIGHT_START_MARGIN_S``.
+
+    ``ticks`` counts the ticks done so far and ``ticks_total`` the planned ones (None
+    without a cap), for a progress display in another thread.
     """
 
     def __init__(self, cfg: FlightConfig, scenario: Scenario, board: Board,
@@ -123,7 +160,8 @@ class Shim:
                  dropouts=(), dropout_silent: bool = False, seed: int = 0,
                  log: str | Path | None = None, answer_timeout_s: float = 10.0,
                  alive: Callable[[], bool] | None = None, substeps: int | None = None,
-                 start_timeout_s: float = 60.0):
+                 start_timeout_s: float | None = 60.0, start_on_frame: bool = False,
+                 until_flight_ends: bool = False):
         if timing not in ("lockstep", "realtime"):
             raise ValueError(f"Shim: timing: expected 'lockstep' or 'realtime', got {timing!r}")
         self.cfg = cfg
@@ -131,7 +169,13 @@ class Shim:
         self.board = board
         self.timing = timing
         self.dt = cfg.period_s
-        self.duration = duration_s if duration_s is not None else scenario.duration(cfg)
+        self.until_flight_ends = until_flight_ends and timing == "realtime"
+        self.start_on_frame = start_on_frame and timing == "realtime"
+        if self.until_flight_ends:
+            self.duration = (None if duration_s is None
+                             else duration_s + FLIGHT_START_MARGIN_S)
+        else:
+            self.duration = duration_s if duration_s is not None else scenario.duration(cfg)
         max_thrust = [nz.max_thrust_n * scenario.thrust_scale for nz in cfg.thrusters.nozzle]
         self.valve_model = make_valves(valves, max_thrust, cfg.actuator.pwm_hz)
         if substeps is None:
@@ -147,9 +191,11 @@ class Shim:
         self.layout = ShimLayout(board.n)
         self.log_path = Path(log) if log is not None else None
         self.answer_timeout = answer_timeout_s
-        self.start_timeout = start_timeout_s
+        self.start_timeout = math.inf if start_timeout_s is None else start_timeout_s
         self.alive = alive or (lambda: True)
         self._stop = False
+        self.ticks = 0
+        self.ticks_total: int | None = None
 
     def stop(self) -> None:
         self._stop = True
@@ -185,8 +231,10 @@ class Shim:
     # -- the two timings ---------------------------------------------------------------
 
     def run(self) -> ShimResult:
-        n_ticks = int(round(self.duration / self.dt)) + 1
-        values = np.zeros((n_ticks, self.layout.size))
+        # n_ticks None: no cap (until the flight ends); the rows then grow as needed
+        n_ticks = None if self.duration is None else int(round(self.duration / self.dt)) + 1
+        self.ticks_total = n_ticks
+        values = np.zeros((n_ticks or 90_000, self.layout.size))
         rec = self.layout.new_buffer()
         log = None
         if self.log_path is not None:
@@ -200,8 +248,12 @@ class Shim:
         try:
             if self.timing == "lockstep":
                 k, ended = self._lockstep(n_ticks, values, rec, log)
+            elif self.start_on_frame and not self._wait_answer(0, 0.0, resend=False,
+                                                               timeout=self.start_timeout):
+                k, ended = 0, "stopped" if self._stop else "no frame from the flight code"
             else:
-                k, ended = self._realtime(n_ticks, values, rec, log)
+                t0 = time.perf_counter()        # (the wait for the flight is not the run's)
+                k, values, ended = self._realtime(n_ticks, values, rec, log)
         finally:
             if log is not None:
                 log.close()
@@ -271,6 +323,7 @@ class Shim:
             if log is not None:
                 log.append(rec)
             k += 1
+            self.ticks = k
         return k, "duration"
 
     def _realtime(self, n_ticks, values, rec, log):
@@ -279,14 +332,19 @@ class Shim:
 
         board = self.board
         plant = self.plant
-        state = {"k": 0, "t_prev": 0.0, "ended": "duration"}
+        state = {"k": 0, "t_prev": 0.0, "ended": "duration", "values": values}
         clock = MonotonicClock()
-        loop = RateLoop(clock, self.cfg.loop.rate_hz, capacity=n_ticks + 10)
+        loop = RateLoop(clock, self.cfg.loop.rate_hz,
+                        capacity=n_ticks + 10 if n_ticks is not None else 1 << 18)
+        quiet_s = board.watchdog_s + 0.5
 
         def tick(t, late):
             k = state["k"]
-            if k >= n_ticks:
+            if n_ticks is not None and k >= n_ticks:
                 return False
+            if k >= len(state["values"]):       # no cap: twice the rows (rarely)
+                state["values"] = np.concatenate([state["values"],
+                                                  np.zeros_like(state["values"])])
             if self._stop:
                 state["ended"] = "stopped"
                 return False
@@ -298,6 +356,12 @@ class Shim:
                 state["ended"] = "flight ended"
                 return False
             board.poll(t)
+            # Served by hand: the flight has ended when its frames stop (it sends one
+            # every period while its loop runs, whatever its state).
+            if (self.until_flight_ends and board.last_frame_t is not None
+                    and t - board.last_frame_t > quiet_s):
+                state["ended"] = "flight ended"
+                return False
             self._apply_board()
             if k:
                 plant.step(state["t_prev"], t - state["t_prev"])
@@ -305,12 +369,13 @@ class Shim:
             s = plant.state
             sent = self.relay.send(t, s[0], s[1], s[2], stamp=time.time())
             tracked = sent and not self.relay.in_dropout(t)
-            self._record(rec, values, k, t, sent, tracked)
+            self._record(rec, state["values"], k, t, sent, tracked)
             if log is not None:
                 log.append(rec)
             state["k"] = k + 1
+            self.ticks = k + 1
             return True
 
         loop.run(tick)
         self.loop_stats = loop.stats()
-        return state["k"], state["ended"]
+        return state["k"], state["values"], state["ended"]
