@@ -319,8 +319,8 @@ def install_service(service: Service, *, prefix: str | Path | None = None,
                         render_unit(service, prefix=str(prefix), user=user, config=config),
                         run)
         if not dry_run:
-            say(f"# wrote {unit_path} ({len(text.encode())} bytes)")
             _write(unit_path, text)
+            say(f"# wrote {unit_path} ({len(text.encode())} bytes)")
 
     # 6. systemd told
     if root is not None:
