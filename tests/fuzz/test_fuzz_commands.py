@@ -705,7 +705,7 @@ class Case:
     async def after_abort(self, f, resp, note, run0, ready0, sig0, **_):
         b = self.b
         if run0 is None:
-            assert resp == {"ok": False, "error": "no run in progress"}
+            assert resp == {"ok": False, "error": "no run in progress", "code": "no_run"}
             assert len(b.signals) == sig0
             return
         assert resp == {"ok": True, "run": run0.name, "delivered": run0.ready_at is not None}
