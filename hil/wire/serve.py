@@ -32,10 +32,11 @@ may not be the flight's) nor when the other terminal starts. So in real time, wi
 ``start_on_frame`` and ``until_flight_ends`` (what ``hil serve`` uses):
 
 - the shim's clock, and with it the scenario (its time origin, its perturbation), starts
-  at the flight code's first valve frame: its actuator sends a closed frame as it
-  starts and one every ``actuator.*.rate_hz`` period from then on, ARMED included, so
+  at the flight code's first valve frame with the air bearing on: its loop sends one
+  every ``actuator.*.rate_hz`` period from ARMED on (air bearing on, valves closed), so
   a flight that is already waiting is seen at once and one still starting is waited
-  for (as long as it takes, or ``start_timeout_s``);
+  for (as long as it takes, or ``start_timeout_s``); the closed frames of a
+  ``flightsw valves-off`` or of an actuator being made (air bearing off) start nothing;
 - it then serves until the flight has ended: no frame for the board's watchdog
   (2 s) plus 0.5 s, whatever either configuration says the duration is (a frame a
   period is the flight loop's own sign of life, ARMED, RUNNING or in a pose dropout);
@@ -248,8 +249,7 @@ class Shim:
         try:
             if self.timing == "lockstep":
                 k, ended = self._lockstep(n_ticks, values, rec, log)
-            elif self.start_on_frame and not self._wait_answer(0, 0.0, resend=False,
-                                                               timeout=self.start_timeout):
+            elif self.start_on_frame and not self._wait_flight():
                 k, ended = 0, "stopped" if self._stop else "no frame from the flight code"
             else:
                 t0 = time.perf_counter()        # (the wait for the flight is not the run's)
@@ -271,6 +271,21 @@ class Shim:
                           watchdog_trips=b.watchdog_trips, poses_sent=self.relay.sent,
                           untracked_sent=self.relay.untracked, log=self.log_path,
                           valves=values[:, 16:])
+
+    def _wait_flight(self) -> bool:
+        """Real time, by hand: wait for a frame with the air bearing on (a flight loop
+        running: ARMED or later); True once one came, False on stop() or the start
+        timeout."""
+        board = self.board
+        deadline = time.monotonic() + self.start_timeout
+        while not self._stop:
+            board.wait(0.05)
+            board.poll(0.0)
+            if board.frames and board.latest[board.n] >= 0.5:
+                return True
+            if time.monotonic() > deadline:
+                return False
+        return False
 
     def _wait_answer(self, before: int, t: float, resend: bool,
                      timeout: float | None = None) -> bool:
