@@ -36,8 +36,9 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def flown(tmp_path_factory):
     """A station with one run flown (8 s, lockstep) and collected: (station, run, meta)."""
-    s = Station(tmp_path_factory.mktemp("fetch")).start()
+    s = Station(tmp_path_factory.mktemp("fetch"))
     try:
+        s.start()                   # (a start that fails half-way stops what it started)
         serve = s.platforms["red"].serve("nominal", 8.0)
         code, out, err = s.ground("--json", "run", "red", "--controller", "pd",
                                   "--duration", "8")

@@ -109,9 +109,11 @@ def station(tmp_path_factory):
     s = Station(tmp_path_factory.mktemp("json"))
     for p in s.platforms.values():     # a stand-in release, judged by its selftest alone
         p.daemon_cfg.write_text(p.daemon_cfg.read_text() + "qualify = false\n")
-    s.start()
-    yield s
-    s.stop()
+    try:
+        s.start()                   # (a start that fails half-way stops what it started)
+        yield s
+    finally:
+        s.stop()
 
 
 REPORT = {"ok": True, "checks": {"imports": {"ok": True, "detail": "14 modules"},
@@ -194,5 +196,7 @@ def test_a_platform_that_is_down_is_json_too(station):
     p.proc.wait(10)
     code, obj, err = both_ways(station.config, "status", "red")
     assert code == 1 and obj["code"] == "unreachable"
+    # (the reason in the parentheses may differ between the two calls: the link's
+    # end, then the refused reconnections)
     assert obj["error"].startswith("red is not reachable (")
-    same_reason(obj, err)
+    assert err.startswith("ground: red is not reachable (") and err.count("\n") == 1
