@@ -24,6 +24,17 @@ mark on a figure is where the numbers beside it begin.
 
 Positions are plotted relative to the target (at (0, 0)), as in the thesis, with the
 table's x pointing down and y to the right.
+
+Requirements (tests/hil/test_figure_style.py):
+FIG-1 ``--format png|pdf|svg`` (repeatable, or a comma list) on ``hil run``, ``hil
+thesis`` and ``ground report``: a file of that type for each; anything else is one
+line and exit status 2. PDF and SVG carry no date: the same figure, the same bytes.
+FIG-2 every error-against-time panel marks the steady-state window where the metrics
+start it, with a legend entry.
+FIG-3 the desired circle is drawn over the tracks (a higher zorder), dashed, and is
+in the legend.
+FIG-4 hil's figures and ground report's share the style: sizes, fonts, the PD and SAC
+colours, the desired circle, the steady-state mark.
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 PACKAGES = ("flightsw", "hil", "ground")
-TAG = re.compile(r"\b([A-Z]{2,7})-(\d+)(?:\.\.(\d+))?\b")
+TAG = re.compile(r"\b([A-Z]{2,9})-(\d+)(?:\.\.(\d+))?\b")
 NOT_TAGS = {"UTF", "SHA", "CRC", "ISO", "RFC", "IEEE", "DEVICE"}   # UTF-8, SHA-256, ...
 CITED = re.compile(r"\btests/[\w/]+\.py\b|\btests/[\w/]+/")
 
