@@ -23,7 +23,11 @@ def notify(message: str) -> bool:
     try:
         with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
             s.connect(path)
-            s.sendall(message.encode())
+            # Never block: the daemons call this from their event loop, and a notify
+            # socket nobody reads (a full queue: a test harness, a systemd too busy)
+            # would freeze the loop, SIGTERM handling included. A notification that
+            # does not fit is dropped (the next WATCHDOG=1 follows in half a period).
+            s.send(message.encode(), socket.MSG_DONTWAIT)
         return True
     except OSError:
         return False
