@@ -25,13 +25,14 @@ import sys
 from pathlib import Path
 
 from flightsw import __version__
+from flightsw.clitools import Parser, UsageError, error, usage_error
 from flightsw.config import ConfigError, default_config_text, load_config
 
 __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flightsw", description="Flight software for an "
+    p = Parser(prog="flightsw", description="Flight software for an "
                                 "air-bearing spacecraft platform.")
     p.add_argument("--version", action="version", version=f"flightsw {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -292,7 +293,11 @@ def cmd_config(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = _parser().parse_args(argv)
+    except UsageError as exc:
+        return usage_error(exc, argv)
     # numpy's OpenBLAS starts a thread per CPU at import (each with its 8 MiB stack and
     # buffers, all locked by the real-time set-up); the tick's small algebra wants
     # none. Only what is set before numpy is imported counts; the daemon's runs
@@ -303,10 +308,8 @@ def main(argv: list[str] | None = None) -> int:
                 "log": cmd_log, "config": cmd_config, "daemon": cmd_daemon,
                 "selftest": cmd_selftest, "install-service": cmd_install_service,
                 }[args.command](args)
-    except ConfigError as exc:
-        for line in str(exc).splitlines() or [""]:    # every error, each on its line
-            print(f"flightsw: {line}", file=sys.stderr)
-        return 2
+    except ConfigError as exc:                      # every error, each on its line
+        return error("flightsw", getattr(args, "json", False), str(exc), "config", 2)
     except KeyboardInterrupt:
         return 130
 

@@ -38,6 +38,7 @@ import time
 from pathlib import Path
 
 from flightsw import __version__
+from flightsw.clitools import Parser, UsageError, error, usage_error
 from flightsw.config import ConfigError
 
 __all__ = ["main"]
@@ -54,26 +55,8 @@ class Failed(Exception):
         self.code = code
 
 
-class UsageError(SystemExit):
-    """A command line argparse refuses: exit 2. Raised instead of printing, so that
-    ``main`` can say it as JSON when ``--json`` was asked for."""
-
-    def __init__(self, message: str, usage: str, prog: str):
-        super().__init__(2)
-        self.message = message
-        self.usage = usage
-        self.prog = prog
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse's parser, its errors raised (UsageError), its subparsers the same."""
-
-    def error(self, message: str):
-        raise UsageError(message, self.format_usage(), self.prog)
-
-
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="ground", description="Ground station for flightsw platforms.")
+    p = Parser(prog="ground", description="Ground station for flightsw platforms.")
     p.add_argument("--version", action="version", version=f"ground (flightsw) {__version__}")
     p.add_argument("--config", type=Path,
                    default=Path(os.environ.get("FLIGHTSW_GROUND_CONFIG", DEFAULT_CONFIG)),
@@ -581,11 +564,7 @@ def cmd_install_service(args) -> int:
 def _error(as_json: bool, message: str, code: str, status: int) -> int:
     """A command's error: one line on stderr, or with --json one JSON object on stdout
     (``{"ok": false, "error", "code"}``); the exit status is the same either way."""
-    if as_json:
-        print(json.dumps({"ok": False, "error": message, "code": code}), flush=True)
-    else:
-        print(f"ground: {message}", file=sys.stderr)
-    return status
+    return error("ground", as_json, message, code, status)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -593,12 +572,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
     except UsageError as exc:
-        # --json anywhere before a "--" (parsing stopped at the error: look at the words)
-        if "--json" in (argv[:argv.index("--")] if "--" in argv else argv):
-            return _error(True, exc.message, "usage", 2)
-        print(exc.usage, end="", file=sys.stderr)         # as argparse says it
-        print(f"{exc.prog}: error: {exc.message}", file=sys.stderr)
-        return 2
+        return usage_error(exc, argv)
     handlers = {"daemon": cmd_daemon, "keygen": cmd_keygen, "platforms": cmd_platforms,
                 "status": cmd_status, "releases": cmd_releases, "rollback": cmd_rollback,
                 "abort": cmd_abort, "deploy": cmd_deploy, "run": cmd_run, "watch": cmd_watch,

@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from flightsw import __version__
+from flightsw.clitools import Parser, UsageError, error, usage_error
 from flightsw.config import ConfigError, load_config
 
 from hil.study import figures
@@ -38,7 +39,7 @@ __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hil", description="Simulated plant for the flight software.")
+    p = Parser(prog="hil", description="Simulated plant for the flight software.")
     p.add_argument("--version", action="version", version=f"hil (flightsw) {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -404,14 +405,17 @@ def cmd_scenarios(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = _parser().parse_args(argv)
+    except UsageError as exc:
+        return usage_error(exc, argv)
     try:
         return {"thesis": cmd_thesis, "run": cmd_run, "scenarios": cmd_scenarios,
                 "bench-run": cmd_bench_run, "serve": cmd_serve,
                 "bench-ground": cmd_bench_ground}[args.command](args)
     except ConfigError as exc:
-        print(f"hil: {exc}", file=sys.stderr)
-        return 2
+        return error("hil", getattr(args, "json", False), str(exc), "config", 2)
     except KeyboardInterrupt:
         return 130
 

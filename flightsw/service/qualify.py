@@ -243,8 +243,10 @@ def qualify_release(site: Path | None, *, python: str | None = None,
     f = nominal
     s = f.summary or {}
     check("nominal_exit", f.exit == 0 and s.get("ended") is True and s.get("faults") == [],
-          f"exit {f.exit}, faults {s.get('faults')}" + (f"; {f.stderr[-300:]}" if f.exit
-                                                        else ""))
+          f"exit {f.exit}, faults {s.get('faults')}"
+          # a refused configuration is said as JSON on stdout (--json), anything else
+          # on stderr
+          + (f"; {s.get('error') or f.stderr[-300:]}" if f.exit else ""))
     running = [d for _, d, _ in f.frames if any(v > 0.0 for v in d)]
     check("nominal_valves_opened", bool(running), f"{len(running)} frames with a valve open")
     duty_ok = all(all(0.0 <= v <= 100.0 for v in d) for _, d, _ in f.frames)

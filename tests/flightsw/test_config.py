@@ -833,10 +833,9 @@ def test_cli_config_check_missing_file(tmp_path, capsys):
 
 
 def test_cli_config_check_without_file_is_a_usage_error(capsys):
-    with pytest.raises(SystemExit) as e:
-        flightsw_main(["config", "check"])
-    assert e.value.code == 2
-    assert "file" in capsys.readouterr().err
+    assert flightsw_main(["config", "check"]) == 2       # argparse's refusal, returned
+    out, err = capsys.readouterr()
+    assert out == "" and "file" in err and err.startswith("usage: flightsw config check")
 
 
 def test_cli_subprocess(tmp_path):
