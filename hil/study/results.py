@@ -94,7 +94,8 @@ def write_csv(res: RunResult, path: Path, every: int = 1) -> Path:
     keep = [i for i, n in enumerate(res.names) if n != "t"]
     data = np.column_stack([res.t, res.true, res.force, res.error_m, res.record[:, keep]])
     data = data[::every]
-    np.savetxt(path, data, delimiter=",", fmt="%.10g", header=",".join(csv_columns(res)),
+    # %.17g: every float64 back to the bit (%.10g cut a Unix capture time to 0.1 s)
+    np.savetxt(path, data, delimiter=",", fmt="%.17g", header=",".join(csv_columns(res)),
                comments="")
     return path
 
