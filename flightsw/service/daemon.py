@@ -25,7 +25,11 @@ ready within ``ready_timeout_s``, when its heartbeat stops for
 ``heartbeat_timeout_s`` (a loop stuck where even its watchdog thread cannot run), or
 when it has not finished ``end_timeout_s`` after its loop ended. **Abort** is
 SIGUSR1, then SIGTERM after ``abort_escalation_s``, then SIGKILL after as much again,
-unless the child has said its loop ended (valves closed) meanwhile.
+whatever the child says on its pipe meanwhile: its "loop ended" cannot be checked
+(a hostile or broken release could say it with the valves open), so an abort is
+bounded by the daemon alone. The price: a child whose log close (an fsync on a slow
+SD card) outlasts the escalation loses its printed summary; the run's record then
+says how it was ended, and the log keeps what it had written.
 
 However a run ends, the daemon then closes every valve with its own code
 (``python -P -m flightsw valves-off`` from the daemon's installation, never the
