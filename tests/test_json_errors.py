@@ -38,7 +38,7 @@ def test_an_error_with_json_is_one_json_object_on_stdout(argv, code, words, tmp_
     assert words in plain.stderr and "Traceback" not in plain.stderr
     as_json = _run([*argv, "--json"], tmp_path)
     assert as_json.returncode == plain.returncode
-    assert "Traceback" not in as_json.stderr
+    assert as_json.stderr == ""                  # nothing said the other way too
     lines = as_json.stdout.splitlines()
     assert len(lines) == 1, as_json.stdout
     answer = json.loads(lines[0])
