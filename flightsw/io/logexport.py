@@ -38,12 +38,14 @@ for; missing, :func:`export` raises :class:`ExportError` naming
 ``pip install 'flightsw[export]'``. Every user error is an :class:`ExportError` with
 a one-line message naming what was expected and what was found. A file is written
 next to its destination and renamed into place: a failed export leaves nothing, and
-an existing file is kept unless ``force``.
+an existing file is kept unless ``force``; ``-`` (standard output) is refused, not
+taken for a file named "-".
 
 Requirements (tests/flightsw/io/test_logexport.py): EXP-1 every field comes back to
 the bit from npz, mat and parquet (NaN payloads included), and from csv through
 float(); EXP-2 units and configuration in every format that can hold them; EXP-3 a
-missing extra, an existing file and a bad format are one-line errors.
+missing extra, an existing file, a bad format and ``-`` as the output are one-line
+errors.
 """
 
 from __future__ import annotations
@@ -328,6 +330,11 @@ def export(cols: Columns, fmt: str, out: str | Path, *, force: bool = False,
     missing extra, an existing ``out`` without ``force``, ``out`` being ``source`` (the
     log itself), or a file that cannot be written."""
     require_extra(fmt)
+    if str(out) == "-":
+        # Not standard output: an export is a file written whole and renamed into place
+        # (npz, mat and parquet are binary, and not streamed); CSV to a pipe is log csv.
+        raise ExportError("-: expected a file name to write the export to, got '-' "
+                          "(standard output; for CSV there: flightsw log csv FILE)")
     out = Path(out)
     if source is not None and out.exists() and out.resolve() == Path(source).resolve():
         raise ExportError(f"{out}: expected an output other than the log itself, got the log")

@@ -248,6 +248,20 @@ def test_the_log_itself_is_never_the_output(tmp_path, flown, capsys):
     assert copy.read_bytes() == src.read_bytes()
 
 
+@pytest.mark.parametrize("fmt", ["csv", "mat"])
+def test_standard_output_is_refused_not_taken_for_a_file(tmp_path, flown, fmt):
+    """EXP-3, through a real process: ``-o -`` is one line and exit status 2, and no
+    file named "-" appears (it wrote one, with a temporary beside it)."""
+    src, _ = flown
+    p = subprocess.run([sys.executable, "-m", "flightsw", "log", "export", str(src),
+                        "--format", fmt, "-o", "-"], capture_output=True, text=True,
+                       timeout=120, cwd=tmp_path)
+    assert (p.returncode, p.stdout) == (2, ""), p.stderr
+    assert p.stderr == ("flightsw: -: expected a file name to write the export to, got '-' "
+                        "(standard output; for CSV there: flightsw log csv FILE)\n")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_bad_format_is_one_line(tmp_path, flown, capsys):
     src, _ = flown
     err = _one_line_error(["log", "export", str(src), "--format", "xlsx"], capsys)
