@@ -15,7 +15,8 @@
                      [--keep DIR] [--json]
     hil scenarios
 
-Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr).
+Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr),
+1 on a run that failed (hil serve: no flight within --start-timeout).
 """
 
 from __future__ import annotations
@@ -125,7 +126,7 @@ def _parser() -> argparse.ArgumentParser:
     sv.add_argument("--log", type=Path, help="the shim's log (true state every tick)")
     sv.add_argument("--start-timeout", type=float, default=None, metavar="S",
                     help="how long to wait for the flight process's first valve frame "
-                         "(default: until interrupted)")
+                         "(default: until interrupted); none by then: exit status 1")
 
     gb = sub.add_parser("bench-ground", help="deploy round trip and live-telemetry loss "
                                              "of a ground station on loopback")
@@ -362,14 +363,15 @@ def cmd_serve(args) -> int:
     host, _, port = args.platform.rpartition(":")
     if not host or not port.isdigit():
         raise ConfigError(f"--platform: expected HOST:PORT, got {args.platform!r}")
+    _positive("start-timeout", args.start_timeout)
     board = Board(len(cfg.thrusters.nozzle), args.transport, args.framing, device=args.device,
                   udp_port=args.udp_port, garbage=args.garbage, seed=args.seed)
     where = (f"serial {board.device} ({args.framing} framing)" if args.transport == "serial"
              else f"udp {board.address[0]}:{board.address[1]} (checked framing)")
-    _positive("start-timeout", args.start_timeout)
+    # (with --json, stdout is the one JSON document: this line goes to stderr)
     print(f"hil serve: valves on {where}; poses to {host}:{port}; {args.timing}, "
           f"{args.valves} valves; scenario {scen.name}; waiting for the flight code's "
-          f"first valve frame", flush=True)
+          f"first valve frame", flush=True, file=sys.stderr if args.json else sys.stdout)
     # Real time: the clock starts at the flight's first frame and the serving ends when
     # the flight has ended (hil.wire.serve: the two-terminal recipe, either order).
     shim = Shim(cfg, scen, board, (host, int(port)), timing=args.timing, valves=args.valves,
@@ -383,6 +385,15 @@ def cmd_serve(args) -> int:
         res = shim.run()
     finally:
         board.close()
+    if res.ended == "no frame from the flight code":
+        # The start timeout expired with no flight: a failure a script must see (exit 1).
+        wanted = "valve frame with the air bearing on" if args.timing == "realtime" \
+            else "valve frame"
+        off = f" ({res.frames} with it off)" if args.timing == "realtime" and res.frames \
+            else ""
+        return error("hil serve", args.json,
+                     f"no flight within --start-timeout {args.start_timeout:g} s: no "
+                     f"{wanted} came to {where.partition(' (')[0]}{off}", "no_flight", 1)
     row = {"scenario": scen.name, "ticks": res.ticks, "ended": res.ended,
            "steady_max_mm": res.metrics.steady.max_mm, "steady_rms_mm": res.metrics.steady.rms_mm,
            "frames": res.frames, "bad_frames": res.bad_frames,

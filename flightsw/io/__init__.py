@@ -4,7 +4,8 @@
   simulator), behind the tick's ``Clock`` port.
 - :mod:`.posein`: motion-capture poses over UDP (kernel-filtered, bounded, counted).
 - :mod:`.actuators`: the valves: GPIO PWM through rpi-lgpio, a PWM board over serial
-  (pyserial), or UDP frames to the simulator.
+  (pyserial), or UDP frames to the simulator; ``serial_open_reason``: why a serial
+  port could not be opened, in words (hil says it the same way for its board's port).
 - :mod:`.telemetry`: the live msgpack stream and the onboard log (writer and reader).
 - :mod:`.logexport`: a log (or a simulation's series) out as CSV, NPZ, MATLAB .mat or
   Parquet, every value to the bit, with units and configuration (scipy and pyarrow
@@ -20,8 +21,9 @@ from flightsw.io.telemetry import (LiveStream, LogData, LogError, LogFormatError
                                    Telemetry, read_log, read_log_bytes)
 from flightsw.io.logexport import (EXPORT_FORMATS, Columns, Exported, ExportError, export,
                                    export_path, log_columns, require_extra)
+from flightsw.io.actuators.serial_board import serial_open_reason
 
 __all__ = ["MonotonicClock", "VirtualClock", "LockstepClock", "ClockError", "LiveStream",
            "LogWriter", "LogError", "LogData", "LogFormatError", "Telemetry", "read_log",
            "read_log_bytes", "EXPORT_FORMATS", "Columns", "Exported", "ExportError", "export",
-           "export_path", "log_columns", "require_extra"]
+           "export_path", "log_columns", "require_extra", "serial_open_reason"]

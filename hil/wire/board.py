@@ -7,6 +7,9 @@ Transports (what the flight code's actuator back-end writes to):
   the bench, through a USB-serial adapter), opened with pyserial;
 - ``udp``: checked frames as datagrams on a bound port.
 
+A real serial port that cannot be opened is a :class:`~flightsw.config.ConfigError`
+naming ``--device``, the device and why (flightsw's wording: one line, exit status 2).
+
 Frames are decoded with the readers of flightsw.wire (SPOT or checked framing), which
 resynchronise after lost or injected bytes and count what they drop. Like SPOT's
 board, every valve is turned off when no frame has arrived for ``watchdog_s`` (2 s).
@@ -24,6 +27,8 @@ import socket
 import struct
 import tty
 
+from flightsw.config import ConfigError
+from flightsw.io import serial_open_reason
 from flightsw.wire import CheckedReader, SpotReader, ValveFrame, decode_checked
 
 __all__ = ["Board"]
@@ -84,7 +89,14 @@ class Board:
         else:
             import serial
 
-            self._serial = serial.Serial(device, baud, timeout=0)
+            try:
+                self._serial = serial.Serial(device, baud, timeout=0)
+            except (serial.SerialException, OSError) as exc:
+                # One line and exit status 2 (the CLI's ConfigError), in flightsw's words
+                # for the same failure; ``device`` is the --device of hil serve and
+                # hil bench-run, so the message names that option.
+                raise ConfigError(f"--device: cannot open {device!r}: "
+                                  f"{serial_open_reason(exc)}") from None
             self._fd = self._serial.fileno()
             self.device = device
             self.address = None

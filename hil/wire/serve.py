@@ -321,7 +321,7 @@ class Shim:
         dt = self.dt
         # The flight process is up once its actuator has sent the closed frame.
         if not self._wait_answer(0, 0.0, resend=False, timeout=self.start_timeout):
-            return 0, "no frame from the flight code"
+            return 0, "stopped" if self._stop else "no frame from the flight code"
         k = 0
         while k < n_ticks:
             t = k * dt

@@ -31,7 +31,7 @@ import time
 from flightsw.io.actuators.framed import FramedValves
 from flightsw.schema import ConfigError
 
-__all__ = ["SerialValves"]
+__all__ = ["SerialValves", "serial_open_reason"]
 
 
 class SerialValves(FramedValves):
@@ -45,7 +45,7 @@ class SerialValves(FramedValves):
             except (serial.SerialException, OSError) as exc:
                 # One line and exit status 2 (the CLI's ConfigError), not a traceback.
                 raise ConfigError(f"actuator.serial.device: cannot open {cfg.device!r}: "
-                                  f"{_why(exc)}") from None
+                                  f"{serial_open_reason(exc)}") from None
         self.port = port
         self._fd = self.port.fileno()
         self._write = os.write
@@ -172,9 +172,10 @@ _REASONS = {
 }
 
 
-def _why(exc: Exception) -> str:
+def serial_open_reason(exc: Exception) -> str:
     """Why pyserial could not open or configure a port, in words: its errno (an
-    open's; a configuration's is in the termios error it wraps), else its message."""
+    open's; a configuration's is in the termios error it wraps), else its message.
+    (Also hil's, for the port it opens as the board: one wording for both.)"""
     code = getattr(exc, "errno", None)
     if code is None:
         inner = exc.__context__
