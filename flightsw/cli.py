@@ -24,8 +24,7 @@ import os
 import sys
 from pathlib import Path
 
-from flightsw import __version__
-from flightsw.clitools import Parser, UsageError, error, usage_error
+from flightsw.clitools import Parser, UsageError, Version, error, usage_error
 from flightsw.config import ConfigError, default_config_text, load_config
 
 __all__ = ["main"]
@@ -34,7 +33,7 @@ __all__ = ["main"]
 def _parser() -> argparse.ArgumentParser:
     p = Parser(prog="flightsw", description="Flight software for an "
                                 "air-bearing spacecraft platform.")
-    p.add_argument("--version", action="version", version=f"flightsw {__version__}")
+    p.add_argument("--version", action=Version, version="flightsw {}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("run", help="fly: the 500 Hz loop with real poses and valves")

@@ -17,7 +17,7 @@ import argparse
 import json
 import sys
 
-__all__ = ["Parser", "UsageError", "error", "usage_error", "wants_json"]
+__all__ = ["Parser", "UsageError", "Version", "error", "usage_error", "wants_json"]
 
 
 class UsageError(SystemExit):
@@ -37,6 +37,24 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str):
         raise UsageError(message, self.format_usage(), self.prog)
+
+
+class Version(argparse.Action):
+    """``--version``: prints ``version`` (``{}`` stands for flightsw.__version__) and
+    exits. argparse's own action needs the string when the parser is built, which
+    would ask git for the version on every command run from a checkout (flightsw's
+    docstring); this asks only when ``--version`` is given."""
+
+    def __init__(self, option_strings, version: str, dest=argparse.SUPPRESS,
+                 default=argparse.SUPPRESS, help="show the version and exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+        self.version = version
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        import flightsw
+
+        print(self.version.format(flightsw.__version__), flush=True)
+        parser.exit()
 
 
 def wants_json(argv: list[str]) -> bool:

@@ -37,8 +37,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from flightsw import __version__
-from flightsw.clitools import Parser, UsageError, error, usage_error
+from flightsw.clitools import Parser, UsageError, Version, error, usage_error
 from flightsw.config import ConfigError
 
 __all__ = ["main"]
@@ -57,7 +56,7 @@ class Failed(Exception):
 
 def _parser() -> argparse.ArgumentParser:
     p = Parser(prog="ground", description="Ground station for flightsw platforms.")
-    p.add_argument("--version", action="version", version=f"ground (flightsw) {__version__}")
+    p.add_argument("--version", action=Version, version="ground (flightsw) {}")
     p.add_argument("--config", type=Path,
                    default=Path(os.environ.get("FLIGHTSW_GROUND_CONFIG", DEFAULT_CONFIG)),
                    help=f"ground configuration (default: $FLIGHTSW_GROUND_CONFIG or {DEFAULT_CONFIG})")

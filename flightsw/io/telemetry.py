@@ -41,7 +41,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from flightsw import __version__
+import flightsw
 from flightsw.io.posein import REJECT_FIELDS
 from flightsw.tick.ports import TelemetrySinkBase
 from flightsw.tick.record import RecordLayout
@@ -283,7 +283,7 @@ class LogWriter:
         meta = {"v": LOG_VERSION, "fields": list(layout.names),
                 "units": [f.unit for f in layout.fields], "record_bytes": 8 * layout.size,
                 "n_nozzles": layout.n_nozzles, "block_records": block_records,
-                "flightsw_version": __version__,        # the build that wrote it
+                "flightsw_version": flightsw.__version__,  # the build that wrote it
                 "started_utc": _dt.datetime.now(_dt.timezone.utc).isoformat()}
         meta.update(header)
         if meta.get("started_utc") is None:    # a deterministic (lockstep) log: no wall time
