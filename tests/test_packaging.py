@@ -1,50 +1,22 @@
 """What the wheel requires where: rpi-lgpio (and with it the lgpio C library) only on
 the Pi's architectures, so that flightsw installs on any machine and Python the ground
 station or a laptop has (lgpio has no wheel for Python 3.13 on aarch64, none at all
-for many x86 Pythons); and a GPIO actuator without it is one line, not a traceback."""
+for many x86 Pythons); and a GPIO actuator without it is one line, not a traceback.
+The requirements are read from the built wheel's METADATA (Requires-Dist, what pip
+acts on), not from pyproject.toml; its licence, version and units too."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
+from packaging.markers import default_environment
 from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def _requires(machine: str, system: str = "linux", python: str = "3.13") -> set[str]:
-    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
-    env = {"sys_platform": system, "platform_machine": machine, "python_version": python,
-           "platform_system": {"linux": "Linux", "darwin": "Darwin"}[system],
-           "extra": ""}
-    out = set()
-    for line in project["dependencies"]:
-        r = Requirement(line)
-        if r.marker is None or r.marker.evaluate(env):
-            out.add(r.name)
-    return out
-
-
-@pytest.mark.parametrize("machine, system", [("x86_64", "linux"), ("x86_64", "darwin"),
-                                             ("arm64", "darwin"), ("riscv64", "linux")])
-def test_off_the_pi_nothing_asks_for_lgpio(machine, system):
-    assert "rpi-lgpio" not in _requires(machine, system)
-    assert {"numpy", "pyserial", "msgpack"} <= _requires(machine, system)
-
-
-@pytest.mark.parametrize("machine", ["aarch64", "armv7l", "armv6l"])
-def test_on_the_pi_rpi_lgpio_is_required(machine):
-    assert "rpi-lgpio" in _requires(machine)
-
-
-def test_the_pi_extra_asks_for_it_anywhere():
-    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"][
-        "optional-dependencies"]
-    assert [Requirement(r).name for r in extras["pi"]] == ["rpi-lgpio"]
 
 
 def test_a_gpio_actuator_without_rpi_lgpio_is_one_line(monkeypatch):
@@ -150,3 +122,66 @@ def test_the_wheel_carries_the_systemd_units(built):
         name = f"flightsw/data/systemd/{unit}"
         assert files[name] == (REPO / name).read_bytes()
         assert b"ExecStart=@PREFIX@/bin/" in files[name]
+
+
+# -- the built wheel's requirements, per platform (Requires-Dist: what pip acts on) ---
+
+PLATFORMS = {"x86_64 linux": ("x86_64", "linux"), "aarch64 linux": ("aarch64", "linux"),
+             "armv7l linux": ("armv7l", "linux"), "armv6l linux": ("armv6l", "linux"),
+             "arm64 darwin": ("arm64", "darwin")}
+PI = {"aarch64 linux", "armv7l linux", "armv6l linux"}   # 64-bit, 32-bit Pi 2-5, Zero/1
+BASE = {"numpy", "pyserial", "msgpack"}
+OFF_THE_PI = {"matplotlib", "scipy", "pyarrow", "tqdm"}   # extras only
+
+
+def _environment(platform: str, python: str) -> dict[str, str]:
+    """The marker environment of a CPython ``python`` on ``platform``."""
+    machine, system = PLATFORMS[platform]
+    env = dict(default_environment())
+    env.update(sys_platform=system, platform_machine=machine, os_name="posix",
+               platform_system={"linux": "Linux", "darwin": "Darwin"}[system],
+               python_version=python, python_full_version=f"{python}.0",
+               implementation_name="cpython", platform_python_implementation="CPython")
+    return env
+
+
+def _requires_dist(wheel: Path) -> list[Requirement]:
+    head, _ = _metadata(wheel)
+    return [Requirement(h.split(": ", 1)[1]) for h in head if h.startswith("Requires-Dist: ")]
+
+
+def _required(reqs: list[Requirement], env: dict, extra: str = "") -> set[str]:
+    """The distributions pip installs for flightsw (or flightsw[extra]) in ``env``;
+    the station extra's flightsw[...] on itself left out."""
+    return {canonicalize_name(r.name) for r in reqs
+            if (r.marker is None or r.marker.evaluate({**env, "extra": extra}))
+            and canonicalize_name(r.name) != "flightsw"}
+
+
+@pytest.mark.parametrize("python", ["3.11", "3.12", "3.13"])
+def test_the_wheel_requires_rpi_lgpio_exactly_on_the_pis_architectures(built, python):
+    reqs = _requires_dist(built[0])
+    assert reqs, "no Requires-Dist in the wheel's METADATA"
+    got = {p: _required(reqs, _environment(p, python)) for p in PLATFORMS}
+    want = {p: BASE | ({"rpi-lgpio"} if p in PI else set()) for p in PLATFORMS}
+    assert got == want
+    for p in PI:                        # nothing the Pi does not need, lgpio's C only there
+        assert not got[p] & OFF_THE_PI, (p, got[p])
+    assert [p for p in PLATFORMS if got[p] & {"lgpio", "rpi-lgpio"}] == sorted(
+        PI, key=list(PLATFORMS).index)
+
+
+def test_the_wheels_extras_bring_what_the_pi_goes_without(built):
+    reqs = _requires_dist(built[0])
+    pi, laptop = _environment("aarch64 linux", "3.11"), _environment("x86_64 linux", "3.13")
+    for env in (pi, laptop):
+        base = _required(reqs, env)
+        assert _required(reqs, env, "figures") - base == {"matplotlib"}
+        assert _required(reqs, env, "export") - base == {"scipy", "pyarrow"}
+        assert _required(reqs, env, "progress") - base == {"tqdm"}
+    # flightsw[pi]: rpi-lgpio on any machine asked for it (the extra, no marker)
+    assert _required(reqs, laptop, "pi") - _required(reqs, laptop) == {"rpi-lgpio"}
+    # the station extra is the three of them
+    (station,) = [r for r in reqs if canonicalize_name(r.name) == "flightsw"]
+    assert station.extras == {"figures", "export", "progress"}
+    assert station.marker.evaluate({**laptop, "extra": "station"})
