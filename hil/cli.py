@@ -1,10 +1,10 @@
 """``hil``: the simulated plant in place of the real one.
 
     hil thesis [--out DIR] [--json] [--jobs N] [--csv-every N] [--no-figures] [--config FILE]
-               [--format png|pdf|svg] [--mat DIR]
+               [--format png|pdf|svg] [--mat DIR [--force]]
     hil run --scenario NAME|FILE[:NAME] --controller pd|sac [--config FILE] [--json]
             [--duration S] [--noise-m SIGMA] [--noise-rad SIGMA] [--seed N]
-            [--substeps N] [--out DIR] [--format png|pdf|svg] [--mat FILE]
+            [--substeps N] [--out DIR] [--format png|pdf|svg] [--mat FILE [--force]]
     hil serve --platform HOST:PORT [--transport serial|udp] [--device DEV] [--udp-port P]
               [--framing spot|checked] [--timing lockstep|realtime] [--valves ideal|pwm]
               [--scenario NAME|FILE] [--duration S] [--config FILE] [...]
@@ -56,6 +56,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--mat", type=Path, metavar="DIR",
                    help="also write each run's every tick as DIR/SCENARIO-CONTROLLER.mat "
                         "(MATLAB; needs pip install 'flightsw[export]')")
+    t.add_argument("--force", action="store_true",
+                   help="with --mat: overwrite the .mat files there (default: refuse)")
     t.add_argument("--format", action="append", metavar="png|pdf|svg",
                    help="figure format: repeatable or a comma list (default png)")
     t.add_argument("--config", type=Path, help="flight configuration (default: shipped Table 4.1)")
@@ -82,6 +84,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--mat", type=Path, metavar="FILE",
                    help="write the run's every tick as MATLAB .mat (the layout of flightsw "
                         "log export; needs pip install 'flightsw[export]')")
+    r.add_argument("--force", action="store_true",
+                   help="with --mat: overwrite FILE if it exists (default: refuse)")
 
     def wire_options(q, bench: bool):
         q.add_argument("--scenario", default="nominal" if not bench else None, required=bench,
@@ -164,15 +168,29 @@ def _need_mat(where) -> None:
         raise ConfigError(str(exc)) from None
 
 
+def _mat_free(paths: list[Path], force: bool) -> None:
+    """With --mat and no --force: none of ``paths`` there yet, checked before the
+    simulation (one line, exit 2), as flightsw log export refuses an existing OUT."""
+    there = [q for q in paths if q.exists()]
+    if there and not force:
+        more = (f"{len(there)} of the {len(paths)} runs' files are there; "
+                if len(there) > 1 else "")
+        raise ConfigError(f"--mat: {there[0]}: exists already ({more}--force to overwrite)")
+
+
 def cmd_thesis(args) -> int:
     from flightsw.io import ExportError
 
-    from hil.study.thesis import run_thesis, stderr_progress
+    from hil.study.thesis import RUNS, mat_path, run_thesis, stderr_progress
 
     _positive("jobs", args.jobs)
     _positive("csv-every", args.csv_every)
     formats = figures.parse_formats(args.format)
     _need_mat(args.mat)
+    if args.mat is not None:
+        if args.mat.exists() and not args.mat.is_dir():
+            raise ConfigError(f"--mat: expected a folder, got a file: {args.mat}")
+        _mat_free([mat_path(args.mat, s, c) for s, c in RUNS], args.force)
     cfg = load_config(args.config)
     if not args.no_figures and not figures.available():
         print("hil: matplotlib is not installed: no figures (pip install 'flightsw[figures]')",
@@ -182,7 +200,8 @@ def cmd_thesis(args) -> int:
         out = run_thesis(cfg, args.out, jobs=args.jobs, csv_every=args.csv_every,
                          make_figures=not args.no_figures,
                          progress=bar.write if bar else stderr_progress, formats=formats,
-                         ticks=bar.set if bar else None, mat_dir=args.mat)
+                         ticks=bar.set if bar else None, mat_dir=args.mat,
+                         mat_force=args.force)
     except ExportError as exc:       # --mat DIR that cannot be written (from a worker)
         raise ConfigError(f"--mat: {exc}") from None
     finally:
@@ -206,6 +225,8 @@ def cmd_run(args) -> int:
     _positive("csv-every", args.csv_every)
     formats = figures.parse_formats(args.format)
     _need_mat(args.mat)
+    if args.mat is not None:
+        _mat_free([args.mat], args.force)
     cfg = load_config(args.config)
     scen = get_scenario(args.scenario)
     noise = None
@@ -238,7 +259,7 @@ def cmd_run(args) -> int:
 
         args.mat.parent.mkdir(parents=True, exist_ok=True)
         try:
-            write_mat(res, cfg, args.mat)
+            write_mat(res, cfg, args.mat, args.force)
         except ExportError as exc:
             raise ConfigError(f"--mat: {exc}") from None
     if args.json:

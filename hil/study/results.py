@@ -123,11 +123,12 @@ def series_columns(res: RunResult, cfg: FlightConfig) -> "Columns":
                                dumps(cfg), meta)
 
 
-def write_mat(res: RunResult, cfg: FlightConfig, path: Path) -> Path:
+def write_mat(res: RunResult, cfg: FlightConfig, path: Path, force: bool = False) -> Path:
     """Write the run's series, every tick, as MATLAB .mat (:func:`series_columns`,
     through flightsw's one export: ``flightsw log export --format mat``'s layout).
-    Replaces ``path`` (as the other results do); needs the export extra (scipy)."""
-    return export(series_columns(res, cfg), "mat", path, force=True).path
+    An existing ``path`` is kept (ExportError) unless ``force``, as flightsw log export
+    does: a .mat is often a copy someone works on; needs the export extra (scipy)."""
+    return export(series_columns(res, cfg), "mat", path, force=force).path
 
 
 def write_json(obj, path: Path) -> Path:

@@ -33,9 +33,14 @@ from hil.lockstep.runner import run_scenario
 from hil.model.metrics import mm_text
 from hil.model.scenario import SCENARIO_NAMES, builtin_scenarios
 
-__all__ = ["RUNS", "ThesisOutcome", "run_thesis", "run_one"]
+__all__ = ["RUNS", "ThesisOutcome", "run_thesis", "run_one", "mat_path"]
 
 RUNS: tuple[tuple[str, str], ...] = tuple((s, c) for s in SCENARIO_NAMES for c in ("pd", "sac"))
+
+
+def mat_path(mat_dir: Path, scenario_name: str, controller: str) -> Path:
+    """Where ``hil thesis --mat DIR`` writes one run's .mat."""
+    return Path(mat_dir) / f"{scenario_name}-{controller}.mat"
 
 
 @dataclass
@@ -57,10 +62,11 @@ def _init_worker(ticks_done) -> None:
 
 
 def run_one(cfg: FlightConfig, scenario_name: str, controller: str, out_dir: Path | None,
-            csv_every: int, slot: int | None = None, mat_dir: Path | None = None
-            ) -> tuple[dict, figures.Trace, list[Path]]:
+            csv_every: int, slot: int | None = None, mat_dir: Path | None = None,
+            mat_force: bool = False) -> tuple[dict, figures.Trace, list[Path]]:
     """One run; writes its CSV when ``out_dir`` is given, its every tick as
-    ``mat_dir``/SCENARIO-CONTROLLER.mat when that is. Returns what the parent needs
+    ``mat_dir``/SCENARIO-CONTROLLER.mat when that is (an existing one replaced only
+    with ``mat_force``: ExportError otherwise). Returns what the parent needs
     (summary, a decimated trace for the figures, files written). With ``slot`` (and a
     shared array from run_thesis) it counts its ticks done there as it flies."""
     scen = builtin_scenarios()[scenario_name]
@@ -75,7 +81,8 @@ def run_one(cfg: FlightConfig, scenario_name: str, controller: str, out_dir: Pat
     if out_dir is not None:
         files.append(write_csv(res, out_dir / f"{scenario_name}-{controller}.csv", csv_every))
     if mat_dir is not None:      # here, in the worker: the parent never holds the series
-        files.append(write_mat(res, cfg, mat_dir / f"{scenario_name}-{controller}.mat"))
+        files.append(write_mat(res, cfg, mat_path(mat_dir, scenario_name, controller),
+                               mat_force))
     return summary(res), figures.Trace.of(res), files
 
 
@@ -84,10 +91,11 @@ def run_thesis(cfg: FlightConfig, out_dir: Path | None = None, *, jobs: int | No
                progress: Callable[[str], None] | None = None,
                formats: tuple[str, ...] = ("png",),
                ticks: Callable[[int, int], None] | None = None,
-               mat_dir: Path | None = None) -> ThesisOutcome:
+               mat_dir: Path | None = None, mat_force: bool = False) -> ThesisOutcome:
     """Run the eight simulations; write results into ``out_dir`` if given (figures in
     each of ``formats``: png, pdf, svg); with ``mat_dir``, each run's every tick as
-    .mat there (hil.study.results.write_mat).
+    .mat there (hil.study.results.write_mat; one there already is an ExportError from
+    its run unless ``mat_force``: check :func:`mat_path` first to refuse before flying).
 
     ``progress(line)``: one line per run done. ``ticks(done, total)``: the ticks flown
     so far over all eight runs, about every 0.2 s from a thread of this process (the
@@ -132,11 +140,12 @@ def run_thesis(cfg: FlightConfig, out_dir: Path | None = None, *, jobs: int | No
         if jobs == 1:
             _ticks_done = counts
             for i, key in enumerate(RUNS):
-                done(key, run_one(cfg, *key, out_dir, csv_every, i, mat_dir))
+                done(key, run_one(cfg, *key, out_dir, csv_every, i, mat_dir, mat_force))
         else:
             with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker,
                                      initargs=(counts,)) as pool:
-                futures = {pool.submit(run_one, cfg, *key, out_dir, csv_every, i, mat_dir): key
+                futures = {pool.submit(run_one, cfg, *key, out_dir, csv_every, i, mat_dir,
+                                       mat_force): key
                            for i, key in enumerate(RUNS)}
                 for fut in as_completed(futures):
                     done(futures[fut], fut.result())

@@ -106,3 +106,70 @@ def test_without_scipy_nothing_is_simulated(tmp_path, monkeypatch, capsys):
                      "--mat", str(tmp_path / "m")]) == 2
     assert capsys.readouterr() == ("", want)
     assert list(tmp_path.iterdir()) == []
+
+
+def _never(monkeypatch):
+    import hil.lockstep.runner as runner
+
+    def never(*a, **kw):
+        raise AssertionError("simulated although the .mat was not to be written")
+
+    monkeypatch.setattr(runner, "run_scenario", never)
+    monkeypatch.setattr(thesis, "run_scenario", never)
+
+
+def test_an_existing_mat_is_kept_without_force(tmp_path, monkeypatch, capsys):
+    """As flightsw log export: one line, exit 2, before anything is simulated, the file
+    as it was (before: replaced silently)."""
+    _never(monkeypatch)
+    old = tmp_path / "x.mat"
+    old.write_bytes(b"someone's work")
+    assert hil_main(["run", "--scenario", "nominal", "--controller", "pd", "--mat",
+                     str(old)]) == 2
+    assert capsys.readouterr() == ("", f"hil: --mat: {old}: exists already (--force to "
+                                       f"overwrite)\n")
+    mat = tmp_path / "mat"
+    mat.mkdir()
+    for name in ("nominal-pd.mat", "off-nominal-sac.mat"):
+        (mat / name).write_bytes(name.encode())
+    assert hil_main(["thesis", "--jobs", "1", "--no-figures", "--out", str(tmp_path / "o"),
+                     "--mat", str(mat), "--json"]) == 2
+    assert json.loads(capsys.readouterr().out) == {
+        "ok": False, "code": "config",
+        "error": f"--mat: {mat / 'nominal-pd.mat'}: exists already (2 of the 8 runs' files "
+                 f"are there; --force to overwrite)"}
+    assert hil_main(["thesis", "--no-figures", "--mat", str(old)]) == 2    # not a folder
+    assert capsys.readouterr().err == f"hil: --mat: expected a folder, got a file: {old}\n"
+    assert old.read_bytes() == b"someone's work"
+    assert {p.name: p.read_bytes() for p in mat.iterdir()} == {
+        "nominal-pd.mat": b"nominal-pd.mat", "off-nominal-sac.mat": b"off-nominal-sac.mat"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mat", "x.mat"]
+
+
+def test_force_overwrites(tmp_path, monkeypatch, capsys):
+    cfg = default_config()
+    old = tmp_path / "x.mat"
+    old.write_bytes(b"old")
+    assert hil_main(["run", "--scenario", "nominal", "--controller", "pd", "--duration", "0.2",
+                     "--mat", str(old), "--force", "--json"]) == 0
+    capsys.readouterr()
+    _check_mat(old, run_scenario(cfg, builtin_scenarios()["nominal"], "pd", duration_s=0.2),
+               cfg)
+
+    real = thesis.run_scenario
+    kept = {}
+
+    def short(cfg, scen, controller, **kw):
+        kept[(scen.name, controller)] = res = real(cfg, scen, controller, duration_s=0.2, **kw)
+        return res
+
+    monkeypatch.setattr(thesis, "run_scenario", short)
+    mat = tmp_path / "mat"
+    mat.mkdir()
+    (mat / "nominal-pd.mat").write_bytes(b"old")
+    assert hil_main(["thesis", "--jobs", "1", "--no-figures", "--out", str(tmp_path / "o"),
+                     "--mat", str(mat), "--force", "--json"]) == 0
+    capsys.readouterr()
+    assert len(kept) == 8
+    for (s, c), res in kept.items():
+        _check_mat(mat / f"{s}-{c}.mat", res, cfg)
