@@ -24,8 +24,9 @@ Two timings:
 In lockstep a pose dropout is sent as packets flagged untracked (the flight code's
 time moves on, its pose does not); in real time it may also be silence.
 
-**By hand** (``hil serve`` in one terminal, ``flightsw run`` in another, started in
-either order, with any wait between them): the flight process's run lasts
+**By hand** (``hil serve`` in one terminal, ``flightsw run`` in another: the
+simulator first with any wait between them, or the flight first with the simulator
+started within the flight's ``pose.start_timeout_s``): the flight process's run lasts
 ``run.duration_s`` from its first pose, after it waited ARMED up to
 ``pose.start_timeout_s``; the simulator cannot know that duration (its configuration
 may not be the flight's) nor when the other terminal starts. So in real time, with
@@ -41,8 +42,8 @@ may not be the flight's) nor when the other terminal starts. So in real time, wi
   (2 s) plus 0.5 s, whatever either configuration says the duration is (a frame a
   period is the flight loop's own sign of life, ARMED, RUNNING or in a pose dropout);
   or until :meth:`Shim.stop` (SIGINT, SIGTERM); a ``duration_s`` given is a cap
-  counted from the first frame, plus ``FLIGHT_START_MARGIN_S`` for the flight's
-  start-up between its first frame and its first pose.
+  counted from the first frame, plus ``FLIGHT_START_MARGIN_S`` for the time between
+  that frame and the flight's first pose.
 
 A poses-first design (counting from the shim's own start) ended the recipe in
 ``pose_timeout``: the simulator stopped sending before the flight's duration was up.
@@ -72,9 +73,12 @@ from hil.model.valves import make_valves
 
 __all__ = ["Shim", "ShimResult", "ShimLayout", "FLIGHT_START_MARGIN_S"]
 
-# Real time, started on the flight's first frame: the flight process may take this long
-# from that frame (its actuator is made first) to its first pose, from which its run's
-# duration counts; a capped shim flies this much longer than the duration it was given.
+# Real time, started on the flight's first frame with the air bearing on: the flight's
+# run counts its duration from its first pose, which comes after that frame by the
+# shim's own start (milliseconds, more in a stall) and by any silence of the motion
+# capture at the start (a dropout from 0 s). A capped shim flies this much longer than
+# the duration it was given, so that a flight capped at the same duration still gets
+# poses to its end (0 ended such a flight in pose_timeout: tests/e2e/test_two_terminals.py).
 FLIGHT_START_MARGIN_S = 2.0
 
 

@@ -1,5 +1,6 @@
 """The README's two-terminal recipe (`hil serve` in one, `flightsw run` in the other),
-as two real processes, in either order and with a wait between them (hil.wire.serve).
+as two real processes, in either order (the flight first: within its
+pose.start_timeout_s) and with a wait between them (hil.wire.serve).
 
 The commands are read from README.md (the block under "Two terminals do the same by
 hand") and run as written, with three changes a shared test machine needs: free ports
@@ -154,3 +155,21 @@ def test_the_flight_first_then_serve_within_its_pose_wait(bench):
     serve = bench.start(bench.serve)
     flight_ended_normally(flight)
     serve_reported(serve, ("flight ended",))
+
+
+def test_a_capped_simulator_outlasts_a_flight_whose_first_pose_comes_late(bench):
+    """`hil serve --duration 5` (the flight's own duration) with the motion capture
+    silent for the first second (`--dropout 0:1 --dropout-silent`): the simulator's
+    clock starts at the flight's first frame, the flight's run at its first pose, 1 s
+    later. The cap is the duration plus FLIGHT_START_MARGIN_S (2 s) from that frame, so
+    the simulator still sends poses to the flight's end (6 s) and stops at its cap (7 s,
+    before the 2.5 s of silence after the flight that would end it otherwise). Without
+    the margin it stopped at 5 s and the flight ended in pose_timeout."""
+    serve = bench.start(bench.serve + ["--duration", str(FLIGHT_S), "--dropout", "0:1",
+                                       "--dropout-silent"])
+    assert "waiting" in readline_within(serve, 60)
+    flight = bench.start(bench.flight)
+    flight_ended_normally(flight)
+    last = serve_reported(serve, ("duration",))
+    # 7 s at 500 Hz from the first frame, to the tick (the cap is counted in ticks)
+    assert " after 3501 ticks; " in last, last
