@@ -389,10 +389,11 @@ def cmd_serve(args) -> int:
                   udp_port=args.udp_port, garbage=args.garbage, seed=args.seed)
     where = (f"serial {board.device} ({args.framing} framing)" if args.transport == "serial"
              else f"udp {board.address[0]}:{board.address[1]} (checked framing)")
-    # (with --json, stdout is the one JSON document: this line goes to stderr)
+    # (on stdout also with --json, before the JSON: callers read it as the sign that
+    # the board is bound, hil.bench.station among them)
     print(f"hil serve: valves on {where}; poses to {host}:{port}; {args.timing}, "
           f"{args.valves} valves; scenario {scen.name}; waiting for the flight code's "
-          f"first valve frame", flush=True, file=sys.stderr if args.json else sys.stdout)
+          f"first valve frame", flush=True)
     # Real time: the clock starts at the flight's first frame and the serving ends when
     # the flight has ended (hil.wire.serve: the two-terminal recipe, either order).
     shim = Shim(cfg, scen, board, (host, int(port)), timing=args.timing, valves=args.valves,

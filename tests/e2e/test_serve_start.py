@@ -128,13 +128,12 @@ def test_no_flight_with_json_is_one_json_object_and_exit_status_1():
     p = hil_serve("--udp-port", str(port), "--timing", "realtime", "--start-timeout", "0.5",
                   "--json")
     assert p.returncode == 1, (p.stdout, p.stderr)
-    assert json.loads(p.stdout) == {
+    # the waiting line (the sign that the board is bound, read by hil.bench.station),
+    # then the error as one JSON object on a line of its own; nothing on stderr
+    waiting, error, *rest = p.stdout.splitlines()
+    assert waiting.startswith(f"hil serve: valves on udp 127.0.0.1:{port} ") and rest == []
+    assert json.loads(error) == {
         "ok": False, "code": "no_flight",
         "error": f"no flight within --start-timeout 0.5 s: no valve frame with the air "
                  f"bearing on came to udp 127.0.0.1:{port}"}
-    # stdout is the JSON alone; the waiting line went to stderr, and nothing else did
-    assert p.stdout.count("\n") == 1
-    assert p.stderr.splitlines() == [
-        f"hil serve: valves on udp 127.0.0.1:{port} (checked framing); poses to "
-        f"{p.args[5]}; realtime, ideal valves; scenario nominal; waiting for the flight "
-        f"code's first valve frame"]
+    assert p.stderr == ""
