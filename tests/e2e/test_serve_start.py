@@ -60,9 +60,10 @@ def shim_for(board: Board) -> Shim:
 
 
 # the closed frames a valves-off sends: one when the actuator is made, three on close
-# (flightsw.io.actuators; on the pseudo-terminal the first is already on the master's
-# side when the close flushes what the port has not sent)
-BURST = {"udp": 4, "serial": 4}
+# (flightsw.io.actuators). On the pseudo-terminal the close's flush of what the port has
+# not sent yet (stale commands) races the kernel's handing of the first frame to the
+# master side: that one arrives or not (4 or 3 frames; 3 in 3 of 20 tries here).
+BURST = {"udp": (4,), "serial": (3, 4)}
 
 
 @pytest.mark.parametrize("transport", ["udp", "serial"])
@@ -75,7 +76,7 @@ def test_a_valves_off_burst_starts_no_clock(tmp_path, transport):
         board.close()
     # every frame of the burst was read, and none started anything (before: the clock
     # started at the first, and the shim then flew 2.5 s of "flight" after the last)
-    assert res.frames == BURST[transport] and res.bad_frames == 0
+    assert res.frames in BURST[transport] and res.bad_frames == 0
     assert (res.ended, res.ticks, res.poses_sent) == ("no frame from the flight code", 0, 0)
     assert board.latest == [0.0] * (N + 1)           # valves closed, air bearing off
 
@@ -91,13 +92,16 @@ def test_the_first_frame_with_the_air_bearing_on_starts_it(tmp_path):
         armed.fill([0.0] * N, True)
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.sendto(bytes(armed.buffer), board.address)
-        res = shim_for(board).run()
+        shim = shim_for(board)
+        res = shim.run()
     finally:
         board.close()
-    assert res.frames == BURST["udp"] + 1 and res.bad_frames == 0
+    assert res.frames == 4 + 1 and res.bad_frames == 0
     assert res.ended == "flight ended"
-    # from the start to 2.5 s after the one frame (slips may drop a tick or two)
-    assert 1200 <= res.ticks <= 1252 and res.poses_sent == res.ticks
+    # the deadlines t = 0 .. 2.5 s (1251) flown or skipped as slips (a stall over the
+    # end skips past it: more), from the frame's time 0 to 2.5 s of silence after it
+    assert res.ticks <= 1251 <= res.ticks + shim.loop_stats["slips"]
+    assert res.poses_sent == res.ticks
     assert res.valves[0].tolist() == [0.0] * N + [1.0]
 
 
