@@ -14,8 +14,9 @@ Order matters and is fixed here:
    paused;
 4. the loop runs ARMED -> RUNNING -> SAFE (flightsw.tick.safety);
 5. whatever ended it (normal end, a fault, a signal, an exception in the tick, a tick
-   the watchdog gave up on), the valves are closed, the log is flushed and fsynced,
-   and a summary is returned. Each step of the way out runs whatever the one before
+   the watchdog gave up on), the valves are closed, the memory read, the log flushed
+   and fsynced, the status line (on a terminal) erased, and a summary is returned.
+   Each step of the way out runs whatever the one before
    it raised, and what went wrong is in the summary (``cleanup_errors``): a full disk
    or a failing socket never costs the summary.
 
@@ -55,6 +56,7 @@ from flightsw.host.rtsetup import (format_memory, memory_status, minor_faults,
                                    summary as rt_summary, thread_stacks)
 from flightsw.tick.safety import Fault, SafetyMonitor, State
 from flightsw.host.scheduler import RateLoop
+from flightsw.host.steady import STEADY_START_S, mm_text
 from flightsw.io.telemetry import LiveStream, LogWriter, Telemetry
 from flightsw.host.watchdog import TickOverrun, TickWatchdog
 
@@ -184,12 +186,14 @@ class Flight:
         self._wd_end = self.watchdog.end
         self._loop_group = self.pipeline.group("loop")     # taken once
         self._tick_pipeline = self.pipeline.tick
-        # The flying phase's page faults and memory (the summary's "memory"), taken
-        # when the state changes: a comparison per tick, a getrusage per change.
+        # The flying phase's page faults (the summary's "memory"), taken when the state
+        # changes: a comparison per tick, a getrusage per change. The rest of "memory"
+        # (/proc/self/status: a file read, allocations) is read once the loop has ended,
+        # off the tick's path, in the SAFE the loop ended in.
         self._state_seen = self.monitor.state
         self._faults_running = None      # (process, loop thread) at RUNNING
         self._faults_safe = None         # ... at SAFE
-        self._memory = {}                # memory_status() at SAFE
+        self._memory = {}                # memory_status() after the loop
         self._thread_stacks = {}         # the flight's threads' stacks, once they run
         self.error: BaseException | None = None
         self.cleanup_errors: list[str] = []
@@ -230,7 +234,9 @@ class Flight:
         elif state is _SAFE:
             thread = minor_faults(thread=True)
             self._faults_safe = (minor_faults(), thread)
-            self._memory = memory_status()
+
+    def _read_memory(self) -> None:
+        self._memory = memory_status()
 
     def _report(self, byte: bytes) -> None:
         if self.status_fd >= 0:
@@ -293,14 +299,18 @@ class Flight:
             # every way out: valves closed first, then each step whatever the last did
             self._step("watchdog", wd.stop)
             self._step("actuator", self.actuator.close)
-            if self.status_line is not None:     # erased before the summary is printed
-                self._step("status line", self.status_line.stop)
             if self._state_seen is not _SAFE:     # ended outside a tick (an exception)
                 self._step("memory", self._state_changed, _SAFE)
+            self._step("memory", self._read_memory)
             self._report(b"E")
             self._step("telemetry", self.telemetry.close)
             # (a full disk: the log kept what fitted and counted the rest; say so)
             self.cleanup_errors.extend(f"telemetry: {e}" for e in self.telemetry.errors)
+            # after the log is closed, so that a terminal that does not read could never
+            # keep the log open (it does not wait now: flightsw.host.status); erased
+            # before the summary is printed
+            if self.status_line is not None:
+                self._step("status line", self.status_line.stop)
             # (every port has these: flightsw.tick.ports, checked by the pipeline)
             self._step("pose source", self._read_kernel_drops, self.poses.kernel_drops)
             self._step("pose source", self.poses.close)
@@ -379,11 +389,10 @@ def format_summary(s: dict) -> str:
     lines.append(f"  poses: {p['accepted']} accepted of {p['datagrams']} datagrams, "
                  f"{rejected} rejected, {s['pose_missing_ticks']} ticks without a new pose")
     if s["steady_max_mm"] is not None:
-        lines.append(f"  tracking error (from 30 s): max {s['steady_max_mm']:.2f} mm, "
-                     f"RMS {s['steady_rms_mm']:.2f} mm")
-    elif s["running_s"]:
-        lines.append(f"  tracking error: max {s['tracking_error_max_mm']:.2f} mm "
-                     f"(the run was shorter than 30 s)")
+        lines.append(f"  tracking error (from {STEADY_START_S:g} s): max "
+                     f"{mm_text(s['steady_max_mm'])}, RMS {mm_text(s['steady_rms_mm'])}")
+    elif s["running_s"]:        # (hil's words for the same: flightsw.host.steady)
+        lines.append(f"  tracking error: max {mm_text(None)}")
     if s["log"]:
         lines.append(f"  log: {s['log']}" + (f" ({s['log_dropped_records']} records dropped)"
                                              if s["log_dropped_records"] else ""))

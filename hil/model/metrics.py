@@ -15,23 +15,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+# The steady state's start and the words for a run without one have one home, the
+# flight's summary (flightsw run says the same as every hil command).
+from flightsw.host import STEADY_NA, STEADY_START_S, mm_text
+
 __all__ = ["tracking_error", "WindowStats", "TrackingMetrics", "tracking_metrics",
            "TRANSIENT_END_S", "STEADY_START_S", "STEADY_NA", "mm_text"]
 
 TRANSIENT_END_S = 15.0
-STEADY_START_S = 30.0
-
-# What every command prints in place of a steady-state figure a run too short has none
-# of (the summaries' JSON has null there).
-STEADY_NA = f"n/a (steady state starts at {STEADY_START_S:g} s; run >= {STEADY_START_S:g} s)"
-
-
-def mm_text(value_mm: float | None, nd: int = 2, na: str = STEADY_NA) -> str:
-    """``value_mm`` (mm) as text, ``"4.42 mm"``; ``na`` where there is no figure (None
-    or NaN: the window the figure is taken over was never reached)."""
-    if value_mm is None or value_mm != value_mm:
-        return na
-    return f"{value_mm:.{nd}f} mm"
 
 
 def tracking_error(x: np.ndarray, y: np.ndarray, center, radius: float) -> np.ndarray:

@@ -5,13 +5,19 @@ is the slave) the run shows "waiting for poses on ADDRESS:PORT" while ARMED, the
 "flying t / duration s, error e mm" as it flies (rewritten in place), then erases the
 line; the summary follows on stdout. STATUS-2: with stderr a pipe, no status line and
 no carriage return at all. (Before, `flightsw run` printed nothing while it waited or
-flew.)
+flew.) STATUS-3: a terminal that stops reading while the run flies (the pty filled
+and nobody reading it, or output stopped by XOFF: Ctrl-S) never holds the run's end
+up: it ends, its log closed and whole, its summary printed (it blocked for good on the
+line's erase, the log still open). STATUS-5: while the loop runs SCHED_FIFO (the
+real-time set-up, where permitted: skipped where refused), the status thread runs
+SCHED_OTHER (it is started before the set-up; started after, it inherits SCHED_FIFO).
 
 The test plays the relay (pose packets of a platform held 30 mm off the circle's
 start point, from 127.0.0.1) and the valves (a UDP socket that takes the frames)."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -22,7 +28,10 @@ import sys
 import threading
 import time
 
+import pytest
+
 from flightsw.config import default_config_text
+from flightsw.io import read_log
 from flightsw.wire import pack_pose
 
 
@@ -68,10 +77,43 @@ class Relay:
         tx.close()
 
 
-def start_flight(cfg, stderr):
+def start_flight(cfg, stderr, *more):
     return subprocess.Popen([sys.executable, "-m", "flightsw", "run", "--config", str(cfg),
-                             "--duration", "2", "--no-log", "--controller", "pd"],
+                             "--duration", "2", "--controller", "pd",
+                             *(more or ("--no-log",))],
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=stderr)
+
+
+def read_until(master: int, proc, want: bytes, term: bytearray) -> bool:
+    """Read the terminal into ``term`` until ``want`` is in it (True) or the run ends."""
+    while want not in term:
+        ready, _, _ = select.select([master], [], [], 1.0)
+        if ready:
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:
+                return False
+            if not chunk:
+                return False
+            term += chunk
+        elif proc.poll() is not None:
+            return False
+    return True
+
+
+def fill(slave_name: str) -> int:
+    """Write into the terminal through a non-blocking description of our own until it
+    takes nothing more (nobody reads it); the bytes it took."""
+    fd = os.open(slave_name, os.O_WRONLY | os.O_NONBLOCK | os.O_NOCTTY)
+    n = 0
+    try:
+        while True:
+            try:
+                n += os.write(fd, b"." * 256)
+            except BlockingIOError:
+                return n
+    finally:
+        os.close(fd)
 
 
 def test_on_a_terminal_the_run_shows_its_state(tmp_path):
@@ -145,3 +187,88 @@ def test_into_a_pipe_the_run_is_quiet(tmp_path):
     assert b"\r" not in err and b"waiting for poses" not in err and b"flying" not in err
     assert b"\x1b[" not in err
     assert out.startswith(b"run ") and b"faults: none" in out
+
+
+@pytest.mark.parametrize("how", ["full", "xoff"])
+def test_a_terminal_that_stops_reading_never_holds_the_run_up(tmp_path, how):
+    """STATUS-3: lines go out while it is read; once it flies the terminal stops
+    reading (its buffer filled and left unread, or XOFF sent as Ctrl-S does); the run
+    still ends with exit status 0, its summary printed and its log closed and whole.
+    (--no-realtime: a warning of the set-up would go to the same stopped terminal.)"""
+    pose_port, valves = free_udp().getsockname()[1], free_udp()
+    relay = Relay(pose_port)
+    relay.go.set()
+    master, slave = os.openpty()
+    name = os.ttyname(slave)
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    proc = start_flight(flight_config(tmp_path, pose_port, valves.getsockname()[1]), slave,
+                        "--no-realtime", "--log-dir", str(logs), "--json")
+    os.close(slave)
+    term = bytearray()
+    try:
+        assert read_until(master, proc, b"flying", term), term   # lines went out
+        if how == "full":
+            assert fill(name) > 0
+        else:
+            os.write(master, b"\x13")        # XOFF (^S): the terminal's output stopped
+        # nobody reads it from here on: the run must end by itself
+        try:
+            out, _ = proc.communicate(timeout=60)      # a hang guard, not a measured time
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"flightsw run never ended on a terminal that stopped reading ({how})")
+    finally:
+        relay.stop.set()
+        valves.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        os.close(master)
+    assert proc.returncode == 0
+    s = json.loads(out)
+    assert s["ended"] and s["faults"] == [] and s["cleanup_errors"] == []
+    log = read_log(s["log"])                  # closed: every record, the last block too
+    assert log.records.shape[0] == s["ticks"] > 0
+    assert s["log_dropped_records"] == 0
+
+
+def test_the_status_thread_keeps_ordinary_scheduling_while_the_loop_runs_fifo(tmp_path):
+    """STATUS-5: read per thread (sched_getscheduler of each task) while it flies with
+    the real-time set-up; the status thread is found by its name (flightsw-status)."""
+    pose_port, valves = free_udp().getsockname()[1], free_udp()
+    relay = Relay(pose_port)
+    relay.go.set()
+    master, slave = os.openpty()
+    proc = start_flight(flight_config(tmp_path, pose_port, valves.getsockname()[1]), slave,
+                        "--no-log", "--json")
+    os.close(slave)
+    term = bytearray()
+    seen = {}
+    try:
+        assert read_until(master, proc, b"flying", term), term
+        for tid in os.listdir(f"/proc/{proc.pid}/task"):
+            try:
+                with open(f"/proc/{proc.pid}/task/{tid}/comm") as f:
+                    comm = f.read().strip()
+                seen[int(tid)] = (comm, os.sched_getscheduler(int(tid)),
+                                  os.sched_getparam(int(tid)).sched_priority)
+            except (FileNotFoundError, ProcessLookupError):
+                pass                          # a thread that just ended
+        read_until(master, proc, b"\0never", term)      # read on to the run's end
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        relay.stop.set()
+        valves.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        os.close(master)
+    assert proc.returncode == 0
+    s = json.loads(out)
+    fifo = s["realtime"]["sched_fifo"]
+    if not fifo["ok"]:
+        pytest.skip(f"SCHED_FIFO refused here: {fifo['detail']}")
+    prio = int(fifo["detail"].split()[-1])             # "priority 80"
+    assert seen[proc.pid][1:] == (os.SCHED_FIFO, prio), seen     # the loop (main thread)
+    status = [v for v in seen.values() if v[0] == "flightsw-status"]
+    assert status == [("flightsw-status", os.SCHED_OTHER, 0)], seen
