@@ -61,7 +61,8 @@ threads); MEM-3 the summary counts the page faults while flying, and there are n
 to none; MEM-4 where MCL_ONFAULT is refused the set-up falls back with a warning
 naming it (where pagemap cannot be read, to MCL_CURRENT | MCL_FUTURE), and a finite
 LimitMEMLOCK too small is refused before anything is locked; MEM-5 what gets locked
-is what the process touched, small gaps included, and the stack pre-faulted first.
+is what the process touched, small gaps included, and the stack pre-faulted first;
+MEM-6 one malloc arena is asked for (mallopt(M_ARENA_MAX, 1)) with the stacks bounded.
 """
 
 from __future__ import annotations

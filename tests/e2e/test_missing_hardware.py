@@ -1,6 +1,6 @@
 """Missing hardware, as a user meets it: ``flightsw run`` and ``flightsw valves-off``
-in their own processes, the valves' device absent, not a serial port, not this user's,
-or a GPIO chip that cannot be opened. Each is one line on stderr naming the
+in their own processes, the valves' device absent, not a serial port, a directory, held
+by another process (busy), not this user's, or a GPIO chip that cannot be opened. Each is one line on stderr naming the
 configuration key, the device and the reason, and exit status 2 (it was a traceback
 and exit status 1).
 
@@ -107,6 +107,58 @@ def test_a_serial_port_this_user_may_not_open(tmp_path):
         assert line == (f"flightsw: actuator.serial.device: cannot open '{device}': "
                         f"permission denied (the dialout group, or root; README: "
                         f"Permissions)")
+    finally:
+        os.close(slave)
+        os.close(master)
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_a_serial_device_that_is_a_directory(tmp_path, command):
+    """EISDIR: the configured device a folder (a path typed one level short)."""
+    folder = tmp_path / "dev"
+    folder.mkdir()
+    code, out, err = flightsw(*COMMANDS[command](config(tmp_path, str(folder))))
+    line = one_line(err)
+    assert code == 2, err
+    assert line == (f"flightsw: actuator.serial.device: cannot open '{folder}': a "
+                    f"directory, not a serial port")
+    assert list(folder.iterdir()) == []
+
+
+def _without_sys_admin() -> None:
+    """(In the child, before exec.) Root without CAP_SYS_ADMIN (dropped from the
+    bounding set): a terminal's exclusive mode (TIOCEXCL) binds it as it binds anyone."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(24, 21, 0, 0, 0) != 0:             # PR_CAPBSET_DROP, CAP_SYS_ADMIN
+        raise OSError(ctypes.get_errno(), "PR_CAPBSET_DROP")
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_a_serial_port_another_process_holds(tmp_path, command):
+    """EBUSY: a real terminal device (a pty) held in exclusive mode (TIOCEXCL, as
+    pyserial's exclusive=True or a terminal program sets it): a further open is busy."""
+    import fcntl
+    import termios
+
+    master, slave = pty.openpty()
+    try:
+        fcntl.ioctl(slave, termios.TIOCEXCL)
+        device = os.ttyname(slave)
+        cfg = config(tmp_path, device)
+        try:
+            code, out, err = flightsw(*COMMANDS[command](cfg), preexec_fn=_without_sys_admin
+                                      if os.geteuid() == 0 else None)
+        except subprocess.SubprocessError as exc:
+            pytest.skip(f"cannot drop CAP_SYS_ADMIN here: {exc}")
+        line = one_line(err)
+        assert code == 2, err
+        assert line == (f"flightsw: actuator.serial.device: cannot open '{device}': busy "
+                        f"(another process has it open)")
+        os.set_blocking(master, False)
+        with pytest.raises(BlockingIOError):
+            os.read(master, 100)                     # nothing was written to it
     finally:
         os.close(slave)
         os.close(master)

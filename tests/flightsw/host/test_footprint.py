@@ -1,4 +1,4 @@
-"""MEM-1..5: the memory the real-time set-up locks (flightsw.host.rtsetup).
+"""MEM-1..6: the memory the real-time set-up locks (flightsw.host.rtsetup).
 
 The first tests fly ``flightsw run`` (poses and valves on loopback, the Bench of
 tests/e2e/daemon_kit.py) and ``flightsw bench --loop`` as processes, with the
@@ -241,6 +241,7 @@ class FakeLibc:
         self.mlockall_calls = []
         self.mlock_calls = []
         self.mlock2_calls = []
+        self.mallopt_calls = []
 
     def mlockall(self, flags):
         self.mlockall_calls.append(flags)
@@ -259,6 +260,10 @@ class FakeLibc:
 
     def prctl(self, *args):
         return 0
+
+    def mallopt(self, param, value):
+        self.mallopt_calls.append((param, value))
+        return 1
 
 
 LOOP = SimpleNamespace(lock_memory=True, priority=0, cpu=-1)
@@ -333,6 +338,18 @@ def test_a_lock_limit_too_small_is_refused_before_anything_is_locked(fake_libc,
     assert "LimitMEMLOCK 1 MiB" in steps["mlockall"].detail
     assert any(w.startswith("mlockall: not permitted") for w in warnings)
     assert "stack_prefault" not in steps
+
+
+@pytest.mark.skipif(not (sys.platform.startswith("linux") and os.confstr("CS_GNU_LIBC_VERSION")),
+                    reason="glibc's mallopt")
+def test_one_malloc_arena_is_asked_for_before_the_threads(fake_libc):
+    """MEM-6: prepare_threads asks glibc for one arena, mallopt(M_ARENA_MAX = -8, 1),
+    once, and bounds the stacks of threads started after it."""
+    libc = fake_libc(onfault=True)
+    steps = {s.name: s for s in rtsetup.prepare_threads(LOOP)}
+    assert libc.mallopt_calls == [(-8, 1)]
+    assert steps["malloc_arenas"].ok and steps["malloc_arenas"].detail == "1 (M_ARENA_MAX)"
+    assert steps["thread_stack"].ok and rtsetup.thread_stack_size() == THREAD_STACK_BYTES
 
 
 def test_the_touched_ranges_are_the_pages_written_and_small_gaps():
