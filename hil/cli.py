@@ -26,8 +26,7 @@ import json
 import sys
 from pathlib import Path
 
-from flightsw import __version__
-from flightsw.clitools import Parser, UsageError, error, usage_error
+from flightsw.clitools import Parser, UsageError, Version, error, usage_error
 from flightsw.config import ConfigError, load_config
 
 from hil.study import figures
@@ -41,7 +40,7 @@ __all__ = ["main"]
 
 def _parser() -> argparse.ArgumentParser:
     p = Parser(prog="hil", description="Simulated plant for the flight software.")
-    p.add_argument("--version", action="version", version=f"hil (flightsw) {__version__}")
+    p.add_argument("--version", action=Version, version="hil (flightsw) {}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     t = sub.add_parser("thesis", help="the eight simulations of chapter 4, beside the thesis' figures")

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flightsw import __version__
+import flightsw
 from flightsw.config import FlightConfig, dumps
 from flightsw.io import Columns, export
 from flightsw.tick import RecordLayout, si_unit
@@ -117,7 +117,7 @@ def series_columns(res: RunResult, cfg: FlightConfig) -> "Columns":
     names = csv_columns(res)
     keep = [i for i, n in enumerate(res.names) if n != "t"]
     data = np.column_stack([res.t, res.true, res.force, res.error_m, res.record[:, keep]])
-    meta = {"source": "hil", "release": __version__, "scenario": res.scenario.name,
+    meta = {"source": "hil", "release": flightsw.__version__, "scenario": res.scenario.name,
             "controller": res.controller, "dt_s": res.dt, "summary": summary(res)}
     return Columns.from_matrix(names, data, [si_unit(units[n], g) for n in names],
                                dumps(cfg), meta)
