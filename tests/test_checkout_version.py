@@ -123,7 +123,7 @@ def test_without_git_or_setuptools_scm_it_is_the_installed_version(clone, tmp_pa
 
 
 def test_the_version_is_asked_for_only_when_used(clone, tmp_path):
-    """Importing flightsw, its CLI, io, ground.s and hil.s CLIs asks nothing of git; the first
+    """Importing flightsw, its CLI, io, ground's and hil's CLIs ask nothing of git; the first
     use of __version__ does, once."""
     code = ("import sys, flightsw, flightsw.cli, flightsw.io, ground.cli, hil.cli\n"
             "print('setuptools_scm' in sys.modules, '__version__' in vars(flightsw))\n"
