@@ -10,22 +10,14 @@ from pathlib import Path
 
 import pytest
 
+from flightsw.service.install import unit_settings
+
 UNITS = Path(__file__).resolve().parents[1] / "systemd"
 
 
 def directives(name: str) -> dict[str, list[str]]:
-    out: dict[str, list[str]] = {}
-    section = None
-    for line in (UNITS / name).read_text().splitlines():
-        line = line.strip()
-        if not line or line.startswith(("#", ";")):
-            continue
-        if line.startswith("["):
-            section = line.strip("[]")
-            continue
-        key, _, value = line.partition("=")
-        out.setdefault(f"{section}.{key}", []).append(value)
-    return out
+    """``{"Section.Key": [values]}`` of a checked-in unit (install-service's own reader)."""
+    return unit_settings((UNITS / name).read_text())
 
 
 def one(d, key):
