@@ -309,8 +309,11 @@ def test_hil_bench_ground(wheels, tmp_path):
     assert 0 < d["selftest_s"]["median"] < d["daemon_s"]["median"]
     assert [x["rate_hz"] for x in r["live"]] == [50.0, 500.0]
     for x, per_s in zip(r["live"], (50, 500)):
-        # a 3 s run: about 3 s of frames were sent, and the ground counted what it got
-        assert 2.5 * per_s < x["sent"] <= 3 * per_s + 1
+        # a 3 s run: about 3 s of frames were sent, and the ground counted what it got.
+        # Frames go out in ARMED too, and the simulator starts at the flight's first
+        # air-bearing-on frame, so the first pose comes a few ticks into ARMED (seen:
+        # 3 at 500 Hz): up to 50 ms of them allowed
+        assert 2.5 * per_s < x["sent"] <= 3.05 * per_s + 1
         assert x["received"] + x["lost"] == x["sent"]
         assert x["received"] > 0.9 * x["sent"]
     runs = sorted((tmp_path / "st" / "station" / "runs").iterdir())
