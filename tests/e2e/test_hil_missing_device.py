@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 
 import pytest
+from daemon_kit import free_udp_port  # tests/e2e: the one free-port helper
 
 REASONS = {
     "absent": "no such device (is the PWM board plugged in? ls /dev/ttyUSB* /dev/ttyACM*)",
@@ -29,14 +29,6 @@ def device(tmp_path, kind: str) -> str:
     elif kind == "plain file":
         path.write_bytes(b"")
     return str(path)
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def command(name: str, dev: str, out) -> list[str]:

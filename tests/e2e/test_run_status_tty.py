@@ -21,7 +21,6 @@ import json
 import math
 import os
 import re
-import select
 import socket
 import subprocess
 import sys
@@ -29,6 +28,8 @@ import threading
 import time
 
 import pytest
+
+from pty_kit import NEVER, read_until
 
 from flightsw.config import default_config_text
 from flightsw.io import read_log
@@ -84,23 +85,6 @@ def start_flight(cfg, stderr, *more):
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=stderr)
 
 
-def read_until(master: int, proc, want: bytes, term: bytearray) -> bool:
-    """Read the terminal into ``term`` until ``want`` is in it (True) or the run ends."""
-    while want not in term:
-        ready, _, _ = select.select([master], [], [], 1.0)
-        if ready:
-            try:
-                chunk = os.read(master, 65536)
-            except OSError:
-                return False
-            if not chunk:
-                return False
-            term += chunk
-        elif proc.poll() is not None:
-            return False
-    return True
-
-
 def fill(slave_name: str) -> int:
     """Write into the terminal through a non-blocking description of our own until it
     takes nothing more (nobody reads it); the bytes it took."""
@@ -126,21 +110,10 @@ def test_on_a_terminal_the_run_shows_its_state(tmp_path):
     os.close(slave)
     term = bytearray()
     try:
-        while True:
-            ready, _, _ = select.select([master], [], [], 1.0)
-            if ready:
-                try:
-                    chunk = os.read(master, 65536)
-                except OSError:            # EIO: the run has closed its end
-                    break
-                if not chunk:
-                    break
-                term += chunk
-                # the poses come once the run says it waits for them
-                if b"waiting for poses on 127.0.0.1:%d" % pose_port in term:
-                    relay.go.set()
-            elif proc.poll() is not None:
-                break
+        # the poses come once the run says it waits for them; then read to its end
+        if read_until(master, proc, b"waiting for poses on 127.0.0.1:%d" % pose_port, term):
+            relay.go.set()
+        read_until(master, proc, NEVER, term)
         summary = proc.stdout.read().decode()
         assert proc.wait(timeout=60) == 0, (summary, term)
     finally:
@@ -254,7 +227,7 @@ def test_the_status_thread_keeps_ordinary_scheduling_while_the_loop_runs_fifo(tm
                                   os.sched_getparam(int(tid)).sched_priority)
             except (FileNotFoundError, ProcessLookupError):
                 pass                          # a thread that just ended
-        read_until(master, proc, b"\0never", term)      # read on to the run's end
+        read_until(master, proc, NEVER, term)      # read on to the run's end
         out, _ = proc.communicate(timeout=60)
     finally:
         relay.stop.set()

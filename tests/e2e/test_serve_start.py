@@ -25,16 +25,9 @@ from flightsw.wire import FrameWriter
 from hil.model.scenario import builtin_scenarios
 from hil.wire.board import Board
 from hil.wire.serve import Shim
+from daemon_kit import free_udp_port  # tests/e2e: the one free-port helper
 
 N = 8     # the shipped configuration's nozzles
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def valves_off_into(board: Board, tmp_path) -> None:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import re
 import shlex
-import socket
 import subprocess
 import sys
 import time
@@ -28,6 +27,7 @@ from pathlib import Path
 import pytest
 
 from hil.bench.station import readline_within
+from daemon_kit import free_udp_port  # tests/e2e: the one free-port helper
 
 README = Path(__file__).resolve().parents[2] / "README.md"
 FLIGHT_S = 5.0
@@ -40,14 +40,6 @@ def recipe() -> tuple[list[str], list[str]]:
     serve, flight = text[at:].splitlines()[:2]
     assert flight.startswith("flightsw run "), flight
     return shlex.split(serve), shlex.split(flight)
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def udp_bound(port: int) -> bool:

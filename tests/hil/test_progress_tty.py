@@ -10,11 +10,12 @@ count. (Before, no command drew a bar.)
 from __future__ import annotations
 
 import os
-import select
 import subprocess
 import sys
 
 import pytest
+
+from pty_kit import NEVER, read_until
 
 from flightsw.config import default_config_text
 
@@ -30,18 +31,7 @@ def run_on_pty(args, cwd) -> tuple[int, bytes, bytes]:
     os.close(slave)
     term = bytearray()
     try:
-        while True:
-            ready, _, _ = select.select([master], [], [], 1.0)
-            if ready:
-                try:
-                    chunk = os.read(master, 65536)
-                except OSError:          # EIO: every writer of the slave has closed it
-                    break
-                if not chunk:
-                    break
-                term += chunk
-            elif proc.poll() is not None:
-                break
+        read_until(master, proc, NEVER, term)          # to the end of the run
         out = proc.stdout.read()
         return proc.wait(timeout=600), out, bytes(term)
     finally:
