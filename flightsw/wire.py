@@ -23,6 +23,8 @@ compared byte by byte below, and CRC-16 is computed on two 8-bit halves.
 from __future__ import annotations
 
 import binascii
+import hashlib
+import hmac
 import math
 import struct
 import sys
@@ -37,7 +39,10 @@ __all__ = [
     "CheckedReader", "decode_checked", "crc16", "Crc16", "FrameWriter", "ValveFrame",
     "LIVE_VERSION", "LIVE_FIELDS", "LIVE_MAX_VALVES", "F32_MAX", "LiveFrame", "decode_live",
     "LOG_MAGIC", "LOG_VERSION", "BLOCK_MAGIC", "BLOCK_HEADER", "END_MAGIC", "END_RECORD",
-    "LOG_MAX_BLOCK_RECORDS", "RELEASE_ENV",
+    "LOG_MAX_BLOCK_RECORDS", "RELEASE_ENV", "POSE_FLAG_TRACKED", "POSE_FLAG_SIGNED",
+    "POSE_SIGNED_SIZE", "POSE_TAG_SIZE", "POSE_SIGNED_PART", "pose_key", "pose_tag",
+    "sign_pose", "SPOT_MOCAP_PORT", "SPOT_MOCAP_VALUES", "SPOT_MOCAP_SIZE", "SPOT_MOCAP_REQUEST_MAX",
+    "pack_spot_mocap", "unpack_spot_mocap",
 ]
 
 if sys.byteorder != "little":  # pragma: no cover - every Pi and PC we target is LE
@@ -99,11 +104,61 @@ def pack_pose(body: int, seq: int, time: float, x: float, y: float, theta: float
     return out
 
 
+# ----------------------------------------------------------------------------------
+# Signed pose packet (72 bytes): a pose packet v1 with flag bit 1 set, then
+#
+#   56  8    u64     counter: increasing with every packet of the key (the relay uses
+#                    microseconds since the epoch, at least the last + 1, so that it
+#                    keeps increasing across restarts, as MAVLink 2's signing timestamp)
+#   64  8    u8[8]   tag: HMAC-SHA256(pose key, bytes 0..63), its first 8 bytes
+#
+# The pose key is derived from the platform's link key (the 32-byte key of the
+# command link, ``ground keygen``): HMAC-SHA256(link key, POSE_KEY_LABEL). So one key
+# file per platform serves both, and a pose key seen on the wire does not reveal the
+# link key.
+
+POSE_FLAG_SIGNED = 0x02
+POSE_SIGNED_SIZE = 72
+POSE_SIGNED_PART = 64          # the bytes the tag covers
+POSE_TAG_SIZE = 8
+POSE_KEY_LABEL = b"flightsw pose signing v1"
+_COUNTER = struct.Struct("<Q")
+
+
+def pose_key(link_key: bytes) -> bytes:
+    """The 32-byte pose-signing key of a platform, from its 32-byte link key."""
+    if len(link_key) != 32:
+        raise ValueError(f"pose_key: expected a 32-byte link key, got {len(link_key)} bytes")
+    return hmac.new(link_key, POSE_KEY_LABEL, hashlib.sha256).digest()
+
+
+def pose_tag(key: bytes, signed_part) -> bytes:
+    """The 8-byte tag of the first POSE_SIGNED_PART bytes of a signed packet."""
+    return hmac.new(key, bytes(signed_part[:POSE_SIGNED_PART]), hashlib.sha256).digest()[
+        :POSE_TAG_SIZE]
+
+
+def sign_pose(packet, key: bytes, counter: int) -> bytes:
+    """A signed pose packet (POSE_SIGNED_SIZE bytes) from a pose packet v1 (POSE_SIZE
+    bytes; its signed flag is set here), the pose key and the counter (0 < counter
+    < 2**64). Off the 500 Hz path of the platform: the relay and the simulator sign."""
+    if len(packet) != POSE_SIZE:
+        raise ValueError(f"sign_pose: expected a {POSE_SIZE}-byte pose packet, "
+                         f"got {len(packet)} bytes")
+    if not 0 < counter < 1 << 64:
+        raise ValueError(f"sign_pose: counter: expected 1 .. 2**64 - 1, got {counter}")
+    body = bytearray(packet)
+    body[5] |= POSE_FLAG_SIGNED
+    body += _COUNTER.pack(counter)
+    return bytes(body) + pose_tag(key, body)
+
+
 def unpack_pose(data: bytes) -> PoseFields | None:
-    """Decode a pose packet, or None if its size or magic is wrong (off the hot path)."""
-    if len(data) != POSE_SIZE or data[:4] != POSE_MAGIC:
+    """Decode a pose packet, signed or not (the tag is not checked here), or None if
+    its size or magic is wrong (off the hot path)."""
+    if len(data) not in (POSE_SIZE, POSE_SIGNED_SIZE) or data[:4] != POSE_MAGIC:
         return None
-    _, ver, flags, body, seq, _, t, x, y, th, q = _POSE.unpack(data)
+    _, ver, flags, body, seq, _, t, x, y, th, q = _POSE.unpack_from(data)
     return PoseFields(ver, flags, body, seq, t, x, y, th, q)
 
 
@@ -176,6 +231,39 @@ class Crc16:
 #   6+4n     4    f32      air bearing: >= 0.5 on
 #   10+4n    2    u16      CRC-16/CCITT-FALSE of bytes 2 .. 10+4n-1, little-endian
 # Size 12 + 4n (44 bytes for eight valves).
+
+# ----------------------------------------------------------------------------------
+# SPOT's motion-capture server (Carleton's SPOT lab; ground PC -> platform, UDP): the
+# client sends any datagram (a request, at most SPOT_MOCAP_REQUEST_MAX bytes) to the
+# server's port (2000), the server answers with 13 little-endian float64:
+#
+#   0 time (s), 1..3 red x, y (m), attitude (rad), 4..6 black x, y, attitude,
+#   7..12 the arm's joint positions (rad)
+#
+# A body the server does not see is sent as it was last seen (SPOT has no flag): the
+# relay takes a repeated time as "no new frame".
+
+SPOT_MOCAP_PORT = 2000
+SPOT_MOCAP_VALUES = 13
+SPOT_MOCAP_SIZE = 8 * SPOT_MOCAP_VALUES
+SPOT_MOCAP_REQUEST_MAX = 64
+_SPOT_MOCAP = struct.Struct("<13d")
+
+
+def pack_spot_mocap(values) -> bytes:
+    """The server's answer from 13 floats (see above)."""
+    if len(values) != SPOT_MOCAP_VALUES:
+        raise ValueError(f"pack_spot_mocap: expected {SPOT_MOCAP_VALUES} values, "
+                         f"got {len(values)}")
+    return _SPOT_MOCAP.pack(*values)
+
+
+def unpack_spot_mocap(data) -> tuple | None:
+    """The 13 floats of an answer, or None if it is not SPOT_MOCAP_SIZE bytes."""
+    if len(data) != SPOT_MOCAP_SIZE:
+        return None
+    return _SPOT_MOCAP.unpack(data)
+
 
 SPOT_SYNC = 0xAA
 SPOT_FRAME_SIZE = 37
