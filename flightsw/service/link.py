@@ -63,9 +63,11 @@ import hmac
 import reprlib
 import secrets
 import struct
-from pathlib import Path
+import time
 
 import msgpack
+
+from flightsw.keyfile import new_key, read_key
 
 __all__ = ["LinkError", "Link", "read_key", "new_key", "MAX_FRAME", "AUTH_MAX_FRAME",
            "VERSION", "server_handshake", "client_handshake"]
@@ -84,32 +86,8 @@ class LinkError(Exception):
     """The peer broke the protocol; the connection must be closed."""
 
 
-def new_key() -> bytes:
-    return secrets.token_bytes(32)
-
-
-def read_key(path: str | Path) -> bytes:
-    """A key file: 64 hex digits (``ground keygen``), whitespace ignored. Like ssh with
-    a private key, a file that others than its owner can read or write is refused:
-    whoever can read the key can command the platform."""
-    path = Path(path)
-    try:
-        mode = path.stat().st_mode & 0o777
-        text = path.read_text(encoding="ascii").strip()
-    except OSError as exc:
-        raise ValueError(f"{path}: expected a readable key file, got: {exc.strerror}") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"{path}: expected a key of 64 hex digits, got binary data") from None
-    if mode & 0o077:
-        raise ValueError(f"{path}: expected mode 0600 or stricter (the key readable by its "
-                         f"owner only), got {mode:04o}; chmod 600 {path}")
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        raise ValueError(f"{path}: expected a key of 64 hex digits, got something else") from None
-    if len(key) != 32:
-        raise ValueError(f"{path}: expected a key of 64 hex digits, got {len(text)} characters")
-    return key
+# The key file is read below the layers (the pose input reads the same file):
+# flightsw.keyfile. Re-exported here, where the link's users have always found it.
 
 
 def _mac(key: bytes, *parts: bytes) -> bytes:
@@ -130,6 +108,10 @@ class Link:
         self._in_seq = 2 if side == "ground" else 1
         self.max_frame = max_frame
         self.peer = writer.get_extra_info("peername")
+        # time.time() when the last frame recv() returned had been read whole (s): the
+        # receive timestamp of the clock exchange (flightsw.service.daemon cmd_clock,
+        # ground.link), taken before its tag is checked and its body decoded
+        self.rx_unix = 0.0
 
     async def send(self, payload: dict) -> None:
         body = msgpack.packb(payload, use_bin_type=True)
@@ -140,6 +122,7 @@ class Link:
 
     async def recv(self) -> dict:
         frame = await read_frame(self.reader, self.max_frame)
+        self.rx_unix = time.time()
         seq, body, tag = frame[:8], frame[8:-TAG], frame[-TAG:]
         if not hmac.compare_digest(tag, _mac(self._key, self._in_dir, seq, body)):
             raise LinkError("bad tag (wrong key, or the frame was altered)")
