@@ -44,7 +44,7 @@ import time
 from pathlib import Path
 
 from flightsw.io.actuators import make_actuator
-from flightsw.io.clock import LockstepClock, MonotonicClock
+from flightsw.io.clock import LockstepClock, MonotonicClock, capture_offset_from_env
 from flightsw.config import FlightConfig
 from flightsw.wire import RELEASE_ENV
 from flightsw.tick.pipeline import Pipeline
@@ -123,7 +123,11 @@ class Flight:
                                            source=self.poses)
                 self.poses.set_capture_clock(self.clock.capture_time)
             else:
-                self.clock = clock if clock is not None else MonotonicClock()
+                # the capture clock carries the injected offset (FLIGHTSW_CAPTURE_CLOCK_
+                # OFFSET_S, as the daemon's clock answers do): pose.max_age_s judges
+                # capture times on the clock the ground measured
+                self.clock = clock if clock is not None else MonotonicClock(
+                    capture_offset_from_env())
                 self.poses = poses if poses is not None else UdpPoseSource(
                     cfg.pose, self.clock.capture_time, limits=cfg.pose_limits)
             layout = RecordLayout(len(cfg.thrusters.nozzle))

@@ -1,7 +1,8 @@
 """I/O: the ports of the tick made real, and the bytes on disk.
 
 - :mod:`.clock`: the clocks (monotonic for real time, virtual and lockstep for the
-  simulator), behind the tick's ``Clock`` port.
+  simulator), behind the tick's ``Clock`` port; ``capture_offset_from_env``: the
+  capture clock's injected offset (``FLIGHTSW_CAPTURE_CLOCK_OFFSET_S``).
 - :mod:`.posein`: motion-capture poses over UDP (kernel-filtered, bounded, counted).
 - :mod:`.actuators`: the valves: GPIO PWM through rpi-lgpio, a PWM board over serial
   (pyserial), or UDP frames to the simulator; ``serial_open_reason``: why a serial
@@ -16,7 +17,8 @@ docs/interfaces.md). Nothing here imports :mod:`flightsw.host` or
 :mod:`flightsw.service` (import-linter).
 """
 
-from flightsw.io.clock import ClockError, LockstepClock, MonotonicClock, VirtualClock
+from flightsw.io.clock import (CAPTURE_OFFSET_ENV, ClockError, LockstepClock, MonotonicClock,
+                               VirtualClock, capture_offset_from_env)
 from flightsw.io.telemetry import (LiveStream, LogData, LogError, LogFormatError, LogWriter,
                                    Telemetry, read_log, read_log_bytes)
 from flightsw.io.logexport import (EXPORT_FORMATS, Columns, Exported, ExportError, export,
@@ -26,4 +28,5 @@ from flightsw.io.actuators.serial_board import serial_open_reason
 __all__ = ["MonotonicClock", "VirtualClock", "LockstepClock", "ClockError", "LiveStream",
            "LogWriter", "LogError", "LogData", "LogFormatError", "Telemetry", "read_log",
            "read_log_bytes", "EXPORT_FORMATS", "Columns", "Exported", "ExportError", "export",
-           "export_path", "log_columns", "require_extra", "serial_open_reason"]
+           "export_path", "log_columns", "require_extra", "serial_open_reason",
+           "CAPTURE_OFFSET_ENV", "capture_offset_from_env"]

@@ -10,15 +10,51 @@ A clock has
   synchronised by NTP/PTP; the simulated time in lockstep).
 
 None of them allocates.
+
+**The capture clock's injected offset.** ``FLIGHTSW_CAPTURE_CLOCK_OFFSET_S`` (float
+seconds, default 0) is added to the platform's capture clock wherever the platform
+reads it: :class:`MonotonicClock` as ``flightsw run`` makes it, and the platform
+daemon's ``clock`` answers (flightsw.service.daemon), which the ground measures its
+offset against (ground.clocksync). It stands in for a platform clock that is not the
+ground's (no NTP), so that the ground's measurement and ``pose.max_age_s`` can be
+tested against a known truth; :func:`capture_offset_from_env` reads and checks it.
 """
 
 from __future__ import annotations
 
+import math
+import os
 import time
 
+from flightsw.schema import ConfigError
 from flightsw.tick.ports import ClockBase
 
-__all__ = ["MonotonicClock", "VirtualClock", "ClockError", "LockstepClock"]
+__all__ = ["MonotonicClock", "VirtualClock", "ClockError", "LockstepClock",
+           "CAPTURE_OFFSET_ENV", "capture_offset_from_env"]
+
+CAPTURE_OFFSET_ENV = "FLIGHTSW_CAPTURE_CLOCK_OFFSET_S"
+_CAPTURE_OFFSET_MAX_S = 1e9     # about 32 years either way: any real clock's error
+
+
+def capture_offset_from_env(environ=None) -> float:
+    """The capture clock's injected offset, s: ``FLIGHTSW_CAPTURE_CLOCK_OFFSET_S`` of
+    ``environ`` (default ``os.environ``); 0.0 when unset or empty. ConfigError (one line
+    naming the variable, what it takes and what it holds) for anything but a finite
+    number of seconds within +-1e9."""
+    env = os.environ if environ is None else environ
+    raw = env.get(CAPTURE_OFFSET_ENV, "")
+    if not raw.strip():
+        return 0.0
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and abs(value) <= _CAPTURE_OFFSET_MAX_S):
+        shown = raw if len(raw) <= 40 else raw[:37] + "..."
+        raise ConfigError(f"{CAPTURE_OFFSET_ENV}: expected seconds, a finite number within "
+                          f"+-{_CAPTURE_OFFSET_MAX_S:g}, got {shown!r}")
+    return value
+
 
 _MAX_DROPS = 1024      # repeated (earlier) poses a lockstep wait takes off at most
 
@@ -34,20 +70,31 @@ class MonotonicClock(ClockBase):
     clock_nanosleep on CLOCK_MONOTONIC against an absolute deadline it computes at
     the call, so wake-ups do not drift, and the loop recomputes every wait from its
     own absolute deadlines.
+
+    ``capture_offset_s``: added to every ``capture_time()`` (s; the injected offset of
+    the module's docstring, :func:`capture_offset_from_env` for ``flightsw run``).
     """
 
-    def __init__(self):
+    def __init__(self, capture_offset_s: float = 0.0):
         # The clock functions themselves, bound per instance (one call less a tick);
         # the methods below are what the class says it has (the Clock port).
         self.now = time.monotonic
-        self.capture_time = time.time
+        self.capture_offset_s = float(capture_offset_s)
+        if self.capture_offset_s == 0.0:
+            self.capture_time = time.time
+        else:
+            # a closure of locals: one addition more, and only the floats time.time()
+            # makes anyway (freed at once: nothing kept per call)
+            def capture_time(_time=time.time, _offset=self.capture_offset_s) -> float:
+                return _time() + _offset
+            self.capture_time = capture_time
         self._sleep = time.sleep
 
     def now(self) -> float:
         return time.monotonic()
 
     def capture_time(self) -> float:
-        return time.time()
+        return time.time() + self.capture_offset_s
 
     def sleep_until(self, deadline: float) -> None:
         remaining = deadline - self.now()
@@ -111,7 +158,7 @@ class LockstepClock(ClockBase):
         self._sock.settimeout(wall_timeout_s)
         self._peek_flags = _socket.MSG_PEEK
         self._timeout = _socket.timeout
-        self._buf = bytearray(64)
+        self._buf = bytearray(80)      # a pose packet, signed (72 bytes) or not (56)
         self._time = memoryview(self._buf)[16:24].cast("d")
         self._t = -period_s
         self._jump = jump_s
@@ -132,17 +179,17 @@ class LockstepClock(ClockBase):
         drops = 0
         while True:
             try:
-                n = sock.recv_into(self._buf, 64, self._peek_flags)
+                n = sock.recv_into(self._buf, 80, self._peek_flags)
             except self._timeout:
                 self.stalls += 1
                 self._t = deadline + self._jump
                 return
-            if n == 56:
+            if n == 56 or n == 72:              # (its tag is the pose source's to check)
                 t = self._time[0]
                 if not t - t == 0.0:           # NaN or infinite: no time at all (the
                     t = deadline               # pose source refuses the packet itself)
                 if t < deadline - 1e-9 and drops < _MAX_DROPS:   # an earlier time: a
-                    sock.recv_into(self._buf, 64)                 # repeat, drop it
+                    sock.recv_into(self._buf, 80)                 # repeat, drop it
                     self.dropped += 1
                     drops += 1
                     continue

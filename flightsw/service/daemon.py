@@ -11,6 +11,8 @@ frames, the platform's name bound into the hand-shake) and answers commands:
     run_start               a run: its configuration travels with the command and is
                             validated before anything moves
     abort                   the running run goes SAFE, whatever state it is in
+    clock                   the platform's capture clock, for the ground's offset
+                            measurement (cmd_clock: t1 at receipt, t2 at the answer)
     run_info                how a run ended (exit code, summary), or that it runs
     logs | log_info | log_read | log_delete    onboard logs, by run id
 
@@ -105,6 +107,7 @@ from pathlib import Path
 
 from flightsw import __version__
 from flightsw.config import RUN_DURATION_MAX_S, load_config_text, parse_allow
+from flightsw.io import capture_offset_from_env
 from flightsw.schema import (ConfigError, build, choice, flag, integer, number, read_toml,
                              section, text, texts)
 from flightsw.service.link import MAX_FRAME, LinkError, read_key, server_handshake
@@ -238,6 +241,10 @@ _WHEEL_NAME = re.compile(r"[A-Za-z0-9_.+!-]{1,200}\.whl")
 # command -> {field: (required, check, what it must be)}
 REQUESTS: dict[str, dict[str, tuple]] = {
     "status": {}, "ping": {}, "releases": {}, "rollback": {}, "abort": {}, "logs": {},
+    # t0: the ground's send time (s, its clock), echoed so that an answer names its
+    # request; optional
+    "clock": {"t0": (False, lambda v: (_is_int(v) or isinstance(v, float)) and math.isfinite(v),
+                     "seconds, a finite number")},
     "deploy_begin": {
         "name": (True, lambda v: isinstance(v, str) and _WHEEL_NAME.fullmatch(v) is not None,
                  "a wheel file name"),
@@ -412,6 +419,9 @@ class PlatformDaemon:
             self.key = read_key(d.key_file)
         except ValueError as exc:
             raise ConfigError(f"daemon.key_file: {exc}") from None
+        # the capture clock's injected offset (s), added to every clock answer; the
+        # runs inherit the variable (flightsw.io.clock)
+        self.capture_offset_s = capture_offset_from_env()
         self.root = Path(d.root)
         self.runs_dir = self.root / "runs"
         self.uploads = self.root / "uploads"
@@ -683,7 +693,7 @@ class PlatformDaemon:
                     log.info("closing %s: idle for %g s", peer, self.cfg.idle_timeout_s)
                     return
                 self._last_request = time.monotonic()
-                resp = await self._answer(req)
+                resp = await self._answer(req, received=link.rx_unix)
                 if _ANY_ID(req.get("id")):
                     resp["id"] = req["id"]
                 await self._send(link, resp)
@@ -716,8 +726,11 @@ class PlatformDaemon:
             small["id"] = resp["id"]
         await link.send(small)
 
-    async def _answer(self, req: dict) -> dict:
-        """The answer to one request; never raises."""
+    async def _answer(self, req: dict, received: float | None = None) -> dict:
+        """The answer to one request; never raises. ``received``: time.time() when its
+        frame had been read (Link.rx_unix; now if None), the clock answer's t1."""
+        if received is None:
+            received = time.time()
         try:
             cmd, fields = check_request(req)
         except LookupError:
@@ -727,7 +740,10 @@ class PlatformDaemon:
             self.bad_requests += 1
             return {"ok": False, "error": str(exc), "code": exc.code}
         try:
-            resp = await getattr(self, f"cmd_{cmd}")(fields)
+            if cmd == "clock":            # (the one command that needs the receipt time)
+                resp = self.cmd_clock(fields, received)
+            else:
+                resp = await getattr(self, f"cmd_{cmd}")(fields)
         except (ConfigError, ReleaseError, ValueError, OSError) as exc:
             resp = {"ok": False, "error": str(exc)}
             if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
@@ -747,6 +763,29 @@ class PlatformDaemon:
     async def cmd_ping(self, req) -> dict:
         return {"platform": self.cfg.name}
 
+    def cmd_clock(self, req, received: float) -> dict:
+        """One sample of the four-timestamp exchange (NTP's; ground.clocksync does the
+        arithmetic): ``t1`` the request's receipt and ``t2`` this answer, both on the
+        platform's capture clock (time.time() + FLIGHTSW_CAPTURE_CLOCK_OFFSET_S: the clock
+        the pose packets' capture times are judged against), s; ``t0`` echoed.
+
+        Synchronous, two clock reads and a dict: it never waits on anything, so it
+        answers at once whatever else the daemon does (a command in a thread runs
+        beside it). Accuracy: t1 is taken when the event loop has read the whole frame
+        (Link.rx_unix), so the loop's wake-up after the bytes arrived (tens of us on a
+        quiet Pi, more while it is busy) counts as inbound delay; t2 is taken before
+        the answer is packed, tagged (HMAC-SHA256) and written (about 20 us), which
+        counts as outbound delay. Each side's own pack/tag/write mirrors the other's,
+        so most of it cancels; what does not (a loop busy on one side only) is at
+        most half the round trip, the bound the ground reports, and the ground keeps
+        the sample of the shortest round trip."""
+        off = self.capture_offset_s
+        resp = {"t1": received + off}
+        if "t0" in req:
+            resp["t0"] = req["t0"]
+        resp["t2"] = time.time() + off
+        return resp
+
     async def cmd_status(self, req) -> dict:
         run = None
         if self.run is not None:
@@ -755,9 +794,14 @@ class PlatformDaemon:
                    "request": r.request, "ready": r.ready_at is not None,
                    "loop_ended": r.ended_at is not None,
                    "abort": r.abort_at is not None, "escalation": list(r.escalation)}
+        h = health(self.root)
+        # the platform's time as its capture clock tells it (the injected offset
+        # included: what `ground status` compares with its own), and that offset
+        h["time_unix"] += self.capture_offset_s
+        h["capture_offset_injected_s"] = self.capture_offset_s
         return {"platform": self.cfg.name, "release": self.releases.current(),
                 "daemon_version": __version__, "state": "running" if run else "idle",
-                "run": run, "last_run": self.last_run, "health": health(self.root),
+                "run": run, "last_run": self.last_run, "health": h,
                 "rejected_connections": self.rejected,
                 "refused_connections": self.refused_busy,
                 "bad_requests": self.bad_requests, "internal_errors": self.internal_errors,

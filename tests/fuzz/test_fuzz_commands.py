@@ -68,6 +68,7 @@ import random
 import re
 import shutil
 import signal
+import time
 import tomllib
 from pathlib import Path
 
@@ -454,6 +455,9 @@ def valid(cmd: str, rng: random.Random, bench: Bench, deep: bool = False) -> tup
                      ("token", lambda: rng.choice([0, 1, 2 ** 32 - 1]))):
             if rng.random() < 0.4:
                 req[k] = v()
+    elif cmd == "clock":
+        if rng.random() < 0.8:
+            req["t0"] = rng.choice([time.time(), 0, -1.5, 1e300, 2 ** 63 - 1])
     elif cmd in ("run_info", "log_info", "log_delete", "log_read"):
         req["run"] = run_name(rng, bench)
         if cmd == "log_read":
@@ -522,6 +526,7 @@ _MIB = 1 << 20
 # taken from REQUESTS): a weakened check_request is caught here, not only by its effects
 FIELDS = {
     "status": {}, "ping": {}, "releases": {}, "rollback": {}, "abort": {}, "logs": {},
+    "clock": {"t0": (False, lambda v: type(v) in (int, float) and math.isfinite(v))},
     "deploy_begin": {
         "name": (True, lambda v: type(v) is str and re.fullmatch(r"[A-Za-z0-9_.+!-]{1,200}"
                                                                  r"\.whl", v)),
@@ -677,6 +682,12 @@ class Case:
 
     async def after_ping(self, f, resp, note, **_):
         assert resp == {"ok": True, "platform": "red"}
+
+    async def after_clock(self, f, resp, note, **_):
+        # the receipt and the answer on the capture clock (no offset injected here)
+        assert resp["ok"] is True and set(resp) == {"ok", "t1", "t2"} | set(f), resp
+        assert type(resp["t1"]) is float and resp["t1"] <= resp["t2"] <= time.time()
+        assert resp.get("t0") == f.get("t0")
 
     async def after_status(self, f, resp, note, **_):
         d = self.b.daemon
