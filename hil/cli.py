@@ -123,13 +123,37 @@ def _parser() -> argparse.ArgumentParser:
 
     sv = sub.add_parser("serve", help="the simulated plant for a flight process elsewhere")
     wire_options(sv, bench=False)
-    sv.add_argument("--platform", required=True, metavar="HOST:PORT",
-                    help="where the pose packets go (the flight config's pose.port)")
+    sv.add_argument("--platform", metavar="HOST:PORT",
+                    help="where the pose packets go (the flight config's pose.port); "
+                         "required with --mocap pose")
     sv.add_argument("--udp-port", type=int, default=0, help="with --transport udp: the board's port")
     sv.add_argument("--log", type=Path, help="the shim's log (true state every tick)")
     sv.add_argument("--start-timeout", type=float, default=None, metavar="S",
                     help="how long to wait for the flight process's first valve frame "
                          "(default: until interrupted); none by then: exit status 1")
+    sv.add_argument("--mocap", choices=("pose", "natnet", "spot"), default="pose",
+                    help="what the motion capture speaks: pose packets to --platform "
+                         "(default), NatNet as OptiTrack Motive (for a ground relay), "
+                         "or SPOT's request/answer protocol")
+    sv.add_argument("--mocap-port", type=int, metavar="N",
+                    help="natnet: the command port (default 1510); spot: the server's "
+                         "port (default 2000); 0: any free one (printed)")
+    sv.add_argument("--mocap-bind", default="127.0.0.1", metavar="ADDR",
+                    help="natnet, spot: the address to listen on (default 127.0.0.1)")
+    sv.add_argument("--mocap-frame", metavar="KEY=VALUE,...",
+                    help="natnet: the emulated mocap frame, as [relay.transform]: "
+                         "up=y|z,units=m|mm,yaw_deg=D,offset_m=X:Y:Z[,matrix=9 numbers "
+                         "with :][,z_m=HEIGHT] (default up=z,units=m)")
+    sv.add_argument("--rigid-body", default="platform", metavar="NAME",
+                    help="natnet: the platform's rigid-body name (id 1; default "
+                         "'platform'); spot: red|black|0|1 (default red)")
+    sv.add_argument("--extra-body", metavar="NAME",
+                    help="natnet: a second rigid body (id 2, standing still) streamed too")
+    sv.add_argument("--lose-at", type=float, metavar="S",
+                    help="natnet, spot: the rigid body is lost from simulated time S on")
+    sv.add_argument("--sign-key", type=Path, metavar="FILE",
+                    help="pose: sign the pose packets with the platform's link key file "
+                         "(64 hex digits; the flight's pose.key_file)")
 
     gb = sub.add_parser("bench-ground", help="deploy round trip and live-telemetry loss "
                                              "of a ground station on loopback")
@@ -373,6 +397,87 @@ def cmd_bench_ground(args) -> int:
     return 0
 
 
+def _serve_mocap(args, cfg):
+    """hil serve's motion capture from --mocap and its options: (a factory of the
+    shim's relay or None for the plain pose relay, what to print). Every refusal is a
+    ConfigError (one line, exit 2) before anything is bound but the vendor's port."""
+    import functools
+
+    if args.mocap == "pose":
+        for name in ("mocap_port", "mocap_frame", "extra_body", "lose_at"):
+            if getattr(args, name) is not None:
+                raise ConfigError(f"--{name.replace('_', '-')}: expected with --mocap natnet "
+                                  f"or spot, got --mocap pose")
+        if args.rigid_body != "platform":
+            raise ConfigError("--rigid-body: expected with --mocap natnet or spot, "
+                              "got --mocap pose")
+        if args.platform is None:
+            raise ConfigError("--platform: expected HOST:PORT with --mocap pose, got none")
+        host, _, port = args.platform.rpartition(":")
+        if not host or not port.isdigit():
+            raise ConfigError(f"--platform: expected HOST:PORT, got {args.platform!r}")
+        if args.sign_key is None:
+            return None, (host, int(port)), f"poses to {host}:{port}"
+        from flightsw.keyfile import read_key
+        from flightsw.wire import pose_key
+
+        from hil.wire.mocap import Relay
+
+        import inspect
+
+        if "sign_key" not in inspect.signature(Relay).parameters:   # (until it can)
+            raise ConfigError("--sign-key: this checkout's pose relay cannot sign yet")
+        try:
+            key = pose_key(read_key(args.sign_key))
+        except ValueError as exc:
+            raise ConfigError(f"--sign-key: {exc}") from None
+        return (functools.partial(Relay, (host, int(port)), cfg.pose.body_id, sign_key=key),
+                (host, int(port)), f"signed poses to {host}:{port}")
+    from hil.wire.mocapframe import parse_mocap_frame
+    from hil.wire.vendor import NatNetRelay, SpotRelay
+
+    if args.sign_key is not None:
+        raise ConfigError(f"--sign-key: expected with --mocap pose, got --mocap {args.mocap} "
+                          f"(the ground relay signs the pose packets)")
+    if args.platform is not None:
+        raise ConfigError(f"--platform: expected with --mocap pose, got --mocap {args.mocap} "
+                          f"(the ground relay sends the pose packets)")
+    _positive("lose-at", args.lose_at, strict=False)
+    port = args.mocap_port if args.mocap_port is not None else \
+        (1510 if args.mocap == "natnet" else 2000)
+    if not 0 <= port <= 65535:
+        raise ConfigError(f"--mocap-port: expected 0..65535, got {port}")
+    try:
+        if args.mocap == "natnet":
+            frame = parse_mocap_frame(args.mocap_frame)
+            relay = NatNetRelay(args.mocap_bind, port, frame, rigid_body=args.rigid_body,
+                                extra=args.extra_body, rate_hz=cfg.loop.rate_hz,
+                                lose_at=args.lose_at)
+            what = f"NatNet 3.1 (Motive) on {relay.address[0]}:{relay.address[1]}"
+        else:
+            from hil.wire.spot_server import spot_index
+
+            for name in ("mocap_frame", "extra_body"):
+                if getattr(args, name) is not None:
+                    raise ConfigError(f"--{name.replace('_', '-')}: expected with --mocap "
+                                      f"natnet, got --mocap spot (SPOT's bodies are in the "
+                                      f"table frame, two of them)")
+            relay = SpotRelay(args.mocap_bind, port, index=spot_index(args.rigid_body),
+                              lose_at=args.lose_at)
+            what = f"SPOT mocap on {relay.address[0]}:{relay.address[1]}"
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    except OSError as exc:
+        raise ConfigError(f"--mocap-port: {exc}") from None
+
+    def made(**imperfect):
+        # bound already (its port is printed before the flight starts); the shim's
+        # imperfections are set on it here
+        relay.set_imperfections(**imperfect)
+        return relay
+    return made, relay.address, what
+
+
 def cmd_serve(args) -> int:
     import signal
 
@@ -380,17 +485,15 @@ def cmd_serve(args) -> int:
     from hil.wire.serve import Shim
 
     cfg, scen, noise, dropouts = _wire_common(args)
-    host, _, port = args.platform.rpartition(":")
-    if not host or not port.isdigit():
-        raise ConfigError(f"--platform: expected HOST:PORT, got {args.platform!r}")
     _positive("start-timeout", args.start_timeout)
+    mocap, (host, port), poses = _serve_mocap(args, cfg)
     board = Board(len(cfg.thrusters.nozzle), args.transport, args.framing, device=args.device,
                   udp_port=args.udp_port, garbage=args.garbage, seed=args.seed)
     where = (f"serial {board.device} ({args.framing} framing)" if args.transport == "serial"
              else f"udp {board.address[0]}:{board.address[1]} (checked framing)")
     # (on stdout also with --json, before the JSON: callers read it as the sign that
     # the board is bound, hil.bench.station among them)
-    print(f"hil serve: valves on {where}; poses to {host}:{port}; {args.timing}, "
+    print(f"hil serve: valves on {where}; {poses}; {args.timing}, "
           f"{args.valves} valves; scenario {scen.name}; waiting for the flight code's "
           f"first valve frame", flush=True)
     # Real time: the clock starts at the flight's first frame and the serving ends when
@@ -399,7 +502,7 @@ def cmd_serve(args) -> int:
                 duration_s=args.duration, latency_s=args.latency, noise=noise, drop=args.drop,
                 dropouts=dropouts, dropout_silent=args.dropout_silent, seed=args.seed,
                 log=args.log, start_timeout_s=args.start_timeout, start_on_frame=True,
-                until_flight_ends=True)
+                until_flight_ends=True, mocap=mocap)
     signal.signal(signal.SIGTERM, lambda *a: shim.stop())
     signal.signal(signal.SIGINT, lambda *a: shim.stop())
     try:

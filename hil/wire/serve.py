@@ -153,6 +153,12 @@ class Shim:
         until_flight_ends: real time: serve until the flight's frames stop (board
             watchdog + 0.5 s); ``duration_s`` (None: no cap) then caps the run at
             ``duration_s + FLIGHT_START_MARGIN_S``.
+        mocap: makes the motion capture's end from the imperfections' keywords
+            (latency_s, noise, drop, dropouts, dropout_silent, seed, period_s): a
+            vendor's protocol (:mod:`hil.wire.vendor`), or a pose relay of the caller's
+            (signing); None: :class:`hil.wire.mocap.Relay` to ``platform``. In lockstep
+            the shim waits (``start_timeout_s``) for its client if it has
+            ``wait_client`` (a NatNet client's NAT_CONNECT, SPOT's first request).
 
     ``ticks`` counts the ticks done so far and ``ticks_total`` the planned ones (None
     without a cap), for a progress display in another thread.
@@ -166,7 +172,7 @@ class Shim:
                  log: str | Path | None = None, answer_timeout_s: float = 10.0,
                  alive: Callable[[], bool] | None = None, substeps: int | None = None,
                  start_timeout_s: float | None = 60.0, start_on_frame: bool = False,
-                 until_flight_ends: bool = False):
+                 until_flight_ends: bool = False, mocap: Callable | None = None):
         if timing not in ("lockstep", "realtime"):
             raise ValueError(f"Shim: timing: expected 'lockstep' or 'realtime', got {timing!r}")
         self.cfg = cfg
@@ -189,10 +195,12 @@ class Shim:
         self.plant.floating = False          # until the board says the air bearing is on
         n = noise if noise is not None else scenario.pose_noise
         sigma = (n.position_m[0], n.position_m[1], n.attitude_rad) if n else (0.0, 0.0, 0.0)
-        self.relay = Relay(platform, cfg.pose.body_id, latency_s=latency_s, noise=sigma,
-                           drop=drop if timing == "realtime" else 0.0, dropouts=dropouts,
-                           dropout_silent=dropout_silent and timing == "realtime",
-                           seed=(n.seed if n else 0) + seed, period_s=self.dt)
+        imperfect = dict(latency_s=latency_s, noise=sigma,
+                         drop=drop if timing == "realtime" else 0.0, dropouts=dropouts,
+                         dropout_silent=dropout_silent and timing == "realtime",
+                         seed=(n.seed if n else 0) + seed, period_s=self.dt)
+        self.relay = (Relay(platform, cfg.pose.body_id, **imperfect) if mocap is None
+                      else mocap(**imperfect))
         self.layout = ShimLayout(board.n)
         self.log_path = Path(log) if log is not None else None
         self.answer_timeout = answer_timeout_s
@@ -324,8 +332,20 @@ class Shim:
         plant = self.plant
         dt = self.dt
         # The flight process is up once its actuator has sent the closed frame.
+        start = time.monotonic()
         if not self._wait_answer(0, 0.0, resend=False, timeout=self.start_timeout):
             return 0, "stopped" if self._stop else "no frame from the flight code"
+        # A vendor's protocol: its client (the ground relay) must be there before the
+        # first frame, which would otherwise go to nobody (the flight's first pose
+        # would then never come).
+        wait_client = getattr(self.relay, "wait_client", None)
+        if wait_client is not None:
+            left = self.start_timeout - (time.monotonic() - start)
+            while not wait_client(min(max(left, 0.0), 0.1)):
+                left = self.start_timeout - (time.monotonic() - start)
+                if self._stop or left <= 0.0:
+                    return 0, ("stopped" if self._stop
+                               else "no motion-capture client came")
         k = 0
         while k < n_ticks:
             t = k * dt

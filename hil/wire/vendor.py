@@ -1,0 +1,180 @@
+"""The simulator's motion capture in a vendor's protocol (``hil serve --mocap natnet|spot``).
+
+The shim (:mod:`hil.wire.serve`) drives these as it drives :class:`hil.wire.mocap.Relay`
+(``send`` once a tick, ``resend_last``, ``in_dropout``, ``sent``/``untracked``/``dropped``,
+``close``), but what goes out is what a motion-capture system sends: NatNet frames
+(:mod:`hil.wire.natnet`, the plant through the inverse of the relay's transform,
+:mod:`hil.wire.mocapframe`) or SPOT's answers (:mod:`hil.wire.spot_server`). The pose
+packets are then the ground relay's to make.
+
+The imperfections are the pose relay's (latency, noise, random drops in real time,
+dropouts), drawn in the same order from the same seeded generator:
+
+- a dropout (``--dropout``): NatNet sends the body with tracking valid clear (its last
+  tracked position, as Motive keeps it); SPOT answers with the time moving on and the
+  platform's values unchanged (the last tracked ones, bit for bit: SPOT's server has no
+  tracking flag and repeats what it last saw);
+- ``lose_at`` (``--lose-at``): from that simulated time on the body is gone: absent from
+  NatNet's frames (the tracked-models-changed bit set in the first frame without it);
+  for SPOT a dropout to the end;
+- ``extra`` (``--extra-body``): NatNet only, a second rigid body (id 2) standing still
+  at ``extra_pose`` (x, y, theta in the table frame), tracked, that no platform flies.
+
+Lockstep: NatNet sends one frame a tick to the connected client (``wait_client``: the
+shim waits for its NAT_CONNECT); SPOT's server answers every request with the tick's
+frame, which ``send`` replaces after the flight's valve frame has answered the last.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+
+import numpy as np
+
+from hil.wire.mocapframe import MocapFrame
+from hil.wire.natnet import NatNetServer, RigidBody
+from hil.wire.spot_server import SpotServer
+
+__all__ = ["VendorRelay", "NatNetRelay", "SpotRelay"]
+
+_TWO_PI = 2.0 * math.pi
+
+
+class VendorRelay:
+    """The imperfections shared by both vendors (as :class:`hil.wire.mocap.Relay`)."""
+
+    def __init__(self, *, lose_at: float | None = None, **imperfect):
+        self.lose_at = lose_at
+        self.set_imperfections(**imperfect)
+
+    def set_imperfections(self, *, latency_s: float = 0.0,
+                          noise: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                          drop: float = 0.0, dropouts=(), dropout_silent: bool = False,
+                          seed: int = 0, period_s: float = 0.002) -> None:
+        """The pose relay's keywords (:class:`hil.wire.mocap.Relay`); the shim sets
+        them on a relay made (and bound) before it."""
+        self.rng = np.random.default_rng(seed)
+        self.noise = noise
+        self.drop = drop
+        self.dropouts = [(float(a), float(a) + float(b)) for a, b in dropouts]
+        self.silent = dropout_silent
+        self._history = collections.deque(maxlen=int(round(latency_s / period_s)) + 1)
+        self.sent = 0
+        self.untracked = 0
+        self.dropped = 0
+
+    def in_dropout(self, t: float) -> bool:
+        return (any(a <= t < b for a, b in self.dropouts)
+                or (self.lose_at is not None and t >= self.lose_at))
+
+    def lost(self, t: float) -> bool:
+        return self.lose_at is not None and t >= self.lose_at
+
+    def send(self, t: float, x: float, y: float, theta: float,
+             stamp: float | None = None) -> bool:
+        """The plant's pose at simulated time ``t`` out in the vendor's protocol
+        (stamped with ``t``: the source's own time); whether something went out."""
+        self._history.append((x, y, theta))
+        x, y, theta = self._history[0]
+        sx, sy, sth = self.noise
+        if sx or sy or sth:
+            nx, ny, nth = self.rng.normal(0.0, 1.0, 3)
+            x, y, theta = x + sx * nx, y + sy * ny, theta + sth * nth
+        if self.drop and self.rng.random() < self.drop:
+            self.dropped += 1
+            return False
+        tracked = True
+        if self.in_dropout(t):
+            if self.silent:
+                self.dropped += 1
+                return False
+            tracked = False
+            self.untracked += 1
+        ok = self._emit(t, x, y, math.remainder(theta, _TWO_PI), tracked)
+        if ok:
+            self.sent += 1
+        else:
+            self.dropped += 1
+        return ok
+
+    def _emit(self, t: float, x: float, y: float, theta: float, tracked: bool) -> bool:
+        raise NotImplementedError
+
+    def resend_last(self) -> None:
+        pass
+
+    def wait_client(self, timeout: float) -> bool:
+        return True
+
+    def close(self) -> None:
+        pass
+
+
+class NatNetRelay(VendorRelay):
+    """A Motive emulator on ``(host, port)`` streaming the platform as ``rigid_body``
+    (id 1) and, with ``extra``, a second body (id 2) at ``extra_pose``."""
+
+    def __init__(self, host: str, port: int, frame: MocapFrame, *, rigid_body: str = "platform",
+                 extra: str | None = None,
+                 extra_pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 rate_hz: float = 500.0, **kw):
+        super().__init__(**kw)
+        self.frame = frame
+        self.body = RigidBody(rigid_body, 1)
+        self._place(self.body, 0.0, 0.0, 0.0)
+        bodies = [self.body]
+        if extra:
+            other = RigidBody(extra, 2)
+            self._place(other, *extra_pose)
+            bodies.append(other)
+        self.server = NatNetServer(host, port, bodies, scale=frame.scale, rate_hz=rate_hz)
+        self.address = self.server.address
+        self._was_present = True
+
+    def _place(self, body: RigidBody, x: float, y: float, theta: float) -> None:
+        body.position, body.quaternion = self.frame.to_mocap(x, y, theta)
+        body.rotation = self.frame.body_rotation(theta)
+
+    def _emit(self, t, x, y, theta, tracked):
+        b = self.body
+        b.present = not self.lost(t)
+        b.tracked = tracked
+        if tracked:          # untracked: Motive's last solved pose, flagged
+            self._place(b, x, y, theta)
+        changed = b.present != self._was_present
+        self._was_present = b.present
+        return self.server.send_frame(t, models_changed=changed)
+
+    def resend_last(self) -> None:
+        self.server.resend_frame()
+
+    def wait_client(self, timeout: float) -> bool:
+        return self.server.wait_client(timeout)
+
+    def close(self) -> None:
+        self.server.close()
+
+
+class SpotRelay(VendorRelay):
+    """SPOT's server on ``(host, port)`` with the platform as body ``index`` (0 red,
+    1 black), the other body still at ``other``."""
+
+    def __init__(self, host: str, port: int, *, index: int = 0,
+                 other: tuple[float, float, float] = (0.0, 0.0, 0.0), **kw):
+        super().__init__(**kw)
+        self.server = SpotServer(host, port, index, other)
+        self.address = self.server.address
+        self._last = None
+
+    def _emit(self, t, x, y, theta, tracked):
+        if tracked or self._last is None:
+            self._last = (x, y, theta)
+        self.server.set(t, *self._last)     # the time moves on; an untracked pose does not
+        return True
+
+    def wait_client(self, timeout: float) -> bool:
+        return self.server.wait_request(timeout)
+
+    def close(self) -> None:
+        self.server.close()
