@@ -12,6 +12,7 @@
     ground logs list PLATFORM | ground logs fetch RUN [--force]
     ground logs export RUN --format csv|npz|mat|parquet [-o OUT] [--force]
     ground report RUN [--figures] [--format png|pdf|svg]
+    ground relay run|status|calibrate [-c FILE]   the motion-capture relay (ground.relay.cli)
 
 Every command but ``daemon``, ``keygen`` and ``report`` talks to the daemon over its
 Unix socket. ``--config`` (default ``$FLIGHTSW_GROUND_CONFIG`` or
@@ -119,6 +120,9 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--format", action="append", metavar="png|pdf|svg",
                     help="figure format (implies --figures): repeatable or a comma list "
                          "(default png)")
+    from ground.relay.cli import add_parser as relay_parser
+
+    relay_parser(sub, common)
     return p
 
 
@@ -198,7 +202,9 @@ def cmd_keygen(args) -> int:
 
 def cmd_platforms(args) -> int:
     r = call(args, "platforms")
-    lines = [f"{p['name']:<12}{p['address']:<24}" + _link_state(p) for p in r["platforms"]]
+    lines = [f"{p['name']:<12}{p['address']:<24}" + _link_state(p)
+             + (f"; {_clock_text(p['clock'], short=True)}" if p.get("clock") else "")
+             for p in r["platforms"]]
     t = r["telemetry"]
     lines = lines or ["no platforms configured"]
     lines.append(f"live telemetry on UDP {t['port']}: {t['malformed']} malformed datagrams, "
@@ -221,6 +227,24 @@ def _link_state(p: dict) -> str:
     return f"not connected ({p['error']})"
 
 
+def _clock_text(c: dict, short: bool = False) -> str:
+    """A platform's clock offset as the ground measured it (ground.link
+    clock_entry): ``clock +37.250012 s +-45 us (rtt 90 us, 8 samples, 3 s ago), drift
+    +1.2 ppm``, ``WARNING: clock offset unknown (why)``; a warning after it.
+    ``short``: offset, its uncertainty and the warning only."""
+    warning = c.get("warning")
+    if c.get("offset_s") is None:
+        why = f" ({c['error']})" if c.get("error") else ""
+        return f"WARNING: clock offset unknown{why}"
+    text = f"clock {c['offset_s']:+.6f} s +-{c['rtt_s'] / 2 * 1e6:.0f} us"
+    if not short:
+        drift = c.get("drift_ppm")
+        text += (f" (rtt {c['rtt_s'] * 1e6:.0f} us, {c['samples']} samples, "
+                 f"{c['age_s']:.0f} s ago), drift "
+                 + (f"{drift:+.1f} ppm" if drift is not None else "n/a"))
+    return text + (f" WARNING: {warning}" if warning else "")
+
+
 def cmd_status(args) -> int:
     r = call(args, "status", platform=args.platform)
     h = r["health"]
@@ -234,7 +258,7 @@ def cmd_status(args) -> int:
         f"  health: cpu {temp}, load {h['load'][0]:.2f}, disk free "
         f"{h['disk_free_bytes'] / 1e9:.1f} GB, clock {time.strftime('%H:%M:%S', time.gmtime(h['time_unix']))} UTC "
         f"({h['time_unix'] - time.time():+.3f} s from here)",
-    ])
+    ] + ([f"  {_clock_text(r['clock'])}"] if r.get("clock") else []))
     _out(args, r, text)
     return 0
 
@@ -560,6 +584,12 @@ def cmd_install_service(args) -> int:
     return install_main(args)
 
 
+def cmd_relay(args) -> int:
+    from ground.relay.cli import main as relay_main
+
+    return relay_main(args)
+
+
 def _error(as_json: bool, message: str, code: str, status: int) -> int:
     """A command's error: one line on stderr, or with --json one JSON object on stdout
     (``{"ok": false, "error", "code"}``); the exit status is the same either way."""
@@ -576,7 +606,7 @@ def main(argv: list[str] | None = None) -> int:
                 "status": cmd_status, "releases": cmd_releases, "rollback": cmd_rollback,
                 "abort": cmd_abort, "deploy": cmd_deploy, "run": cmd_run, "watch": cmd_watch,
                 "runs": cmd_runs, "logs": cmd_logs, "report": cmd_report,
-                "install-service": cmd_install_service}
+                "install-service": cmd_install_service, "relay": cmd_relay}
     try:
         return handlers[args.command](args)
     except ConfigError as exc:

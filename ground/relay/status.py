@@ -1,0 +1,79 @@
+"""The relay's status file (JSON, rewritten atomically once a second) and its reading,
+shared by the relay (writer), ``ground relay status`` and the ground daemon (readers).
+
+    {"version": 1, "state": "running" | "connecting" | "stopped", "written_at": unix_s,
+     "pid": n, "source": {"kind", "frames", "decode_errors", "drops", "unknown_bodies",
+     "unknown_names": [...], ...the source's other counters},
+     "latency_us": {"p50", "p99", "max", "n"}   (frame arrival -> its last packet sent),
+     "platforms": {NAME: {"poses_out", "untracked_out", "lost", "send_errors",
+                          "clock_offset_s", "clock_warning", "last_tracked_age_s"}},
+     "warnings": [...]}
+
+It imports nothing of the relay's loop, so that the daemon may read it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+__all__ = ["STATUS_VERSION", "write_status", "read_status", "platform_summary"]
+
+STATUS_VERSION = 1
+STALE_S = 5.0        # a status not rewritten for this long: its relay is not running
+
+
+def write_status(path: str | Path, status: dict) -> None:
+    """Write ``status`` to ``path`` atomically (a temporary file in the same folder,
+    then os.replace): a reader sees the old file or the new one, never half of one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    data = json.dumps(status, indent=1, allow_nan=False).encode() + b"\n"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        os.write(fd, data)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+
+
+def read_status(path: str | Path) -> dict | None:
+    """The status in ``path``, or None when there is none (no relay ever ran there) or
+    it is not a status (a file of something else, half-written by hand). Adds
+    ``"age_s"``: seconds since it was written (by its own ``written_at``)."""
+    try:
+        obj = json.loads(Path(path).read_bytes())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(obj, dict) or obj.get("version") != STATUS_VERSION:
+        return None
+    written = obj.get("written_at")
+    obj["age_s"] = (time.time() - written) if isinstance(written, (int, float)) else None
+    return obj
+
+
+def platform_summary(status: dict | None, name: str) -> str | None:
+    """One line of a platform's relay counters (``ground platforms``/``ground status``),
+    or None if the status has none for it."""
+    if not status:
+        return None
+    p = (status.get("platforms") or {}).get(name)
+    if not isinstance(p, dict):
+        return None
+    state = status.get("state", "?")
+    age = status.get("age_s")
+    if state != "stopped" and isinstance(age, (int, float)) and age > STALE_S:
+        state = f"{state}? (status {age:.0f} s old)"
+    off = p.get("clock_offset_s")
+    clock = f"offset {off:+.6f} s" if isinstance(off, (int, float)) else "offset unknown"
+    if p.get("clock_warning"):
+        clock += f" ({p['clock_warning']})"
+    lat = status.get("latency_us") or {}
+    lat_text = (f", latency p50 {lat['p50']:.0f} us p99 {lat['p99']:.0f} us"
+                if isinstance(lat.get("p50"), (int, float)) and isinstance(lat.get("p99"), (int, float))
+                else "")
+    return (f"relay {state}: {p.get('poses_out', 0)} poses, {p.get('untracked_out', 0)} untracked "
+            f"({p.get('lost', 0)} lost), {p.get('send_errors', 0)} send errors; clock {clock}"
+            f"{lat_text}")
