@@ -10,12 +10,13 @@ from __future__ import annotations
 import math
 import socket
 import struct
-import time
 
 import numpy as np
 import pytest
 
 natnet = pytest.importorskip("natnet")
+
+from natnet_client_kit import Client  # noqa: E402  (tests/)
 
 from hil.wire.mocapframe import parse_mocap_frame  # noqa: E402
 from hil.wire.vendor import NatNetRelay  # noqa: E402
@@ -37,30 +38,6 @@ def table_pose(pos, quat, up="y", units="mm", yaw_deg=30.0, offset=(1.0, 2.0, 0.
     return p[0], p[1], p[2], math.atan2(m[1], m[0])
 
 
-class Client:
-    """The natnet library's client in unicast mode, its frames and descriptions kept."""
-
-    def __init__(self, port: int):
-        self.c = natnet.NatNetClient(server_ip_address="127.0.0.1",
-                                     local_ip_address="127.0.0.1", command_port=port,
-                                     data_port=0, use_multicast=False)
-        self.frames, self.descs = [], []
-        self.c.on_data_frame_received_event.handlers.append(self.frames.append)
-        self.c.on_data_description_received_event.handlers.append(self.descs.append)
-        self.c.connect(5.0)
-        self.c.run_async()
-
-    def wait(self, what, n: int, timeout: float = 10.0):
-        end = time.monotonic() + timeout
-        while len(what) < n and time.monotonic() < end:
-            time.sleep(0.01)
-        assert len(what) >= n, (len(what), n)
-        return what
-
-    def close(self):
-        self.c.shutdown()
-
-
 @pytest.fixture
 def relay():
     r = NatNetRelay("127.0.0.1", 0, parse_mocap_frame(FRAME), rigid_body="red",
@@ -78,7 +55,7 @@ def test_hand_shake_and_model_definitions(relay):
         assert info.server_version.components == (2, 2, 0, 0)
         assert info.nat_net_protocol_version.components == (3, 1, 0, 0)
         assert relay.server.counters["connects"] == 1
-        assert relay.server.clients == [c.c._NatNetClient__command_socket.getsockname()]
+        assert relay.server.clients == [c.address]
         c.c.request_modeldef()
         (d,) = c.wait(c.descs, 1)
         assert [(b.name, b.id_num) for b in d.rigid_bodies] == [("red", 1), ("ghost", 2)]

@@ -1,0 +1,173 @@
+"""`hil serve --mocap natnet|spot` as a real process (hil.cli, hil.wire.serve,
+hil.wire.vendor): the test plays the ground relay and the flight in one, a real NatNet
+client library (or SPOT requests) on one side, the flight's valve frames to the board
+on the other, in lockstep: one frame a tick, each answered by a valve frame.
+
+What comes out is checked against the shim's own log (the true state each tick):
+frame k carries the simulated time k * period and the state the plant had before
+tick k's step (the record of tick k - 1), through the emulator's mocap frame."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import socket
+import struct
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from daemon_kit import free_udp_port  # tests/e2e
+
+from flightsw.io import read_log
+from flightsw.wire import pack_checked_frame
+from hil.bench.station import readline_within
+
+natnet = pytest.importorskip("natnet")
+from natnet_client_kit import Client  # noqa: E402  (tests/)
+
+N = 8
+DT = 0.002
+TICKS = 26          # --duration 0.05
+PUSH = [60.0, 0, 0, 0, 0, 0, 0, 0]     # one valve open: the plant moves and turns
+
+
+def serve(tmp_path, *extra):
+    board = free_udp_port()
+    p = subprocess.Popen(
+        [sys.executable, "-m", "hil", "serve", "--transport", "udp", "--udp-port",
+         str(board), "--timing", "lockstep", "--duration", "0.05", "--json",
+         "--start-timeout", "60", "--log", str(tmp_path / "shim.fswlog"),
+         "--mocap-port", "0", *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = readline_within(p, 60.0)
+    # "...; NatNet 3.1 (Motive) on 127.0.0.1:PORT; ..." / "SPOT mocap on 127.0.0.1:PORT"
+    where = re.search(r"(?:\(Motive\)|SPOT mocap) on 127\.0\.0\.1:(\d+);", first)
+    assert where, first
+    return p, board, int(where.group(1))
+
+
+def valve(sock, board, seq, air=True, duties=PUSH):
+    sock.sendto(pack_checked_frame(duties, air, seq), ("127.0.0.1", board))
+
+
+def finish(p):
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 0, (out, err)
+    return json.loads(out[out.index("{"):])
+
+
+def quat_yaw_yup(q):
+    """theta of a quaternion in a Y-up, metre mocap frame with no yaw (spec section 3)."""
+    x, y, z, w = q
+    m = np.array([1 - 2 * (y * y + z * z), 2 * (x * y + z * w), 2 * (x * z - y * w)])
+    mt = np.array([m[0], -m[2], m[1]])        # A @ m
+    return math.atan2(mt[1], mt[0])
+
+
+def test_natnet_lockstep_one_frame_a_tick(tmp_path):
+    p, board, port = serve(tmp_path, "--mocap", "natnet", "--mocap-frame", "up=y,units=m",
+                           "--rigid-body", "red", "--extra-body", "ghost")
+    vs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client = None
+    try:
+        valve(vs, board, 0, air=False, duties=[0.0] * N)   # the flight's actuator is up
+        client = Client(port, timeout=30.0)
+        client.c.request_modeldef()
+        seen, seq = 0, 1
+        deadline = time.monotonic() + 60
+        while seen < TICKS and time.monotonic() < deadline and p.poll() is None:
+            if len(client.frames) > seen:
+                # answer each new frame once (the first may come again: the hand-shake's
+                # repeat, the same bytes, the same frame number)
+                numbers = {f.prefix.frame_number for f in client.frames}
+                if len(numbers) > seen:
+                    seen = len(numbers)
+                    valve(vs, board, seq)
+                    seq += 1
+                    continue
+            time.sleep(0.0005)
+        res = finish(p)
+    finally:
+        vs.close()
+        if client is not None:
+            client.close()
+        if p.poll() is None:
+            p.kill()
+    assert (res["ended"], res["ticks"]) == ("duration", TICKS)
+    assert [(b.name, b.id_num) for b in client.descs[0].rigid_bodies] == [("red", 1),
+                                                                          ("ghost", 2)]
+    frames = {}
+    for f in client.frames:
+        frames.setdefault(f.prefix.frame_number, f)
+    assert sorted(frames) == list(range(1, TICKS + 1))
+    log = read_log(tmp_path / "shim.fswlog")
+    x, y, th = log.column("true_x"), log.column("true_y"), log.column("true_theta")
+    assert np.ptp(x) > 0 and np.ptp(th) > 0        # it moved: the check below means something
+    for k in range(1, TICKS):
+        f = frames[k + 1]
+        assert f.suffix.timestamp == pytest.approx(k * DT, abs=1e-12)
+        red = {b.id_num: b for b in f.rigid_bodies}[1]
+        assert red.tracking_valid and 2 in {b.id_num for b in f.rigid_bodies}
+        # Y-up metres: x_m = x, z_m = -y, y_m = 0 (the table's height)
+        assert red.pos == (np.float32(x[k - 1]), np.float32(0.0), np.float32(-y[k - 1]))
+        assert quat_yaw_yup(red.rot) == pytest.approx(math.remainder(th[k - 1], 2 * math.pi),
+                                                      abs=1e-6)
+
+
+def test_spot_lockstep_a_request_gets_the_ticks_frame(tmp_path):
+    p, board, port = serve(tmp_path, "--mocap", "spot", "--rigid-body", "black")
+    vs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rq = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rq.settimeout(0.05)
+    answers = []
+    try:
+        valve(vs, board, 0, air=False, duties=[0.0] * N)
+        seq = 1
+        deadline = time.monotonic() + 60
+        while len(answers) < TICKS and time.monotonic() < deadline and p.poll() is None:
+            rq.sendto(b"\x00", ("127.0.0.1", port))
+            try:
+                data = rq.recv(2048)
+            except socket.timeout:
+                continue
+            assert len(data) == 104
+            v = struct.unpack("<13d", data)
+            if not answers or v[0] > answers[-1][0]:     # a new time: the relay forwards it
+                answers.append(v)
+                valve(vs, board, seq)
+                seq += 1
+        res = finish(p)
+    finally:
+        vs.close()
+        rq.close()
+        if p.poll() is None:
+            p.kill()
+    assert (res["ended"], res["ticks"]) == ("duration", TICKS)
+    log = read_log(tmp_path / "shim.fswlog")
+    x, y, th = log.column("true_x"), log.column("true_y"), log.column("true_theta")
+    assert [a[0] for a in answers] == [k * DT for k in range(TICKS)]
+    for k in range(1, TICKS):
+        a = answers[k]
+        assert a[1:4] == (0.0, 0.0, 0.0) and a[7:] == (0.0,) * 6     # red still, arm zeros
+        assert a[4:7] == (x[k - 1], y[k - 1], math.remainder(th[k - 1], 2 * math.pi))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--mocap", "natnet", "--platform", "127.0.0.1:1"], "--platform: expected with --mocap pose"),
+    (["--mocap", "spot", "--extra-body", "x"], "--extra-body: expected with --mocap natnet"),
+    (["--mocap", "natnet", "--mocap-frame", "up=x"], "--mocap-frame: up: expected 'y' or 'z'"),
+    (["--mocap", "spot", "--rigid-body", "blue"], "--rigid-body: expected 'red'"),
+    (["--mocap", "natnet", "--sign-key", "k"], "--sign-key: expected with --mocap pose"),
+    (["--lose-at", "3", "--platform", "127.0.0.1:1"], "--lose-at: expected with --mocap natnet"),
+    ([], "--platform: expected HOST:PORT with --mocap pose"),
+])
+def test_bad_options_one_line_exit_2(argv, message):
+    p = subprocess.run([sys.executable, "-m", "hil", "serve", *argv], capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2 and p.stdout == ""
+    assert p.stderr.count("\n") == 1 and message in p.stderr, p.stderr
