@@ -94,6 +94,9 @@ class Collector:
                     continue
                 if rec.meta["state"] != RunState.ENDED:
                     rec.ended(ri.get("exit"))
+                    # the clock at the run's end: measured now (never raises)
+                    if await link.measure_clock() is not None:
+                        rec.note_clock("end", link.clock_entry())
                 info = await link.call({"cmd": "log_info", "run": rec.name})
                 if refused_for(info, "no_log", "no log for"):
                     # the run never flew (or never reached the platform): nothing to fetch

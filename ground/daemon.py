@@ -8,6 +8,10 @@
   until the sha256 matches (:mod:`ground.collector`);
 - a record of every run it starts in the runs directory (:mod:`ground.runs`); after a
   restart it picks up whatever was left uncollected;
+- each platform's clock offset, measured over its link (:mod:`ground.clocksync`), in
+  ``ground status``/``platforms``, in each run's record (at its start and end), and in
+  the clock file (``ground.clock_file``, for the relay), rewritten after each
+  measurement; a warning (unknown, stale, stepped, drifting) logged when it appears;
 - the ``ground`` CLI served on a local Unix socket (JSON lines; here).
 
 Requirements (tests/e2e/test_ground.py, tests/e2e/test_ground_cli.py): GROUND-1 a
@@ -32,6 +36,7 @@ from pathlib import Path
 from flightsw.config import ConfigError, dumps, load_config, load_config_text, with_overrides
 from flightsw.service import until_stopped
 
+from ground.clocksync import clock_file_json, write_clock_file
 from ground.collector import Collector
 from ground.config import GroundConfig, load_ground_config
 from ground.link import PlatformLink
@@ -59,6 +64,10 @@ class GroundDaemon:
         self.links = {p.name: PlatformLink(p) for p in cfg.platform}
         self.runs: dict[str, RunRecord] = {}
         self.collector = Collector(self.links)
+        self._clock_warned: dict[str, str | None] = {}    # the warning last logged
+        self._clock_file_error: str | None = None
+        for link in self.links.values():
+            link.on_clock = self._clock_measured
 
     # -- life -----------------------------------------------------------------------
 
@@ -102,6 +111,44 @@ class GroundDaemon:
         for rec in self.runs.values():
             if rec.in_flight:
                 rec.save()                    # the live counts, now and then
+        self._clock_warnings(time.time())     # a measurement grown stale
+
+    # -- clocks ---------------------------------------------------------------------------
+
+    def _clock_measured(self, link: PlatformLink) -> None:
+        """After each measurement (or failed attempt) of a platform's clock: the clock
+        file rewritten, a new warning logged."""
+        now = time.time()
+        m = link.clock.last
+        if m is not None and link.clock_error is None:
+            log.info("%s: clock offset %+.6f s (rtt %.0f us, %d samples)", link.entry.name,
+                     m.offset_s, m.rtt_s * 1e6, m.samples)
+        self._clock_warnings(now, force_write=True)
+
+    def _clock_warnings(self, now: float, force_write: bool = False) -> None:
+        changed = force_write
+        for name, link in self.links.items():
+            w = link.clock.warning(now)
+            if w != self._clock_warned.get(name):
+                self._clock_warned[name] = w
+                changed = True
+                why = link.clock_error or (link.error if link.link is None else None)
+                if w is not None:
+                    log.warning("%s: clock offset %s%s", name, w, f" ({why})" if why else "")
+        if changed:
+            self._write_clock_file(now)
+
+    def _write_clock_file(self, now: float) -> None:
+        path = self.cfg.ground.clock_file
+        try:
+            write_clock_file(path, clock_file_json(
+                {n: l.clock for n, l in self.links.items()}, now))
+            self._clock_file_error = None
+        except OSError as exc:
+            why = f"{path}: {exc.strerror or exc}"
+            if why != self._clock_file_error:          # once, not every measurement
+                log.warning("clock file not written: %s", why)
+            self._clock_file_error = why
 
     def _adopt(self, rec: RunRecord) -> None:
         self.runs[rec.name] = rec
@@ -122,6 +169,8 @@ class GroundDaemon:
                 await asyncio.wait_for(link.connected.wait(), 5.0)
             except asyncio.TimeoutError:
                 raise ConnectionError(f"{platform} is not reachable ({link.error})") from None
+        if link.clock.last is None:
+            await link.measure_clock()        # (just connected) for the run's record
         host = self.cfg.ground.telemetry_host or link.local_address or "127.0.0.1"
         cfg = with_overrides(cfg, **{"telemetry.host": host,
                                      "telemetry.port": self.cfg.ground.telemetry_port})
@@ -147,6 +196,7 @@ class GroundDaemon:
             self.runs[name] = rec                 # on record, as after a restart
             return resp
         rec.started(resp.get("release"))
+        rec.note_clock("start", link.clock_entry())
         self._adopt(rec)
         return {"ok": True, "run": name, "release": resp.get("release")}
 
@@ -192,7 +242,7 @@ class GroundDaemon:
             {"name": n, "address": f"{l.entry.address}:{l.entry.port}",
              "connected": l.link is not None, "state": l.state,
              "since": _utc(l.since), "error": l.error, "lost": l.lost,
-             "platform": (l.hello or {}).get("platform")}
+             "platform": (l.hello or {}).get("platform"), "clock": l.clock_entry()}
             for n, l in self.links.items()],
             "telemetry": {"port": self.cfg.ground.telemetry_port,
                           "malformed": self.collector.live.malformed,
@@ -206,7 +256,10 @@ class GroundDaemon:
         return self.links[platform]
 
     async def op_status(self, say, platform: str) -> dict:
-        return await self._link(platform).call({"cmd": "status"})
+        link = self._link(platform)
+        r = await link.call({"cmd": "status"})
+        r["clock"] = link.clock_entry()       # the ground's measurement of its clock
+        return r
 
     async def op_releases(self, say, platform: str) -> dict:
         r = await self._link(platform).call({"cmd": "releases"})

@@ -8,17 +8,24 @@ kernel closes the socket: FIN or RST) shows as the end of the stream within
 ``WATCH_S``; a platform that vanishes without a word (its cable, its power) fails
 the ping, every ``PING_S``, within its 5 s timeout. Either way ``since`` says when
 (``ground platforms``: "disconnected since T").
+
+The platform's clock is measured over the link (:meth:`PlatformLink.measure_clock`:
+the four-timestamp exchange of ground.clocksync, ``SAMPLES`` samples, the best by
+round trip) at each connection and every ``CLOCK_S``. Each sample takes the link for
+one round trip only, so a request waits at most one sample's round trip behind it.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 
 from flightsw.config import ConfigError
 from flightsw.service import LinkError, client_handshake, read_key
 
+from ground.clocksync import SAMPLES, ClockTrack, Measurement, Sample, measurement
 from ground.config import PlatformEntry
 
 __all__ = ["PlatformLink", "refused_for"]
@@ -58,9 +65,15 @@ class PlatformLink:
         self._lock = asyncio.Lock()
         self._task: asyncio.Task | None = None
         self.connected = asyncio.Event()
+        self.clock = ClockTrack()                 # the platform's clock offset
+        self.clock_error: str | None = None       # why the last measurement failed
+        self.on_clock = None                      # called (with self) after each attempt
+        self._connections = 0                     # a measurement at each connection
+        self._clock_task: asyncio.Task | None = None
 
     def start(self) -> None:
         self._task = asyncio.create_task(self._keep_connected())
+        self._clock_task = asyncio.create_task(self._keep_measuring())
 
     async def _connect(self) -> None:
         reader, writer = await asyncio.wait_for(
@@ -74,6 +87,7 @@ class PlatformLink:
             writer.close()
             raise
         self.local_address = writer.get_extra_info("sockname")[0]
+        self._connections += 1
         self.error = None
         self.since = time.time()
         self.ever_connected = True
@@ -162,3 +176,81 @@ class PlatformLink:
                 self._drop(str(exc) or type(exc).__name__)
                 raise ConnectionError(f"{self.entry.name} is not reachable (link lost: "
                                       f"{exc or type(exc).__name__})") from None
+
+    # -- the platform's clock ------------------------------------------------------------
+
+    CLOCK_S = 10.0          # a measurement this often (and at each connection), s
+    CLOCK_TIMEOUT_S = 2.0   # one sample's answer at most, s (then the link is dropped,
+                            # as a request's would be)
+
+    def clock_entry(self) -> dict:
+        """The platform's clock as ``ground status``/``platforms`` and run records say
+        it: ClockTrack.entry (offset_s, rtt_s, measured_at, samples, drift_ppm,
+        warning, age_s, steps) and ``error``, why the last attempt failed (or None)."""
+        e = self.clock.entry(time.time())
+        e["error"] = self.clock_error
+        return e
+
+    async def _keep_measuring(self) -> None:
+        measured, last = 0, -math.inf
+        while True:
+            await self.connected.wait()
+            if self._connections != measured or time.monotonic() - last >= self.CLOCK_S:
+                measured, last = self._connections, time.monotonic()
+                await self.measure_clock()
+            await asyncio.sleep(self.WATCH_S)
+
+    async def measure_clock(self, n: int = SAMPLES) -> Measurement | None:
+        """Measure the platform's capture clock against this one: ``n`` exchanges, the
+        best by round trip, into ``self.clock``; the measurement, or None (why in
+        ``clock_error``: not connected, a platform daemon without the ``clock``
+        command, a malformed answer). Never raises; ``on_clock`` is told either way."""
+        samples: list[Sample] = []
+        error = None
+        for _ in range(n):
+            try:
+                samples.append(await self._clock_sample())
+            except (ConnectionError, ValueError) as exc:
+                error = str(exc)
+                break
+        try:
+            m = measurement(samples)
+        except ValueError as exc:
+            m = None
+            self.clock_error = error or str(exc)
+        else:
+            self.clock.add(m)
+            self.clock_error = None
+        if self.on_clock is not None:
+            self.on_clock(self)
+        return m
+
+    async def _clock_sample(self) -> Sample:
+        """One exchange: t0 just before the request is packed and sent, t3 when its
+        answer has been read (Link.rx_unix), both time.time(). ConnectionError when
+        the link is not there or goes; ValueError for a refusal or a malformed answer."""
+        async with self._lock:
+            link = self.link
+            if link is None:
+                raise ConnectionError(f"{self.entry.name} is not connected "
+                                      f"({self.error or 'connecting'})")
+            t0 = time.time()
+            try:
+                resp = await asyncio.wait_for(link.request({"cmd": "clock", "t0": t0}),
+                                              self.CLOCK_TIMEOUT_S)
+            except (LinkError, OSError, asyncio.TimeoutError,
+                    asyncio.IncompleteReadError) as exc:
+                self._drop(str(exc) or type(exc).__name__)
+                raise ConnectionError(f"{self.entry.name}: link lost during a clock "
+                                      f"sample ({exc or type(exc).__name__})") from None
+            t3 = link.rx_unix
+        if not resp.get("ok"):
+            raise ValueError(f"the platform refused the clock command ({resp.get('error')})")
+        t1, t2 = resp.get("t1"), resp.get("t2")
+        if not (_seconds(t1) and _seconds(t2)) or resp.get("t0") != t0:
+            raise ValueError("a malformed clock answer")
+        return Sample(t0, float(t1), float(t2), t3)
+
+
+def _seconds(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)

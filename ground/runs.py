@@ -3,7 +3,8 @@ runs directory (``ground.runs_dir``; docs/interfaces.md)::
 
     <run>/run.json        the record: platform, controller, scenario, duration, token,
                           release, state, live counts, the log's size and sha256 once
-                          collected; rewritten atomically
+                          collected, the platform's clock offset at the start and
+                          end (``clock``); rewritten atomically
     <run>/config.toml     the flight configuration the run was started with
     <run>/live.bin        every live frame received: u16 big-endian length, frame
     <run>/flight.fswlog   the onboard log, once collected (ground.collector)
@@ -205,6 +206,15 @@ class RunRecord:
         self.close_live()
         self.save()
         return self.meta["log"]
+
+    def note_clock(self, when: str, entry: dict) -> None:
+        """The platform's clock offset as the ground measured it (``when``: "start",
+        the latest at run_start's yes; "end", one measured when the run was seen over),
+        under ``clock`` in the record: ground.link's PlatformLink.clock_entry."""
+        if when not in ("start", "end"):
+            raise ValueError(f"when: expected 'start' or 'end', got {when!r}")
+        self.meta.setdefault("clock", {"start": None, "end": None})[when] = entry
+        self.save()
 
     # -- live telemetry ---------------------------------------------------------------
 
