@@ -309,6 +309,18 @@ class PoseConfig:
     # a few cm/s and turns at a few deg/s; it cannot reach these.
     max_speed_mps: float = number("m/s", gt=0, le=100, default=2.0)
     max_rate_radps: float = number("rad/s", gt=0, le=1000, default=10.0)
+    # Signed pose packets (flightsw.wire, 72 bytes: a counter and a truncated
+    # HMAC-SHA256 tag; docs/interfaces.md). The platform's key file (64 hex digits,
+    # mode 0600: the command link's, whose pose key is derived from it), read when a
+    # run starts; "": no key, and a signed packet is taken on its pose alone (its tag
+    # not checked). With a key, a signed packet with a wrong tag or a counter not above
+    # the last verified one is rejected (rx_bad_tag, rx_replayed).
+    key_file: str = text(default="")
+    # Unsigned packets rejected (rx_unsigned); needs key_file.
+    require_signed: bool = flag(default=False)
+    # An empty allow-list is then a configuration error (a platform that must never
+    # take poses from any host).
+    require_allow: bool = flag(default=False)
 
 
 @dataclass(frozen=True)
@@ -625,6 +637,14 @@ def _check_io(cfg: FlightConfig, source: str, errs: _Errors | None = None,
             except ValueError:
                 bad(f"pose.allow[{i}]", f"expected an IPv4 address, optionally with :port, "
                     f"got {entry!r}")
+    with _skip():
+        if cfg.pose.require_signed and not cfg.pose.key_file:
+            bad("pose.require_signed", "expected false without pose.key_file (no key to "
+                "check a tag with), got true")
+    with _skip():
+        if cfg.pose.require_allow and not cfg.pose.allow:
+            bad("pose.allow", "expected at least one sender (pose.require_allow is true), "
+                "got []")
     with _skip():
         lo, hi = cfg.pose.min_time_step_s, cfg.pose.max_time_step_s
         if lo > hi:

@@ -80,23 +80,30 @@ import socket
 import struct
 import termios
 
-from flightsw.config import JUMP_SLACK_M, JUMP_SLACK_RAD, PoseConfig, PoseLimits, parse_allow
+from flightsw.config import (JUMP_SLACK_M, JUMP_SLACK_RAD, ConfigError, PoseConfig, PoseLimits,
+                             parse_allow)
+from flightsw.io.hmac256 import TagChecker
+from flightsw.keyfile import read_key
 from flightsw.tick.ports import (POSE_FRESH, POSE_QUALITY, POSE_SEQ, POSE_THETA, POSE_TIME,
                                  POSE_X, POSE_Y, PoseSourceBase)
 from flightsw.tick.record import GROUPS
-from flightsw.wire import POSE_FLAG_TRACKED, POSE_MAGIC, POSE_SIZE, POSE_VERSION
+from flightsw.wire import (POSE_FLAG_SIGNED, POSE_FLAG_TRACKED, POSE_MAGIC, POSE_SIGNED_SIZE,
+                           POSE_SIZE, POSE_VERSION, pose_key)
 
-__all__ = ["UdpPoseSource", "RX_FIELDS", "REJECT_FIELDS", "RESYNC_AFTER", "allow_filter"]
+__all__ = ["UdpPoseSource", "RX_FIELDS", "REJECT_FIELDS", "RESYNC_AFTER", "allow_filter",
+           "pose_signing_key"]
 
 RX_FIELDS = tuple(f.name for f in GROUPS["rx"])
 _RX = {name: i for i, name in enumerate(RX_FIELDS)}
 (_DATAGRAMS, _ACCEPTED, _SUPERSEDED, _BAD_SIZE, _BAD_MAGIC, _BAD_VERSION, _OTHER_BODY,
  _UNTRACKED, _NON_FINITE, _OLD_SEQUENCE, _STALE, _LOW_QUALITY, _NOT_ALLOWED, _OFF_TABLE,
- _THETA_RANGE, _TIME_STEP, _SEQUENCE_JUMP, _RESYNCED, _JUMP) = (_RX[n] for n in (
+ _THETA_RANGE, _TIME_STEP, _SEQUENCE_JUMP, _RESYNCED, _JUMP, _UNSIGNED, _BAD_TAG,
+ _REPLAYED) = (_RX[n] for n in (
     "rx_datagrams", "rx_accepted", "rx_superseded", "rx_bad_size", "rx_bad_magic",
     "rx_bad_version", "rx_other_body", "rx_untracked", "rx_non_finite", "rx_old_sequence",
     "rx_stale", "rx_low_quality", "rx_not_allowed", "rx_off_table", "rx_theta_range",
-    "rx_time_step", "rx_sequence_jump", "rx_resynced", "rx_jump"))
+    "rx_time_step", "rx_sequence_jump", "rx_resynced", "rx_jump", "rx_unsigned",
+    "rx_bad_tag", "rx_replayed"))
 _TWO_PI = 2.0 * math.pi
 _N_RX = len(RX_FIELDS)
 # The counters that are rejections (their sum is the live frame's rx_rejected).
@@ -107,7 +114,7 @@ RESYNC_AFTER = 5     # consistent packets of a new stream before it is followed 
 RESYNC_SILENCE = 10  # ... and polls (ticks: 20 ms at 500 Hz) the accepted one must be
                      # silent for: a live stream is never taken over
 _BUF = 512           # the receive buffer
-_READ = 256          # bytes read of a datagram: a pose is 56, "256 or more" is enough
+_READ = 256          # bytes read of a datagram: a pose is 56 or 72, "256 or more" is enough
                      # to reject one, and a count of at most 256 is never a new int
 _MAX_PER_TICK = 64   # datagrams drained per tick at most (the rest wait a tick)
 _FLUSH_AFTER = 5     # ticks without a datagram before one guarded read (no filter)
@@ -128,12 +135,14 @@ def _assemble(code) -> bytes:
     return b"".join(struct.pack("HBBI", c, jt, jf, k & 0xFFFFFFFF) for c, jt, jf, k in code)
 
 
-def allow_filter(allow: list[tuple[bytes, int | None]], size: int = POSE_SIZE) -> bytes:
+def allow_filter(allow: list[tuple[bytes, int | None]],
+                 sizes: tuple[int, ...] = (POSE_SIZE, POSE_SIGNED_SIZE)) -> bytes:
     """The classic-BPF steering program (8-byte instructions) of the reuseport group:
     returns 3 for a zero-length datagram, 1 when the IPv4 source (and port if given)
-    is not in ``allow`` (a non-empty list), 2 when the payload is not ``size`` bytes,
-    0 otherwise (the accepting socket). In a reuseport program the packet's length is
-    the UDP payload's, and ``SKF_NET_OFF`` reaches the IPv4 header."""
+    is not in ``allow`` (a non-empty list), 2 when the payload is none of ``sizes``
+    bytes (a pose packet: 56, signed: 72), 0 otherwise (the accepting socket). In a
+    reuseport program the packet's length is the UDP payload's, and ``SKF_NET_OFF``
+    reaches the IPv4 header."""
     code = [(_LD_W_LEN, 0, 0, 0), (_JEQ_K, 0, 1, 0), (_RET_K, 0, 0, _EMPTY_SOCK)]
     if allow:
         blocks = []
@@ -165,8 +174,10 @@ def allow_filter(allow: list[tuple[bytes, int | None]], size: int = POSE_SIZE) -
                     code.append((_JEQ_K, allowed - here - 1, nxt - here - 1, k))
             pos = nxt
         code.append((_RET_K, 0, 0, _NOT_ALLOWED_SOCK))
-    code += [(_LD_W_LEN, 0, 0, 0), (_JEQ_K, 1, 0, size), (_RET_K, 0, 0, _BAD_SIZE_SOCK),
-             (_RET_K, 0, 0, _ACCEPT)]
+    code.append((_LD_W_LEN, 0, 0, 0))
+    for i, size in enumerate(sizes):     # a hit jumps over the rest and "ret 2"
+        code.append((_JEQ_K, len(sizes) - i, 0, size))
+    code += [(_RET_K, 0, 0, _BAD_SIZE_SOCK), (_RET_K, 0, 0, _ACCEPT)]
     return _assemble(code)
 
 
@@ -192,6 +203,27 @@ def _kernel_drops(sock: socket.socket) -> int | None:
     return struct.unpack("9I", info)[_SK_MEMINFO_DROPS]
 
 
+def pose_signing_key(cfg: PoseConfig) -> bytes | None:
+    """The pose key (32 bytes, flightsw.wire.pose_key) of the key file ``cfg.key_file``
+    names, or None without one. Read when a source is made (a run starts), never in a
+    tick. Raises :class:`ConfigError`, one line naming the key, what was expected and
+    what was found: an unreadable key file, one others may read, not 64 hex digits;
+    ``require_signed`` without a key file, ``require_allow`` with an empty allow-list
+    (the configuration's own checks, again for a section made in code)."""
+    if cfg.require_signed and not cfg.key_file:
+        raise ConfigError("pose.require_signed: expected false without pose.key_file (no "
+                          "key to check a tag with), got true")
+    if cfg.require_allow and not cfg.allow:
+        raise ConfigError("pose.allow: expected at least one sender (pose.require_allow "
+                          "is true), got []")
+    if not cfg.key_file:
+        return None
+    try:
+        return pose_key(read_key(cfg.key_file))
+    except ValueError as exc:
+        raise ConfigError(f"pose.key_file: {exc}") from None
+
+
 class UdpPoseSource(PoseSourceBase):
     """The PoseSource of the platform (see flightsw.tick.ports).
 
@@ -201,11 +233,20 @@ class UdpPoseSource(PoseSourceBase):
     from ``cfg`` alone, the position not bounded). ``counters``: the record's "rx"
     group to count into, or None for a private array; :meth:`attach` re-points them.
     ``kernel_filter``: try the kernel's steering first (False: the fallback, tests).
+    ``native_tags``: check tags through libcrypto where it loads (False: with
+    :mod:`hmac`, which allocates; tests). The key file (``cfg.key_file``) is read here:
+    :class:`ConfigError` if it cannot be used.
+
+    :attr:`signing_backend` says how signed packets are checked: "libcrypto" (without
+    allocation), "hashlib" (libcrypto not found: correct, allocating per signed
+    packet) or "off" (no key: a signed packet is taken on its pose, its tag unchecked).
     """
 
     def __init__(self, cfg: PoseConfig, capture_time, counters=None,
-                 kernel_filter: bool = True, limits: PoseLimits | None = None):
+                 kernel_filter: bool = True, limits: PoseLimits | None = None,
+                 native_tags: bool = True):
         self.cfg = cfg
+        key = pose_signing_key(cfg)      # before any socket: a bad key file opens nothing
         allow = [parse_allow(a) for a in cfg.allow]
         self._socks: list[socket.socket] = []
         self.steering = False
@@ -223,6 +264,13 @@ class UdpPoseSource(PoseSourceBase):
         mv = memoryview(self._raw)
         self._mv = mv
         self._f64 = mv[16:POSE_SIZE].cast("d")   # time, x, y, theta, quality
+        # The tag of a signed packet is checked in this buffer, where it was read.
+        self._tags = TagChecker(key, self._raw, native_tags) if key is not None else None
+        self.signing_backend = "off" if self._tags is None else self._tags.backend
+        self._require_signed = cfg.require_signed
+        # The last verified counter (-1: none yet). Kept across reset() and resyncs:
+        # a packet of an earlier run, replayed, stays refused.
+        self._last_counter = -1.0
         self._pending = bytearray(4)         # FIONREAD's int, as bytes
         self._ioctl = fcntl.ioctl
         self._fionread = termios.FIONREAD
@@ -397,7 +445,7 @@ class UdpPoseSource(PoseSourceBase):
         make it the best of this tick if it is valid and newer. Returns ``have``."""
         c = self.counters
         b = self._mv
-        if n != POSE_SIZE:
+        if n != POSE_SIZE and n != POSE_SIGNED_SIZE:
             c[_BAD_SIZE] = c[_BAD_SIZE] + 1.0
             return have
         m = self._magic
@@ -406,6 +454,32 @@ class UdpPoseSource(PoseSourceBase):
             return have
         if b[4] != POSE_VERSION:
             c[_BAD_VERSION] = c[_BAD_VERSION] + 1.0
+            return have
+        # Authenticity before anything is read of the pose: a packet that fails here
+        # has changed no state of the stream (continuity, resync candidate, best).
+        if b[5] & POSE_FLAG_SIGNED:
+            if n != POSE_SIGNED_SIZE:
+                c[_BAD_SIZE] = c[_BAD_SIZE] + 1.0
+                return have
+            tags = self._tags
+            if tags is not None:
+                if not tags.check():
+                    c[_BAD_TAG] = c[_BAD_TAG] + 1.0
+                    return have
+                # u64 little-endian, assembled in floats (no int made): exact below
+                # 2**53, and a counter is microseconds since the epoch (~2**50.6 now)
+                cnt = (b[56] + 256.0 * b[57] + 65536.0 * b[58] + 16777216.0 * b[59]
+                       + 4294967296.0 * b[60] + 1099511627776.0 * b[61]
+                       + 281474976710656.0 * b[62] + 72057594037927936.0 * b[63])
+                if cnt <= self._last_counter:
+                    c[_REPLAYED] = c[_REPLAYED] + 1.0
+                    return have
+                self._last_counter = cnt
+        elif n != POSE_SIZE:
+            c[_BAD_SIZE] = c[_BAD_SIZE] + 1.0
+            return have
+        elif self._require_signed:
+            c[_UNSIGNED] = c[_UNSIGNED] + 1.0
             return have
         if b[6] != self._body_lo or b[7] != self._body_hi:
             c[_OTHER_BODY] = c[_OTHER_BODY] + 1.0

@@ -156,6 +156,11 @@ GROUPS: dict[str, tuple[Field, ...]] = {
            "was followed after consistent packets"),
         _f("rx_jump", "count", "rejected: further from the last accepted than "
            "pose.max_speed_mps and pose.max_rate_radps allow over the time step"),
+        # (appended: a log names its fields in its header, older logs read as before)
+        _f("rx_unsigned", "count", "rejected: unsigned, and pose.require_signed"),
+        _f("rx_bad_tag", "count", "rejected: signed, and its tag is not the pose key's"),
+        _f("rx_replayed", "count", "rejected: signed, its counter not above the last "
+           "verified packet's"),
     ),
     "loop": (  # the real-time loop and the safety monitor
         _f("state", "1", "0 idle, 1 armed, 2 running, 3 safe"),

@@ -191,18 +191,19 @@ def make():
 
 def test_rx_fields_are_the_records_rx_group_in_the_sources_order():
     assert RX_FIELDS == tuple(f.name for f in GROUPS["rx"])
-    assert len(RX_FIELDS) == 19
+    assert len(RX_FIELDS) == 22
     order = (posein._DATAGRAMS, posein._ACCEPTED, posein._SUPERSEDED, posein._BAD_SIZE,
              posein._BAD_MAGIC, posein._BAD_VERSION, posein._OTHER_BODY, posein._UNTRACKED,
              posein._NON_FINITE, posein._OLD_SEQUENCE, posein._STALE,
              posein._LOW_QUALITY, posein._NOT_ALLOWED, posein._OFF_TABLE,
              posein._THETA_RANGE, posein._TIME_STEP, posein._SEQUENCE_JUMP,
-             posein._RESYNCED, posein._JUMP)
+             posein._RESYNCED, posein._JUMP, posein._UNSIGNED, posein._BAD_TAG,
+             posein._REPLAYED)
     names = ("rx_datagrams", "rx_accepted", "rx_superseded", "rx_bad_size", "rx_bad_magic",
              "rx_bad_version", "rx_other_body", "rx_untracked", "rx_non_finite",
              "rx_old_sequence", "rx_stale", "rx_low_quality", "rx_not_allowed",
              "rx_off_table", "rx_theta_range", "rx_time_step", "rx_sequence_jump",
-             "rx_resynced", "rx_jump")
+             "rx_resynced", "rx_jump", "rx_unsigned", "rx_bad_tag", "rx_replayed")
     assert [RX[n] for n in names] == list(order)
     assert posein.REJECT_FIELDS == tuple(n for n in names if n not in (
         "rx_datagrams", "rx_accepted", "rx_superseded", "rx_resynced"))
@@ -251,7 +252,10 @@ REJECTIONS = [
     ("body-2", "rx_other_body", P(body=2), {}, None),
     ("body-257-same-low-byte", "rx_other_body", P(body=BODY + 256), {}, None),
     ("untracked", "rx_untracked", P(tracked=False), {}, None),
-    ("untracked-other-flags-set", "rx_untracked", with_byte(P(), 5, 0xFE), {}, None),
+    # (bit 1 is the signed flag: the others)
+    ("untracked-other-flags-set", "rx_untracked", with_byte(P(), 5, 0xFC), {}, None),
+    # the signed flag on 56 bytes: a signed packet cut short
+    ("signed-flag-56-bytes", "rx_bad_size", with_byte(P(), 5, 0x03), {}, None),
 ] + [
     (f"{name}-{label}", "rx_non_finite", P(**{name: v}), {}, None)
     for name in ("time", "x", "y", "theta", "quality")
@@ -516,13 +520,14 @@ def _until(cond, what, limit=5.0):
 
 
 @pytest.mark.parametrize("mode", ["kernel", "none"])
-@pytest.mark.parametrize("size", [1, 55, 57, 300])
+@pytest.mark.parametrize("size", [1, 55, 57, 71, 73, 300])
 def test_the_kernels_program_steers_a_wrong_size_away_from_the_accepting_socket(
         make, senders, mode, size):
     """The steering program's size check: an allowed sender's datagram of any size
-    but 56 bytes goes to the bad-size socket (2), never to the accepting one (0),
-    which sees only 56-byte ones. (In the accepting socket it would still be counted
-    as rx_bad_size by the Python check: only where it waits tells the two apart.)"""
+    but 56 or 72 bytes goes to the bad-size socket (2), never to the accepting one
+    (0), which sees only 56- and 72-byte ones. (In the accepting socket it would still
+    be counted as rx_bad_size by the Python check: only where it waits tells the two
+    apart.)"""
     src = make(mode)
     assert src.steering
     accepting, not_allowed, bad_size, empty = src._socks
@@ -863,15 +868,15 @@ def test_attach_continues_the_counts_into_the_records_rx_group(make, senders):
 def test_counters_of_the_wrong_length_are_refused(senders):
     src = UdpPoseSource(pose_cfg(), capture_time=Clock())
     try:
-        with pytest.raises(ValueError, match="expected 19 values, got 18"):
-            src.attach(array.array("d", bytes(8 * 18)))
-        with pytest.raises(ValueError, match="expected 19 values, got 20"):
-            src.attach(array.array("d", bytes(8 * 20)))
+        with pytest.raises(ValueError, match="expected 22 values, got 21"):
+            src.attach(array.array("d", bytes(8 * 21)))
+        with pytest.raises(ValueError, match="expected 22 values, got 23"):
+            src.attach(array.array("d", bytes(8 * 23)))
     finally:
         src.close()
-    with pytest.raises(ValueError, match="expected 19 values, got 1"):
+    with pytest.raises(ValueError, match="expected 22 values, got 1"):
         UdpPoseSource(pose_cfg(), capture_time=Clock(), counters=array.array("d", [0.0]))
-    given_ = array.array("d", bytes(8 * 19))
+    given_ = array.array("d", bytes(8 * 22))
     src = UdpPoseSource(pose_cfg(), capture_time=Clock(), counters=given_)
     try:
         assert src.counters is given_
@@ -932,12 +937,15 @@ def packets(draw):
     seq = draw(st.one_of(st.integers(0, 40), st.integers(0, 2**32 - 1)))
     reserved = draw(st.sampled_from([0, 0, 0, 1, 2**32 - 1]))
     raw = bytearray(_POSE.pack(POSE_MAGIC, version, flags, body, seq, reserved, *vals))
+    if draw(st.integers(0, 3)) == 0:     # signed (no key here: taken on its pose)
+        raw[5] |= 0x02
+        raw += draw(st.binary(min_size=16, max_size=16))
     flips = draw(st.one_of(st.just([]), st.lists(
         st.tuples(st.integers(0, POSE_SIZE - 1), st.integers(1, 255)), min_size=1,
         max_size=2)))
     for i, v in flips:
         raw[i] ^= v
-    cut = draw(st.sampled_from([None] * 12 + [0, 8, 55, 57, 300]))
+    cut = draw(st.sampled_from([None] * 12 + [0, 8, 55, 57, 71, 72, 73, 300]))
     if cut is not None:
         raw = raw[:cut] if cut <= len(raw) else raw + bytes(cut - len(raw))
     return bytes(raw)
@@ -956,12 +964,14 @@ def _classify(ok_sender: bool, d: bytes):
         return "empty"
     if not ok_sender:
         return "rx_not_allowed"
-    if len(d) != POSE_SIZE:
+    if len(d) not in (POSE_SIZE, 72):
         return "rx_bad_size"
     if d[:4] != POSE_MAGIC:
         return "rx_bad_magic"
     if d[4] != POSE_VERSION:
         return "rx_bad_version"
+    if bool(d[5] & 2) != (len(d) == 72):      # the signed flag and the size disagree
+        return "rx_bad_size"
     if d[6] | (d[7] << 8) != BODY:
         return "rx_other_body"
     if not d[5] & 1:
