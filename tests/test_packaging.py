@@ -183,5 +183,8 @@ def test_the_wheels_extras_bring_what_the_pi_goes_without(built):
     assert _required(reqs, laptop, "pi") - _required(reqs, laptop) == {"rpi-lgpio"}
     # the station extra is the three of them
     (station,) = [r for r in reqs if canonicalize_name(r.name) == "flightsw"]
-    assert station.extras == {"figures", "export", "progress"}
+    assert station.extras == {"figures", "export", "progress", "relay"}
     assert station.marker.evaluate({**laptop, "extra": "station"})
+    # flightsw[relay]: natnet anywhere, libmotioncapture only where it has wheels
+    assert _required(reqs, laptop, "relay") - _required(reqs, laptop) == {"natnet", "motioncapture"}
+    assert _required(reqs, pi, "relay") - _required(reqs, pi) == {"natnet"}

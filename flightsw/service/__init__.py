@@ -15,8 +15,9 @@ from flightsw.service.install import (FLIGHTSW_SERVICE, InstallError, InstallFai
                                       add_install_arguments, install_command,
                                       install_service, render_unit)
 from flightsw.service.link import LinkError, client_handshake, new_key, read_key
-from flightsw.service.sdnotify import until_stopped
+from flightsw.service.sdnotify import notify, until_stopped, watchdog_interval
 
 __all__ = ["LinkError", "client_handshake", "new_key", "read_key", "until_stopped",
+           "notify", "watchdog_interval",
            "FLIGHTSW_SERVICE", "InstallError", "InstallFailed", "Service",
            "add_install_arguments", "install_command", "install_service", "render_unit"]

@@ -13,7 +13,7 @@ import sys
 import threading
 import time
 
-from flightsw.service.sdnotify import notify, watchdog_interval
+from flightsw.service import notify, watchdog_interval
 from ground.relay.frames import SourceError
 from ground.relay.relay import Relay, StatusWriter
 from ground.relay.sources import make_source

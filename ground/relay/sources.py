@@ -19,26 +19,27 @@ def make_source(cfg) -> Source:
         import_natnet()         # the missing extra said now, not at the first connect
         return NatNetSource(relay.natnet)
     # RECONCILE (helper E): the other sources' modules and constructors
-    if kind == "spot":
-        module, name, section = "ground.relay.spot", "SpotSource", relay.spot
-    elif kind == "motioncapture":
-        module, name, section = "ground.relay.mocap", "MotionCaptureSource", relay.motioncapture
-    elif kind == "replay":
-        if not relay.replay.file:
-            raise SourceError("relay.replay.file: expected a recording (relay.source = "
-                              "'replay'), got ''")
-        module, name, section = "ground.relay.replay", "ReplaySource", relay.replay
-    else:
-        raise SourceError(f"relay.source: expected one of 'natnet', 'motioncapture', "
-                          f"'spot', 'replay', got {kind!r}")
-    import importlib
-
     try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as exc:
+        if kind == "spot":
+            from ground.relay.spot import SpotSource
+
+            return SpotSource(relay.spot)
+        if kind == "motioncapture":
+            from ground.relay.mocap import MotionCaptureSource
+
+            return MotionCaptureSource(relay.motioncapture)
+        if kind == "replay":
+            if not relay.replay.file:
+                raise SourceError("relay.replay.file: expected a recording (relay.source = "
+                                  "'replay'), got ''")
+            from ground.relay.replay import ReplaySource
+
+            return ReplaySource(relay.replay)
+    except ImportError as exc:
         if exc.name and exc.name.startswith("ground"):
             raise SourceError(f"relay.source = {kind!r}: not available in this build "
-                              f"({module} missing)") from None
+                              f"({exc.name} missing)") from None
         raise SourceError(f"relay.source = {kind!r} needs {exc.name}: "
                           f"pip install 'flightsw[relay]'") from None
-    return getattr(mod, name)(section)
+    raise SourceError(f"relay.source: expected one of 'natnet', 'motioncapture', "
+                      f"'spot', 'replay', got {kind!r}")
