@@ -367,6 +367,9 @@ class Flight:
             "realtime": rt_summary(self.rt_steps),
             "memory": mem,
             "pose_filtering": self.poses.filtering,
+            # how signed poses' tags are checked ("libcrypto", "hashlib", "off"); None:
+            # not a network source
+            "pose_signing": getattr(self.poses, "signing_backend", None),
             "pose_kernel_drops": self.pose_kernel_drops,
             "clock": "lockstep" if self.lockstep else type(self.clock).__name__,
             "watchdog": self.watchdog.summary(),

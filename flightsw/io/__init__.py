@@ -3,7 +3,8 @@
 - :mod:`.clock`: the clocks (monotonic for real time, virtual and lockstep for the
   simulator), behind the tick's ``Clock`` port; ``capture_offset_from_env``: the
   capture clock's injected offset (``FLIGHTSW_CAPTURE_CLOCK_OFFSET_S``).
-- :mod:`.posein`: motion-capture poses over UDP (kernel-filtered, bounded, counted).
+- :mod:`.posein`: motion-capture poses over UDP (kernel-filtered, bounded, counted),
+  signed ones checked by :mod:`.hmac256` (truncated HMAC-SHA256 without allocation).
 - :mod:`.actuators`: the valves: GPIO PWM through rpi-lgpio, a PWM board over serial
   (pyserial), or UDP frames to the simulator; ``serial_open_reason``: why a serial
   port could not be opened, in words (hil says it the same way for its board's port).

@@ -1,14 +1,26 @@
-"""Pose input over UDP: the pose packets of the ground relay (flightsw.wire, v1).
+"""Pose input over UDP: the pose packets of the ground relay (flightsw.wire, v1, signed
+or not).
 
 Every tick the non-blocking socket is drained; of the valid packets for the configured
 body, the newest is handed to the estimator. Nothing is raised and nothing allocated
 per datagram: each one is read into a preallocated buffer and checked through
 memoryview casts of it. A datagram is rejected and counted (the record's "rx" group)
-when:
+when, in this order:
 
 - its sender is not in ``pose.allow`` (address, and port if given);
-- its size is not the packet's;
-- its magic or version is wrong; it is for another body; the body is not tracked;
+- its size is neither the packet's (56) nor the signed packet's (72);
+- its magic or version is wrong; its signed flag (bit 1) and its size disagree
+  (``rx_bad_size``);
+- it is not authentic, judged before anything of its pose is read, so that a forged
+  packet changes no state of the stream (last accepted pose, candidate of a new
+  stream, counter): with a key (``pose.key_file``), a signed packet whose tag is not
+  HMAC-SHA256(pose key, bytes 0..63)[:8] (``rx_bad_tag``; checked without allocation,
+  :mod:`flightsw.io.hmac256`), then one whose counter is not above the last verified
+  packet's (``rx_replayed``: the counter of a packet whose tag is right is kept even
+  if the packet is refused further down, and for the source's life, across runs);
+  an unsigned packet when ``pose.require_signed`` (``rx_unsigned``). Without a key a
+  signed packet is judged on its pose alone;
+- it is for another body; the body is not tracked;
 - a value is NaN or infinite; its quality is below ``pose.min_quality``;
 - it is implausible (:class:`flightsw.config.PoseLimits`): a position further than
   ``pose.table_margin_m`` outside the table (``rx_off_table``), an attitude beyond
@@ -44,7 +56,7 @@ it into the preallocated buffer. On Linux (>= 4.5) the kernel sorts the datagram
 before Python sees them: four sockets share the port (SO_REUSEPORT) and a
 classic-BPF program attached to the group steers
 
-    0  accepted: an allowed sender (any, without an allow-list), exactly 56 bytes;
+    0  accepted: an allowed sender (any, without an allow-list), 56 or 72 bytes;
     1  a sender not in ``pose.allow`` (``rx_not_allowed``);
     2  an allowed sender, another size (``rx_bad_size``);
     3  zero-length datagrams, which a socket filter on that socket drops.
@@ -60,14 +72,18 @@ Where the steering program cannot be attached, one socket does it all:
 datagram), and a socket filter that drops zero-length datagrams; where not even that
 filter attaches (not Linux), a guarded read after five quiet ticks flushes them.
 :attr:`UdpPoseSource.filtering` says how the allow-list is enforced ("kernel",
-"python" or "none"), :attr:`UdpPoseSource.steering` whether the kernel sorts.
+"python" or "none"), :attr:`UdpPoseSource.steering` whether the kernel sorts,
+:attr:`UdpPoseSource.signing_backend` how tags are checked ("libcrypto", "hashlib"
+or "off").
 
 Requirements (tests/flightsw/io/test_posein.py): POSE-1 each rejection reason is counted and none
 raises; POSE-2 arbitrary datagrams never raise and never pass an invalid pose, and
 the source agrees with a plain model of these rules (tests/fuzz); POSE-3 no
-allocation per tick (tests/flightsw/tick/test_hot_path.py); POSE-4 zero-length and junk datagrams do
-not starve valid ones; POSE-5 no single packet locks the sender out, a restarted
-sender is followed.
+allocation per tick (tests/flightsw/tick/test_hot_path.py, signed packets too); POSE-4
+zero-length and junk datagrams do not starve valid ones; POSE-5 no single packet
+locks the sender out, a restarted sender is followed; POSE-6 a signed packet with a
+wrong tag, a replayed one, an unsigned one where a tag is required are refused and
+counted, and change nothing (tests/flightsw/io/test_posein_signed.py).
 """
 
 from __future__ import annotations
