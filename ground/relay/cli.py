@@ -3,6 +3,7 @@
     ground relay run [-c FILE]                the relay in the foreground (the service's)
     ground relay status [-c FILE] [--json]    its status file, as text or JSON
     ground relay calibrate ...                the mocap -> table transform from known points
+    ground relay install-service [...]        ground-relay.service for this venv
 
 ``-c/--config`` (after ``relay``'s command) or ``ground --config`` (before it) names
 the ground configuration; its [relay] section and [[platform]] entries are the relay's.
@@ -32,6 +33,10 @@ def add_parser(sub, common) -> None:
     rsub.add_parser("run", parents=[common, cfg],
                     help="run the relay (foreground; the ground-relay service's command)")
     rsub.add_parser("status", parents=[common, cfg], help="the running relay's counters")
+    from ground.install import RELAY_SERVICE, add_arguments
+
+    add_arguments(rsub.add_parser("install-service", help="write ground-relay.service for "
+                                  "this venv, add its user and folders"), RELAY_SERVICE)
     _calibrate_parser(rsub, [common, cfg])
 
 
@@ -57,6 +62,10 @@ def main(args) -> int:
     from ground.config import load_ground_config
 
     action = args.relay_command
+    if action == "install-service":
+        from ground.install import RELAY_SERVICE, main as install_main
+
+        return install_main(args, RELAY_SERVICE)
     if action == "calibrate":
         try:
             from ground.relay import calibrate
