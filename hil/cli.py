@@ -13,6 +13,7 @@
                   [--json] [...]
     hil bench-ground [--wheel WHEEL] [--deploys N] [--rates 50,500] [--duration S]
                      [--keep DIR] [--json]
+    hil bench relay [--duration S] [--rate HZ] [--keep DIR] [--json]
     hil scenarios
 
 Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr),
@@ -166,6 +167,19 @@ def _parser() -> argparse.ArgumentParser:
     gb.add_argument("--keep", type=Path, metavar="DIR",
                     help="build the station in DIR and keep it (keys, logs, runs)")
     gb.add_argument("--json", action="store_true")
+
+    bn = sub.add_parser("bench", help="benchmarks of the ground station's parts")
+    bsub = bn.add_subparsers(dest="bench_command", required=True, metavar="WHAT")
+    br = bsub.add_parser("relay", help="ground relay latency on loopback: a NatNet emulator "
+                                       "at 500 Hz, 2 rigid bodies, a real ground relay run")
+    br.add_argument("--duration", type=float, default=8.0, metavar="S",
+                    help="seconds of frames (default 8: the relay's latency ring)")
+    br.add_argument("--rate", type=float, default=500.0, metavar="HZ",
+                    help="frame rate (default 500)")
+    br.add_argument("--keep", type=Path, metavar="DIR",
+                    help="write the ground configuration, keys, status and relay log in DIR "
+                         "and keep them")
+    br.add_argument("--json", action="store_true")
 
     sub.add_parser("scenarios", help="list the shipped scenarios")
     return p
@@ -533,6 +547,23 @@ def cmd_serve(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from hil.bench.relay import bench_relay, format_relay_bench
+
+    _positive("duration", args.duration)
+    _positive("rate", args.rate)
+    if args.keep is not None and args.keep.exists() and not args.keep.is_dir():
+        raise ConfigError(f"--keep: expected a folder, got a file: {args.keep}")
+    try:
+        r = bench_relay(args.duration, args.rate, folder=args.keep,
+                        progress=lambda line: print(f"hil bench relay: {line}",
+                                                    file=sys.stderr, flush=True))
+    except RuntimeError as exc:       # the relay did not come up or died
+        return error("hil bench relay", args.json, str(exc), "failed", 1)
+    print(json.dumps(r, indent=2) if args.json else format_relay_bench(r))
+    return 0
+
+
 def cmd_scenarios(args) -> int:
     for name, s in builtin_scenarios().items():
         print(f"{name:<14}{s.description}")
@@ -548,7 +579,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return {"thesis": cmd_thesis, "run": cmd_run, "scenarios": cmd_scenarios,
                 "bench-run": cmd_bench_run, "serve": cmd_serve,
-                "bench-ground": cmd_bench_ground}[args.command](args)
+                "bench-ground": cmd_bench_ground, "bench": cmd_bench}[args.command](args)
     except ConfigError as exc:
         return error("hil", getattr(args, "json", False), str(exc), "config", 2)
     except KeyboardInterrupt:

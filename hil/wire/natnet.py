@@ -229,6 +229,7 @@ class NatNetServer:
                                        "send_errors"), 0)
         self.number = 0
         self.last_frame: bytes | None = None
+        self.sent_ns = 0
         self._lock = threading.Lock()
         self._connected = threading.Event()
         self._closed = False
@@ -320,6 +321,12 @@ class NatNetServer:
                                      models_changed)
         return self.resend_frame()
 
+    def stream(self, frame: bytes) -> bool:
+        """A frame packed beforehand (:func:`pack_frame`) to every client (a benchmark's
+        stream: no packing between the frames' deadlines)."""
+        self.last_frame = frame
+        return self.resend_frame()
+
     def resend_frame(self) -> bool:
         """The last frame again, byte for byte (the lockstep's first-pose repeat)."""
         with self._lock:
@@ -327,6 +334,8 @@ class NatNetServer:
         if not clients or self.last_frame is None:
             self.counters["frames_unsent"] += 1
             return False
+        # the send's start on this host's clock (hil bench relay: the chain's latency)
+        self.sent_ns = time.perf_counter_ns()
         sent = [self._send(self.last_frame, a) for a in clients]
         if any(sent):
             self.counters["frames"] += 1
