@@ -205,6 +205,10 @@ def cmd_platforms(args) -> int:
     lines = [f"{p['name']:<12}{p['address']:<24}" + _link_state(p)
              + (f"; {_clock_text(p['clock'], short=True)}" if p.get("clock") else "")
              for p in r["platforms"]]
+    from ground.relay.status import platform_summary
+
+    lines = [line + (f"\n{'':<12}{platform_summary(p['relay'])}" if p.get("relay") else "")
+             for line, p in zip(lines, r["platforms"])]
     t = r["telemetry"]
     lines = lines or ["no platforms configured"]
     lines.append(f"live telemetry on UDP {t['port']}: {t['malformed']} malformed datagrams, "
@@ -259,6 +263,10 @@ def cmd_status(args) -> int:
         f"{h['disk_free_bytes'] / 1e9:.1f} GB, clock {time.strftime('%H:%M:%S', time.gmtime(h['time_unix']))} UTC "
         f"({h['time_unix'] - time.time():+.3f} s from here)",
     ] + ([f"  {_clock_text(r['clock'])}"] if r.get("clock") else []))
+    from ground.relay.status import platform_summary
+
+    if r.get("relay"):
+        text += f"\n  {platform_summary(r['relay'])}"
     _out(args, r, text)
     return 0
 

@@ -237,12 +237,22 @@ class GroundDaemon:
         finally:
             writer.close()
 
+    def _relay(self) -> dict | None:
+        """The relay's status file (``ground relay``, a process of its own), or None."""
+        from ground.relay.status import read_status
+
+        return read_status(self.cfg.relay.status_file)
+
     async def op_platforms(self, say) -> dict:
+        from ground.relay.status import platform_entry
+
+        relay = self._relay()
         return {"platforms": [
             {"name": n, "address": f"{l.entry.address}:{l.entry.port}",
              "connected": l.link is not None, "state": l.state,
              "since": _utc(l.since), "error": l.error, "lost": l.lost,
-             "platform": (l.hello or {}).get("platform"), "clock": l.clock_entry()}
+             "platform": (l.hello or {}).get("platform"), "clock": l.clock_entry(),
+             "relay": platform_entry(relay, n)}
             for n, l in self.links.items()],
             "telemetry": {"port": self.cfg.ground.telemetry_port,
                           "malformed": self.collector.live.malformed,
@@ -259,6 +269,9 @@ class GroundDaemon:
         link = self._link(platform)
         r = await link.call({"cmd": "status"})
         r["clock"] = link.clock_entry()       # the ground's measurement of its clock
+        from ground.relay.status import platform_entry
+
+        r["relay"] = platform_entry(self._relay(), platform)    # its pose stream, if relayed
         return r
 
     async def op_releases(self, say, platform: str) -> dict:

@@ -19,7 +19,8 @@ import os
 import time
 from pathlib import Path
 
-__all__ = ["STATUS_VERSION", "write_status", "read_status", "platform_summary"]
+__all__ = ["STATUS_VERSION", "write_status", "read_status", "platform_entry",
+           "platform_summary"]
 
 STATUS_VERSION = 1
 STALE_S = 5.0        # a status not rewritten for this long: its relay is not running
@@ -54,26 +55,35 @@ def read_status(path: str | Path) -> dict | None:
     return obj
 
 
-def platform_summary(status: dict | None, name: str) -> str | None:
-    """One line of a platform's relay counters (``ground platforms``/``ground status``),
-    or None if the status has none for it."""
+def platform_entry(status: dict | None, name: str) -> dict | None:
+    """What ``ground platforms``/``ground status`` show of the relay for platform
+    ``name``: its counters with the relay's state, the status's age and the latency;
+    None when there is no status or it has no such platform."""
     if not status:
         return None
     p = (status.get("platforms") or {}).get(name)
     if not isinstance(p, dict):
         return None
-    state = status.get("state", "?")
-    age = status.get("age_s")
+    return {**p, "state": status.get("state"), "age_s": status.get("age_s"),
+            "latency_us": status.get("latency_us")}
+
+
+def platform_summary(entry: dict | None) -> str | None:
+    """One line of a :func:`platform_entry` (None for None)."""
+    if not entry:
+        return None
+    state = entry.get("state", "?")
+    age = entry.get("age_s")
     if state != "stopped" and isinstance(age, (int, float)) and age > STALE_S:
         state = f"{state}? (status {age:.0f} s old)"
-    off = p.get("clock_offset_s")
+    off = entry.get("clock_offset_s")
     clock = f"offset {off:+.6f} s" if isinstance(off, (int, float)) else "offset unknown"
-    if p.get("clock_warning"):
-        clock += f" ({p['clock_warning']})"
-    lat = status.get("latency_us") or {}
+    if entry.get("clock_warning"):
+        clock += f" ({entry['clock_warning']})"
+    lat = entry.get("latency_us") or {}
     lat_text = (f", latency p50 {lat['p50']:.0f} us p99 {lat['p99']:.0f} us"
-                if isinstance(lat.get("p50"), (int, float)) and isinstance(lat.get("p99"), (int, float))
-                else "")
-    return (f"relay {state}: {p.get('poses_out', 0)} poses, {p.get('untracked_out', 0)} untracked "
-            f"({p.get('lost', 0)} lost), {p.get('send_errors', 0)} send errors; clock {clock}"
-            f"{lat_text}")
+                if isinstance(lat.get("p50"), (int, float))
+                and isinstance(lat.get("p99"), (int, float)) else "")
+    return (f"relay {state}: {entry.get('poses_out', 0)} poses, "
+            f"{entry.get('untracked_out', 0)} untracked ({entry.get('lost', 0)} lost), "
+            f"{entry.get('send_errors', 0)} send errors; clock {clock}{lat_text}")
