@@ -243,7 +243,11 @@ class StatusWriter(threading.Thread):
 
     def run(self) -> None:
         while not self.stop.wait(STATUS_PERIOD_S):
-            self.write_once()
+            try:
+                self.write_once()
+            except Exception as exc:    # a status must never stop the status for good
+                self.write_errors += 1
+                self.last_error = f"{type(exc).__name__}: {exc}"
 
 
 __all__ += ["StatusWriter", "SourceError"]

@@ -181,3 +181,48 @@ def test_relay_run_bad_key_is_one_line_exit_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "ground", "relay", "status", "-c", str(cfg)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "no relay status at" in r.stderr
+
+
+def test_relay_without_motive_is_ready_connecting_and_stops_on_sigint(tmp_path):
+    """No server on the command port: the service is up (READY=1, STATUS=connecting,
+    WATCHDOG=1 from its loop), its status says "connecting" and why, and it retries;
+    SIGINT: STOPPING=1, exit 0, "stopped"."""
+    import socket as _s
+
+    notify = _s.socket(_s.AF_UNIX, _s.SOCK_DGRAM)
+    path = tmp_path / "notify"
+    notify.bind(str(path))
+    notify.settimeout(20)
+    port = MotiveServer({})                 # a port nobody answers on once closed
+    dead = port.port
+    port.close()
+    status_file = tmp_path / "relay.json"
+    cfg = tmp_path / "ground.toml"
+    cfg.write_text(f'[ground]\nclock_file = "{tmp_path / "none.json"}"\n'
+                   f'[relay]\nstatus_file = "{status_file}"\nsign = false\n'
+                   f'[relay.natnet]\ncommand_port = {dead}\n')
+    env = dict(os.environ, NOTIFY_SOCKET=str(path), WATCHDOG_USEC="400000")
+    proc = subprocess.Popen([sys.executable, "-m", "ground", "relay", "run", "-c", str(cfg)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    try:
+        got = []
+        while not any(m.startswith("READY=1") for m in got) or "WATCHDOG=1" not in got:
+            got.append(notify.recv(4096).decode())
+        ready = next(m for m in got if m.startswith("READY=1"))
+        assert "STATUS=connecting: natnet: no answer from Motive at 127.0.0.1:" in ready
+        _wait(lambda: status_file.exists() and any(
+            w.startswith("natnet: no answer from Motive")
+            for w in json.loads(status_file.read_text())["warnings"]), what="the status")
+        st = json.loads(status_file.read_text())
+        assert st["state"] == "connecting" and st["source"]["frames"] == 0
+        assert any(w.startswith("clock offset unknown: no ") for w in st["warnings"])
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(20) == 0, proc.stderr.read()
+        while "STOPPING=1" not in got:
+            got.append(notify.recv(4096).decode())
+        assert json.loads(status_file.read_text())["state"] == "stopped"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        notify.close()
