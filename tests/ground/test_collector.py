@@ -32,6 +32,10 @@ class FakePlatform:
         self.legacy, self.exit = legacy, exit
         self.calls: list[dict] = []
 
+    async def measure_clock(self):
+        """The clock at a run's end: not measurable here (as with an older daemon)."""
+        return None
+
     async def call(self, req: dict, timeout: float = 30.0) -> dict:
         self.calls.append(req)
         if self.drops:
