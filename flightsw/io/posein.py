@@ -280,6 +280,15 @@ class UdpPoseSource(PoseSourceBase):
         mv = memoryview(self._raw)
         self._mv = mv
         self._f64 = mv[16:POSE_SIZE].cast("d")   # time, x, y, theta, quality
+        # recv_into takes its arguments as a tuple (METH_VARARGS): called as
+        # fn(*args) with a tuple made once and a method bound once, CPython hands that
+        # tuple over as it is; written out, every call would make one (off a free
+        # list, unseen by tracemalloc, but made: flightsw.host.allocprobe)
+        self._recv_args = (mv, _READ)
+        self._recv = self.sock.recv_into
+        if self.steering:
+            self._recv_na = self._not_allowed.recv_into
+            self._recv_bs = self._bad_size.recv_into
         # The tag of a signed packet is checked in this buffer, where it was read.
         self._tags = TagChecker(key, self._raw, native_tags) if key is not None else None
         self.signing_backend = "off" if self._tags is None else self._tags.backend
@@ -600,14 +609,13 @@ class UdpPoseSource(PoseSourceBase):
             return have
         return self._consider(n, have)
 
-    def _drain_rejects(self, sock: socket.socket, fd: int, counter: int) -> None:
+    def _drain_rejects(self, recv, fd: int, counter: int) -> None:
         """Count what the kernel steered to a rejecting socket (at most a bounded
         number per call: a flood costs a bounded time per tick)."""
         c = self.counters
-        b = self._mv
         k = 0
         while k < _MAX_PER_TICK and self._waiting(fd):
-            sock.recv_into(b, _READ)
+            recv(*self._recv_args)
             c[_DATAGRAMS] = c[_DATAGRAMS] + 1.0
             c[counter] = c[counter] + 1.0
             k += 1
@@ -627,8 +635,8 @@ class UdpPoseSource(PoseSourceBase):
             self._reject_tick += 1
             if self._reject_tick >= _REJECT_EVERY:
                 self._reject_tick = 0
-                self._drain_rejects(self._not_allowed, self._nfd, _NOT_ALLOWED)
-                self._drain_rejects(self._bad_size, self._bfd, _BAD_SIZE)
+                self._drain_rejects(self._recv_na, self._nfd, _NOT_ALLOWED)
+                self._drain_rejects(self._recv_bs, self._bfd, _BAD_SIZE)
         j = 0
         seen = self.seen_waiting          # a lockstep clock has just seen one waiting
         self.seen_waiting = False
@@ -637,7 +645,7 @@ class UdpPoseSource(PoseSourceBase):
             if self._check_sender:
                 n, addr = self.sock.recvfrom_into(b, _READ)
             else:
-                n = self.sock.recv_into(b, _READ)
+                n = self._recv(*self._recv_args)
             j += 1
             c[_DATAGRAMS] = c[_DATAGRAMS] + 1.0
             if self._check_sender and not self._sender_allowed(addr):

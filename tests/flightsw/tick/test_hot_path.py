@@ -433,3 +433,128 @@ def test_tick_with_udp_poses_and_real_valves_allocates_nothing(cfg, tmp_path):
     poses.close()
     os.close(master)
     sink.close()
+
+
+@pytest.mark.parametrize("path", ["kernel", "fallback"])
+def test_tick_with_signed_udp_poses_allocates_nothing(cfg, tmp_path, path):
+    """POSE-3 with signed packets (issue 11): every tick gets a signed pose over a real
+    socket on 127.0.0.1 whose tag is checked (libcrypto), and every 10 ticks a forged
+    copy (one tag byte changed: rx_bad_tag), a replay of the same bytes (rx_replayed)
+    and an unsigned pose (pose.require_signed: rx_unsigned) arrive beside it. Through
+    the kernel's steering (allow-list in the kernel) and the single-socket fallback
+    (``kernel_filter=False``, no allow-list: recv_into). Measured both ways: the tick's
+    tracemalloc peak is no higher than an empty function's, and the zero-slack probe
+    sees nothing made, not even a tuple."""
+    import dataclasses
+    import os
+    import socket
+
+    from flightsw.io.posein import UdpPoseSource
+    from flightsw.keyfile import new_key
+    from flightsw.wire import pack_pose, pose_key, sign_pose
+
+    link = new_key()
+    key_path = tmp_path / "red.key"
+    key_path.write_text(link.hex())
+    os.chmod(key_path, 0o600)
+    pose = dataclasses.replace(
+        cfg.pose, bind="127.0.0.1", port=0, key_file=str(key_path), require_signed=True,
+        allow=("127.0.0.1",) if path == "kernel" else ())
+    poses = UdpPoseSource(pose, lambda: 0.0, kernel_filter=(path == "kernel"),
+                          limits=cfg.pose_limits)
+    assert poses.steering == (path == "kernel")
+    assert poses.filtering == ("kernel" if path == "kernel" else "none")
+    assert poses.signing_backend == "libcrypto"
+    pk = pose_key(link)
+    n = 2000 + 3 * N // 2
+    t0 = 1_700_000_000_000_000
+    good, extra = [], []
+    for k in range(n):
+        t = k * 0.002
+        phi = -math.pi / 2 + 2 * math.pi * t / 180.0
+        plain = pack_pose(1, k + 1, t, 1.752 + 0.803 * math.cos(phi),
+                          1.206 + 0.803 * math.sin(phi),
+                          math.remainder(phi + math.pi, 2 * math.pi))
+        signed = sign_pose(plain, pk, t0 + k)
+        # (send's arguments as tuples made here: socket.send takes a tuple, and the
+        # probe would see one made per call)
+        good.append((signed,))
+        m = k % 10
+        if m == 3:                      # a forged copy first: its last tag byte
+            forged = bytearray(signed)
+            forged[71] ^= 0x5A
+            extra.append(((bytes(forged),), None))
+        elif m == 5:                    # the same bytes again, after the good one
+            extra.append((None, (signed,)))
+        elif m == 7:                    # unsigned, first
+            extra.append(((plain,), None))
+        else:
+            extra.append((None, None))
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.connect(poses.address)           # send(): no address to parse per datagram
+    send = tx.send
+    p = Pipeline(cfg, poses, controller="sac")
+    times = [k * 0.002 for k in range(n)]
+
+    def deliver(k):
+        before, after = extra[k]
+        if before is not None:
+            send(*before)
+        send(*good[k])
+        if after is not None:
+            send(*after)
+
+    def one(k, tick):
+        deliver(k)                      # on loopback before the tick looks
+        tracemalloc.reset_peak()
+        before = tracemalloc.get_traced_memory()[0]
+        tick(times[k])
+        return tracemalloc.get_traced_memory()[1] - before
+
+    def probed(k):
+        deliver(k)
+        p.tick(times[k])
+
+    def empty(t):
+        pass
+
+    ks = list(range(n))
+    sent = []                           # the ranges of ks sent
+    try:
+        for k in ks[:1500]:
+            deliver(k)
+            p.tick(times[k])
+        with gc_paused():
+            tracemalloc.start()
+            try:
+                for k in ks[1500:1800]:      # settle under tracing, not measured
+                    deliver(k)
+                    p.tick(times[k])
+                worst_empty = max(one(k, empty) for k in ks[1800:1850])
+                for _ in range(4):           # take the datagrams the empty run left
+                    p.tick(times[1849])
+                worst = max(one(k, p.tick) for k in ks[1850:2000])
+            finally:
+                tracemalloc.stop()
+        assert worst <= worst_empty, (path, worst, worst_empty)
+        probe = AllocProbe()
+        timed = ks[2000:2000 + N]
+        with gc_paused():
+            base = probe.baseline(timed)
+            seen = probe.run(probed, timed)
+        assert AllocProbe.within(seen, base), (path, sorted(seen)[-3:], sorted(base))
+        sent = ks[:2000 + N]
+        # every check really ran: the forged, replayed and unsigned packets all
+        # refused and counted, every good one taken (or superseded by a newer one)
+        i = p.layout.index
+        v = p.values
+        assert v[i["rx_bad_tag"]] == sum(1 for k in sent if k % 10 == 3)
+        assert v[i["rx_replayed"]] == sum(1 for k in sent if k % 10 == 5)
+        assert v[i["rx_unsigned"]] == sum(1 for k in sent if k % 10 == 7)
+        assert v[i["rx_datagrams"]] == len(sent) + 3 * len(sent) // 10
+        assert v[i["rx_accepted"]] + v[i["rx_superseded"]] == len(sent)
+        assert v[i["rx_accepted"]] >= len(sent) - 60
+        assert v[i["pose_accepted"]] == v[i["rx_accepted"]]
+    finally:
+        tx.close()
+        poses.close()
