@@ -66,6 +66,9 @@ def serve(cfg, *, out=sys.stderr) -> int:
                           lambda: (state["state"], source, list(state["warnings"])))
     recorder = _recorder(cfg, source, out)
     status.write_once()
+    if status.last_error:       # it runs on without one: say so once, not every second
+        print(f"ground relay: warning: no status file: {status.last_error} "
+              f"(relay.status_file)", file=out, flush=True)
     status.start()
     interval = watchdog_interval()
     next_ping = time.monotonic()
