@@ -7,7 +7,10 @@ datagrams of one poll (so that the split of datagrams into polls is the test's, 
 the network's; the sockets themselves, the kernel's steering and its dropping of
 zero-length datagrams are tested in tests/flightsw/io/test_posein.py). The model below is written from the
 module docstring of flightsw.io.posein, not from its code: every counter after every
-poll, and every pose delivered, must agree.
+poll, and every pose delivered, must agree. Signed packets among them (issue 11):
+without a key taken on their pose; with one, the model checks each tag with
+:mod:`hmac` (flightsw.wire.pose_tag) and each counter against the last verified, so a
+packet with a wrong tag that passed, or a raise, would break the agreement.
 """
 
 from __future__ import annotations
@@ -20,7 +23,8 @@ import struct
 
 from flightsw.config import JUMP_SLACK_M, JUMP_SLACK_RAD, PoseLimits, default_config
 from flightsw.io.posein import RESYNC_AFTER, RESYNC_SILENCE, RX_FIELDS, UdpPoseSource
-from flightsw.wire import POSE_MAGIC, POSE_SIZE, pack_pose, unpack_pose
+from flightsw.wire import (POSE_MAGIC, POSE_SIGNED_SIZE, POSE_SIZE, pack_pose, pose_key,
+                           pose_tag, sign_pose, unpack_pose)
 
 BODY = 1
 NOW = 1000.0
@@ -33,8 +37,10 @@ class Model:
     RESYNC_AFTER consistent packets once the accepted one has been silent for
     RESYNC_SILENCE polls, the newest of a poll delivered."""
 
-    def __init__(self, cfg, limits: PoseLimits, now: float):
+    def __init__(self, cfg, limits: PoseLimits, now: float, key: bytes | None = None):
         self.cfg, self.lim, self.now = cfg, limits, now
+        self.key = key                    # the pose key, or None: tags not checked
+        self.counter = -1                 # the last verified counter
         self.counts = dict.fromkeys(RX_FIELDS, 0)
         self.last = None                  # (seq, time, x, y, theta) of the last accepted
         self.cand = None                  # (count, seq, time, x, y, theta) of another
@@ -43,13 +49,27 @@ class Model:
     def verdict(self, d: bytes):
         """The state-free counter for ``d``, or None: a plausible, fresh pose."""
         c, lim = self.cfg, self.lim
-        if len(d) != POSE_SIZE:
+        if len(d) not in (POSE_SIZE, POSE_SIGNED_SIZE):
             return "rx_bad_size"
         if d[:4] != POSE_MAGIC:
             return "rx_bad_magic"
-        _, ver, flags, body, seq, _, t, x, y, th, q = _POSE.unpack(d)
+        _, ver, flags, body, seq, _, t, x, y, th, q = _POSE.unpack_from(d)
         if ver != 1:
             return "rx_bad_version"
+        if flags & 2:                     # signed
+            if len(d) != POSE_SIGNED_SIZE:
+                return "rx_bad_size"
+            if self.key is not None:
+                if pose_tag(self.key, d) != d[64:72]:
+                    return "rx_bad_tag"
+                counter = int.from_bytes(d[56:64], "little")
+                if counter <= self.counter:
+                    return "rx_replayed"
+                self.counter = counter
+        elif len(d) != POSE_SIZE:
+            return "rx_bad_size"
+        elif c.require_signed:
+            return "rx_unsigned"
         if body != c.body_id:
             return "rx_other_body"
         if not flags & 1:
@@ -96,7 +116,7 @@ class Model:
             if v is not None:
                 self.counts[v] += 1
                 continue
-            _, _, _, _, seq, _, t, x, y, th, q = _POSE.unpack(d)
+            _, _, _, _, seq, _, t, x, y, th, q = _POSE.unpack_from(d)
             here = (seq, t, x, y, th)
             reason = None if self.last is None else self.why_not(self.last, *here)
             if reason is not None:
@@ -174,7 +194,38 @@ def _packet(rng: random.Random, stream: dict) -> bytes:
         d = d[:rng.randrange(POSE_SIZE)] if rng.random() < 0.5 else d + b"\0"
     if rng.random() < 0.01:
         d = bytearray(rng.randbytes(rng.choice([POSE_SIZE, rng.randrange(256)])))
-    return bytes(d)
+    return _signed(rng, stream, bytes(d))
+
+
+def _signed(rng: random.Random, stream: dict, d: bytes) -> bytes:
+    """``d``, signed with ``stream["key"]`` at the stream's rate ``stream["sign"]``:
+    mostly with the sender's counter rule, else damaged (a tag or signed byte changed,
+    another key, an older or the same counter, a packet sent before replayed)."""
+    if stream.get("sign", 0.0) == 0.0 or len(d) != POSE_SIZE:
+        return d
+    sent = stream["sent"]
+    r = rng.random()
+    if r > stream["sign"]:
+        return d                                          # unsigned
+    if r < 0.03 and sent:                                 # a packet sent before
+        return rng.choice(sent)
+    key = stream["key"]
+    stream["counter"] = max(stream["counter"] + 1, stream["clock_us"] + int(
+        stream["now"] * 1e6))
+    counter = stream["counter"]
+    if r < 0.06:                                          # an older, or the same, counter
+        counter -= rng.choice([0, 1, 2, 1000])
+    elif r < 0.08:
+        key = pose_key(bytes(32))                         # another platform's key
+    out = bytearray(sign_pose(d, key, max(1, counter)))
+    if rng.random() < 0.06:                               # one byte changed, anywhere
+        out[rng.randrange(POSE_SIGNED_SIZE)] ^= 1 << rng.randrange(8)
+    if rng.random() < 0.01:                               # or cut
+        out = out[:rng.randrange(POSE_SIGNED_SIZE)]
+    out = bytes(out)
+    sent.append(out)
+    del sent[:-20]
+    return out
 
 
 class Queue:
@@ -183,7 +234,7 @@ class Queue:
     def __init__(self):
         self.datagrams = []
 
-    def recv_into(self, buf, nbytes=0):
+    def recv_into(self, buf, nbytes=0):  # (as the socket's: its arguments, a tuple)
         d = self.datagrams.pop(0)
         n = min(len(d), nbytes or len(buf))
         buf[:n] = d[:n]
@@ -193,21 +244,37 @@ class Queue:
         pass
 
 
-def test_the_pose_source_agrees_with_the_model_of_its_rules(fuzz_n):
-    rng = random.Random(20261215)
+def _agree(fuzz_n, tmp_path=None, sign=0.0, require_signed=False, seed=20261215,
+           delivered_min=0.1):
+    """Fuzz the source against the model; ``sign``: the share of packets signed, with
+    the platform's key when ``tmp_path`` is given (a key file there), else with a key
+    the source does not know. Returns the model's counts."""
+    rng = random.Random(seed)
+    link = bytes(rng.randrange(256) for _ in range(32))
+    key_file = ""
+    if tmp_path is not None:
+        path = tmp_path / "red.key"
+        path.write_text(link.hex())
+        path.chmod(0o600)
+        key_file = str(path)
     cfg = dataclasses.replace(default_config().pose, bind="127.0.0.1", port=0, allow=(),
-                              max_age_s=5.0, min_quality=0.25)
+                              max_age_s=5.0, min_quality=0.25, key_file=key_file,
+                              require_signed=require_signed)
     limits = PoseLimits.of(cfg, (3.7, 2.4))
-    stream = {"seq": 1, "now": NOW, "offset": 0.0}
+    stream = {"seq": 1, "now": NOW, "offset": 0.0, "sign": sign, "sent": [],
+              "key": pose_key(link if key_file else bytes(range(32))), "counter": 0,
+              "clock_us": 1_700_000_000_000_000}
     src = UdpPoseSource(cfg, capture_time=lambda: stream["now"], kernel_filter=False,
                         limits=limits)
     try:
-        model = Model(cfg, limits, NOW)
+        assert src.signing_backend == ("libcrypto" if key_file else "off")
+        model = Model(cfg, limits, NOW, pose_key(link) if key_file else None)
         out = memoryview(array.array("d", bytes(56)))
         c = src.counters
         real_socks = src._socks
         queue = Queue()
         src.sock = queue
+        src._recv = queue.recv_into
         src._waiting = lambda fd: bool(queue.datagrams)
         assert src.filtering == "none" and src._empty_filtered
         sent = polls = delivered = resyncs = 0
@@ -227,15 +294,43 @@ def test_the_pose_source_agrees_with_the_model_of_its_rules(fuzz_n):
                 resyncs += got[0] == 2.0
                 assert all(map(math.isfinite, got[2:])) and -0.5 <= got[3] <= 4.2
             assert dict(zip(RX_FIELDS, map(int, c))) == model.counts, polls
-        # the fuzzer reached every rule, or the agreement says little
-        reached = {k for k, v in model.counts.items() if v}
-        assert reached == set(RX_FIELDS) - {"rx_not_allowed"}, set(RX_FIELDS) - reached
         print(f"fuzz_pose: {sent} datagrams in {polls} polls, {delivered} delivered, "
               f"{resyncs} after a resync; {dict((k, v) for k, v in model.counts.items() if v)}")
-        assert delivered > sent // 10 and resyncs > 10
+        assert delivered > sent * delivered_min and resyncs > 10
+        return model.counts
     finally:
         for sock in real_socks:
             sock.close()
+
+
+SIGNING = {"rx_unsigned", "rx_bad_tag", "rx_replayed"}
+
+
+def test_the_pose_source_agrees_with_the_model_of_its_rules(fuzz_n):
+    counts = _agree(fuzz_n)
+    # the fuzzer reached every rule, or the agreement says little
+    reached = {k for k, v in counts.items() if v}
+    assert reached == set(RX_FIELDS) - {"rx_not_allowed"} - SIGNING, \
+        set(RX_FIELDS) - reached
+
+
+def test_without_a_key_signed_packets_are_judged_on_their_pose(fuzz_n):
+    """A quarter signed, with a key the platform does not have: no tag is checked."""
+    counts = _agree(fuzz_n, sign=0.25, seed=11, delivered_min=0.05)
+    reached = {k for k, v in counts.items() if v}
+    assert reached == set(RX_FIELDS) - {"rx_not_allowed"} - SIGNING, \
+        set(RX_FIELDS) - reached
+
+
+def test_with_a_key_no_bad_tag_and_no_replay_passes(fuzz_n, tmp_path):
+    """Nine in ten signed with the platform's key (some damaged, replayed, under an
+    older counter or another key), the rest unsigned and required to be signed: the
+    source agrees with a model that checks every tag with hmac, and never raises."""
+    counts = _agree(fuzz_n, tmp_path, sign=0.9, require_signed=True, seed=12,
+                    delivered_min=0.05)
+    reached = {k for k, v in counts.items() if v}
+    assert SIGNING <= reached, SIGNING - reached
+    assert reached == set(RX_FIELDS) - {"rx_not_allowed"}, set(RX_FIELDS) - reached
 
 
 def test_unpack_pose_returns_none_or_exact_fields(fuzz_n):
