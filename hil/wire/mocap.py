@@ -10,7 +10,10 @@ motion-capture system sends it), optionally
 - withheld in dropout bursts (``dropouts``: (start s, length s) pairs). In a
   dropout the relay sends the packet flagged untracked (the body lost), so that in
   lockstep the flight code's time still moves on; with ``dropout_silent`` nothing is
-  sent at all (real time only).
+  sent at all (real time only);
+- signed (``sign_key``: the platform's pose key, flightsw.wire.pose_key of its link
+  key): 72-byte packets with the counter rule of docs/interfaces.md,
+  ``max(last + 1, time.time_ns() // 1000)``.
 
 Random draws come from one seeded generator, so a seed gives the same poses.
 """
@@ -20,10 +23,11 @@ from __future__ import annotations
 import collections
 import math
 import socket
+import time
 
 import numpy as np
 
-from flightsw.wire import pack_pose
+from flightsw.wire import pack_pose, sign_pose
 
 __all__ = ["Relay"]
 
@@ -34,7 +38,12 @@ class Relay:
     def __init__(self, address: tuple[str, int], body_id: int, *, latency_s: float = 0.0,
                  noise: tuple[float, float, float] = (0.0, 0.0, 0.0), drop: float = 0.0,
                  dropouts=(), dropout_silent: bool = False, seed: int = 0,
-                 period_s: float = 0.002):
+                 period_s: float = 0.002, sign_key: bytes | None = None):
+        if sign_key is not None and len(sign_key) != 32:
+            raise ValueError(f"Relay: sign_key: expected a 32-byte pose key, got "
+                             f"{len(sign_key)} bytes")
+        self.sign_key = sign_key
+        self.counter = 0            # the last signed packet's counter (us since the epoch)
         self.address = address
         self.body = body_id
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -79,13 +88,18 @@ class Relay:
         self._last = pack_pose(self.body, self.seq, t if stamp is None else stamp, x, y,
                                math.remainder(theta, _TWO_PI),
                                1.0 if tracked else 0.0, tracked=tracked)
+        if self.sign_key is not None:
+            # the sender's counter rule: increasing, and across restarts too
+            self.counter = max(self.counter + 1, time.time_ns() // 1000)
+            self._last = sign_pose(self._last, self.sign_key, self.counter)
         self.sock.sendto(self._last, self.address)
         self.sent += 1
         return True
 
     def resend_last(self) -> None:
         """The last packet again, byte for byte (the lockstep hand-shake repeats the
-        first pose until the flight code answers; the repeat is dropped there)."""
+        first pose until the flight code answers; the repeat is dropped there: an old
+        sequence, or, signed, a replayed counter)."""
         self.sock.sendto(self._last, self.address)
 
     def close(self) -> None:

@@ -546,3 +546,53 @@ def test_a_tag_check_through_libcrypto_allocates_nothing():
         base_peak = peak(empty)
         assert peak(one) <= base_peak
     assert results[0] == 3000.0 + 3100.0
+
+
+# ----------------------------------------------------------------------------------
+# the simulator's relay signs (hil.wire.mocap.Relay, sign_key)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_the_simulators_relay_signs_what_the_platform_accepts(make, link_key, mode):
+    from hil.wire.mocap import Relay
+
+    key, path = link_key
+    src = make(mode, key_file=str(path), require_signed=True)
+    relay = Relay(src.address, BODY, sign_key=pose_key(key))
+    stranger = Relay(src.address, BODY, sign_key=pose_key(new_key()))
+    plain = Relay(src.address, BODY)
+    out = memoryview(array.array("d", bytes(56)))
+    try:
+        counters = []
+        got = []
+        for k in range(1, 21):
+            assert relay.send(T(k), 1.0 + 0.001 * k, 0.75, 0.25)
+            counters.append(relay.counter)
+            assert len(relay._last) == POSE_SIGNED_SIZE
+            assert int.from_bytes(relay._last[56:64], "little") == relay.counter
+            stranger.send(T(k), 2.0, 2.0, 0.0)
+            plain.send(T(k), 2.0, 2.0, 0.0)
+            deadline = time.monotonic() + 5.0
+            while src.counters[D] < 3 * k:
+                src.poll(out)
+                if out[0]:
+                    got.append((out[1], out[3]))
+                assert time.monotonic() < deadline
+        relay.resend_last()                       # byte for byte: a replay
+        deadline = time.monotonic() + 5.0
+        while src.counters[D] < 61:
+            src.poll(out)
+            assert out[0] == 0.0 and time.monotonic() < deadline
+        # strictly increasing, microseconds since the epoch (now, give or take)
+        assert all(b > a for a, b in zip(counters, counters[1:]))
+        assert abs(counters[0] / 1e6 - time.time()) < 60.0
+        assert got == [(float(k), 1.0 + 0.001 * k) for k in range(1, 21)]
+        c = counts(src)
+        assert c["rx_accepted"] == 20.0 and c["rx_bad_tag"] == 20.0
+        assert c["rx_unsigned"] == 20.0 and c.get("rx_replayed", 0.0) == 1.0
+        with pytest.raises(ValueError, match="sign_key: expected a 32-byte pose key, got 16"):
+            Relay(src.address, BODY, sign_key=bytes(16))
+    finally:
+        for r in (relay, stranger, plain):
+            r.close()
+
