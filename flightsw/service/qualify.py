@@ -122,6 +122,8 @@ def _fly(python: str, env: dict, cfg: FlightConfig, duration_s: float,
     fcfg = with_overrides(cfg, **{
         "pose.bind": "127.0.0.1", "pose.port": pose_port, "pose.allow": ["127.0.0.1"],
         "pose.max_age_s": 0.0, "pose.start_timeout_s": 60.0,
+        # its own poses are unsigned: the platform's key and requirements stay out
+        "pose.key_file": "", "pose.require_signed": False, "pose.require_allow": False,
         "actuator.kind": "udp", "actuator.pwm_hz": min(rate, 1000.0),
         "actuator.min_on_time_s": 0.0, "actuator.udp.host": "127.0.0.1",
         "actuator.udp.port": frames_sock.getsockname()[1], "actuator.udp.rate_hz": rate,
