@@ -18,21 +18,21 @@ def make_source(cfg) -> Source:
 
         import_natnet()         # the missing extra said now, not at the first connect
         return NatNetSource(relay.natnet)
-    # RECONCILE (helper E): the other sources' modules and constructors
     try:
         if kind == "spot":
-            from ground.relay.spot import SpotSource
+            from ground.relay.spot_source import SpotSource, spot_bodies
 
-            return SpotSource(relay.spot)
+            # SPOT's bodies by index, named as the platforms name them ("red"/"0", ...)
+            return SpotSource(relay.spot, spot_bodies(cfg.platform))
         if kind == "motioncapture":
-            from ground.relay.mocap import MotionCaptureSource
+            from ground.relay.mocaplib_source import MotionCaptureSource
 
             return MotionCaptureSource(relay.motioncapture)
         if kind == "replay":
             if not relay.replay.file:
                 raise SourceError("relay.replay.file: expected a recording (relay.source = "
                                   "'replay'), got ''")
-            from ground.relay.replay import ReplaySource
+            from ground.relay.replay_source import ReplaySource
 
             return ReplaySource(relay.replay)
     except ImportError as exc:
