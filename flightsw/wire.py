@@ -43,6 +43,8 @@ __all__ = [
     "POSE_SIGNED_SIZE", "POSE_TAG_SIZE", "POSE_SIGNED_PART", "pose_key", "pose_tag",
     "sign_pose", "SPOT_MOCAP_PORT", "SPOT_MOCAP_VALUES", "SPOT_MOCAP_SIZE", "SPOT_MOCAP_REQUEST_MAX",
     "pack_spot_mocap", "unpack_spot_mocap",
+    "RECORDING_MAGIC", "RECORDING_VERSION", "RECORDING_HEADER", "RECORDING_RECORD",
+    "RECORDING_MAX_RAW", "RECORDING_MAX_HEADER", "RECORDING_MC_COUNT", "RECORDING_MC_BODY",
 ]
 
 if sys.byteorder != "little":  # pragma: no cover - every Pi and PC we target is LE
@@ -649,3 +651,39 @@ LOG_MAX_BLOCK_RECORDS = 65536
 # runs from: the release id in this environment variable (flightsw.service.releases,
 # Releases.env), written into the log header's "release".
 RELEASE_ENV = "FLIGHTSW_RELEASE"
+
+
+# ----------------------------------------------------------------------------------
+# Relay recording v1 (file: ``relay.record``, written by ground.relay.record, read by
+# ``relay.source = "replay"``, ground.relay.replay_source). Little-endian.
+#
+#   header:  off size type   field
+#            0   8    u8[8]  magic b"FSWREC1\n"
+#            8   4    u32    n: bytes of JSON that follow (at most RECORDING_MAX_HEADER)
+#            12  n    utf-8  {"version": 1, "kind": "natnet"|"spot"|"motioncapture",
+#                            "describe": the source's describe(), "started_at": unix s}
+#   record:  0   4    u32    L: bytes of the raw frame (1 .. RECORDING_MAX_RAW)
+#            4   8    f64    arrival, s (the relay's time.time() when the frame came)
+#            12  L    u8[L]  the raw frame as the source had it (natnet: the datagram;
+#                            spot: the 104-byte answer; motioncapture: RECORDING_MC_*)
+#
+# A file is a header, then records; a header may come again (the source opened again,
+# its description changed): the records after it are decoded by it. Read as a u32, a
+# header's first 4 bytes (b"FSWR", 1381454662) exceed RECORDING_MAX_RAW, so a reader
+# tells a header from a record by its first 4 bytes. A reader stops at the first
+# record that is neither (corrupt) or runs past the end of the file (truncated: a
+# relay killed mid-write).
+#
+# motioncapture's raw frame (libmotioncapture hands over decoded bodies, no bytes):
+#   u16 count, then per body: u8 name length k, k bytes utf-8 name, 7 f64 x, y, z
+#   (source units, mocap frame), qx, qy, qz, qw.
+
+RECORDING_MAGIC = b"FSWREC1\n"
+RECORDING_VERSION = 1
+RECORDING_HEADER = struct.Struct("<8sI")
+RECORDING_RECORD = struct.Struct("<Id")
+RECORDING_MAX_RAW = 65536
+RECORDING_MAX_HEADER = 1 << 20
+RECORDING_MC_COUNT = struct.Struct("<H")
+RECORDING_MC_BODY = struct.Struct("<7d")
+assert RECORDING_HEADER.size == 12 and RECORDING_RECORD.size == 12
