@@ -136,11 +136,6 @@ def _recorder(cfg, source, out):
     """The recording of every raw frame (relay.record), or None."""
     if not cfg.relay.record:
         return None
-    # RECONCILE (helper E): the recorder's module and calls
-    try:
-        from ground.relay.record import Recorder
-    except ImportError:
-        print("ground relay: warning: relay.record is set but this build has no recorder",
-              file=out)
-        return None
-    return Recorder(cfg.relay.record)
+    from ground.relay.record import Recorder
+
+    return Recorder(cfg.relay.record, out=out)     # never raises: a failure is a warning
