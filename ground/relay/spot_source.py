@@ -12,6 +12,10 @@ does not transform them. Each request ends in exactly one of:
   the server does not see is sent as it was last seen, so a repeated time is "no
   new frame" and nothing is forwarded; the platform's pose timeout does the rest);
 - ``decode_errors``: an answer that is not 104 bytes;
+
+(a body whose three values are those of the last frame bit for bit, under a new time,
+is one the server no longer sees: it is in the frame untracked, counted ``repeated``;
+a real system's values always carry some noise)
 - ``drops``: no answer within ``timeout_s`` (or the request refused: ICMP port
   unreachable, also counted in ``socket_errors``).
 
@@ -69,11 +73,12 @@ class SpotDecoder:
 
     def __init__(self, counters: dict[str, int], names: dict[int, str] | None = None):
         self.counters = counters
-        for k in ("frames", "decode_errors", "unchanged"):
+        for k in ("frames", "decode_errors", "unchanged", "repeated"):
             counters.setdefault(k, 0)
         self.names = {0: "red", 1: "black"} if names is None else dict(names)
         self._order = sorted(self.names.items())
         self.last_time: float | None = None
+        self._last_values: dict[int, tuple] = {}
 
     @classmethod
     def from_description(cls, desc: dict, counters: dict[str, int] | None = None):
@@ -95,8 +100,17 @@ class SpotDecoder:
             return None
         self.last_time = t
         self.counters["frames"] += 1
-        bodies = [Body(name, True, None, None, (v[1 + 3 * i], v[2 + 3 * i], v[3 + 3 * i]))
-                  for i, name in self._order]
+        bodies = []
+        last = self._last_values
+        for i, name in self._order:
+            planar = (v[1 + 3 * i], v[2 + 3 * i], v[3 + 3 * i])
+            # the server repeats a body it does not see, bit for bit (no flag): a new
+            # time with the same values is that body lost, sent untracked, never stale
+            seen = planar != last.get(i)
+            if not seen:
+                self.counters["repeated"] += 1
+            last[i] = planar
+            bodies.append(Body(name, seen, None, None, planar, 1.0 if seen else 0.0))
         return Frame(arrival, arrival_ns, t if math.isfinite(t) else math.nan, -1, bodies,
                      bytes(data))
 
@@ -139,6 +153,7 @@ class SpotSource:
         self._asked_at = None
         self._next_at = time.monotonic()
         self.decoder.last_time = None
+        self.decoder._last_values.clear()
         # the server must answer once: a relay "running" on nothing helps nobody
         deadline = time.monotonic() + self.connect_timeout_s
         before = dict(self.counters)
@@ -147,6 +162,7 @@ class SpotSource:
             if frame is not None or self.counters["decode_errors"] > before["decode_errors"]:
                 self.counters.update(before)    # the probe is not part of the stream
                 self.decoder.last_time = None
+                self.decoder._last_values.clear()
                 return
         self.close()
         self.counters.update(before)

@@ -92,7 +92,10 @@ def test_against_hil_spot_server_by_index():
         assert src.counters["unchanged"] >= 10 and src.counters["frames"] == 1
         srv.set(12.502, 1.3, -0.7, 0.31)
         f2 = collect(src, 1)[0]
-        assert f2.bodies[1].planar == (1.3, -0.7, 0.31)
+        assert f2.bodies[1].planar == (1.3, -0.7, 0.31) and f2.bodies[1].tracked
+        # the other body's values bit for bit again under a new time: not seen
+        assert f2.bodies[0].planar == (0.5, 0.25, -1.0) and not f2.bodies[0].tracked
+        assert f2.bodies[0].quality == 0.0 and src.counters["repeated"] == 1
         src.close()
     finally:
         srv.close()
@@ -194,6 +197,12 @@ def test_decoder_nan_time_and_description():
     f = d.feed(answer(math.nan, black=(1.0, 2.0, 3.0)), 5.0, 7)
     assert math.isnan(f.source_time) and [b.name for b in f.bodies] == ["black"]
     assert d.feed(answer(math.nan), 5.0, 7) is not None      # NaN never equals: new
-    assert d.feed(b"", 0, 0) is None and c == {"frames": 2, "decode_errors": 1, "unchanged": 0}
+    assert d.feed(b"", 0, 0) is None
+    assert c == {"frames": 2, "decode_errors": 1, "unchanged": 0, "repeated": 0}
+    # hil's dropout: the time moves on, the platform's values stay: untracked
+    f = d.feed(answer(7.0, black=(0.0, 0.0, 0.0)), 5.0, 7)
+    assert not f.bodies[0].tracked and c["repeated"] == 1
+    f = d.feed(answer(7.002, black=(0.0, 0.0, 1e-9)), 5.0, 7)
+    assert f.bodies[0].tracked and c["repeated"] == 1
     d2 = SpotDecoder.from_description(d.describe())
     assert d2.names == {1: "black"}
