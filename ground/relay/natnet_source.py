@@ -90,7 +90,9 @@ class NatNetDecoder:
     replay (``NatNetDecoder.from_description(source.describe())``).
 
     ``counters``: the source's counter dict, updated in place ("decode_errors",
-    "drops", "out_of_order", "before_server_info", "other_messages", "modeldefs").
+    "drops", "frame_jumps" (a frame number RESTART_FRAMES or more ahead: corrupt or a
+    restarted server, one event), "out_of_order", "before_server_info",
+    "other_messages", "modeldefs").
     :meth:`feed` never raises.
     """
 
@@ -99,7 +101,8 @@ class NatNetDecoder:
         self._nn = import_natnet()
         self._Buffer = _bounded_buffer_class(self._nn)
         self.counters = counters
-        for k in ("frames", "decode_errors", "drops", "out_of_order", "before_server_info",
+        for k in ("frames", "decode_errors", "drops", "frame_jumps", "out_of_order",
+                  "before_server_info",
                   "other_messages", "modeldefs"):
             counters.setdefault(k, 0)
         self.version = None if version is None else self._nn.version.Version(*version)
@@ -180,7 +183,11 @@ class NatNetDecoder:
             self.counters["out_of_order"] += 1       # never send an older pose after a newer
             return None
         if last >= 0 and number > last + 1:
-            self.counters["drops"] += number - last - 1
+            if number - last - 1 < RESTART_FRAMES:
+                self.counters["drops"] += number - last - 1
+            else:               # a corrupt or restarted frame number, not lost frames:
+                self.counters["frame_jumps"] += 1       # one event, not billions
+
         self.last_number = number
         self.counters["frames"] += 1
         return Frame(arrival, arrival_ns, t if math.isfinite(t) else math.nan, number,

@@ -38,41 +38,8 @@ STATUS_PERIOD_S = 1.0
 def make_transform(section) -> Callable:
     """``f(position, quaternion) -> (x m, y m, theta rad)`` in the table frame, from the
     [relay.transform] section: ground.relay.transform's :class:`Transform`."""
-    try:
-        from ground.relay.transform import Transform
-    except ImportError:         # RECONCILE: until ground.relay.transform is there
-        return _spec_planar(section)
-    t = Transform.from_section(section)
-    return t.planar
-
-
-def _spec_planar(section) -> Callable:
-    """The spec's formulas (docs/interfaces.md, the relay): R = matrix or Rz(yaw) @ A;
-    p = R @ (s * p_mocap) + offset; theta = atan2 of R @ Rb @ x."""
-    if section.matrix:
-        R = [list(r) for r in section.matrix]
-    else:
-        A = ([[1, 0, 0], [0, 0, -1], [0, 1, 0]] if section.up == "y"
-             else [[1, 0, 0], [0, 1, 0], [0, 0, 1]])
-        c, s_ = math.cos(math.radians(section.yaw_deg)), math.sin(math.radians(section.yaw_deg))
-        Rz = [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]
-        R = [[sum(Rz[i][k] * A[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
-    scale = 0.001 if section.units == "mm" else 1.0
-    ox, oy = section.offset_m[0], section.offset_m[1]
-    (r00, r01, r02), (r10, r11, r12) = R[0], R[1]
-
-    def planar(p, q):
-        px, py, pz = p[0] * scale, p[1] * scale, p[2] * scale
-        qx, qy, qz, qw = q
-        n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw) or 1.0
-        qx, qy, qz, qw = qx / n, qy / n, qz / n, qw / n
-        # first column of Rb (the body's x axis in the mocap frame)
-        bx = 1 - 2 * (qy * qy + qz * qz)
-        by = 2 * (qx * qy + qz * qw)
-        bz = 2 * (qx * qz - qy * qw)
-        return (r00 * px + r01 * py + r02 * pz + ox, r10 * px + r11 * py + r12 * pz + oy,
-                math.atan2(r10 * bx + r11 * by + r12 * bz, r00 * bx + r01 * by + r02 * bz))
-    return planar
+    from ground.relay.transform import Transform
+    return Transform.from_section(section).planar
 
 
 class Relay:
@@ -109,6 +76,7 @@ class Relay:
         self.latency_ns = array.array("q", bytes(8 * LATENCY_RING))
         self.latency_count = 0
         self.latency_max_ns = 0
+        self.recorder = None        # ground.relay.record.Recorder when relay.record is set
 
     # -- the per-frame path --------------------------------------------------------
 
@@ -210,9 +178,13 @@ class Relay:
         if self.no_source_time:
             warns.append(f"{self.no_source_time} frames had no source time (relay.time = "
                          f"'source'): their arrival was sent")
-        return {"version": STATUS_VERSION, "state": state, "written_at": now,
-                "source": src, "latency_us": self.latency(), "platforms": platforms,
-                "warnings": warns}
+        doc = {"version": STATUS_VERSION, "state": state, "written_at": now,
+               "source": src, "latency_us": self.latency(), "platforms": platforms,
+               "warnings": warns}
+        if self.recorder is not None:       # relay.record: what was (not) recorded
+            doc["record"] = dict(self.recorder.counters)
+            warns += self.recorder.warnings()
+        return doc
 
 
 class StatusWriter(threading.Thread):

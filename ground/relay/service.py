@@ -65,6 +65,7 @@ def serve(cfg, *, out=sys.stderr) -> int:
     status = StatusWriter(relay, cfg.relay.status_file, source.kind,
                           lambda: (state["state"], source, list(state["warnings"])))
     recorder = _recorder(cfg, source, out)
+    relay.recorder = recorder
     status.write_once()
     if status.last_error:       # it runs on without one: say so once, not every second
         print(f"ground relay: warning: no status file: {status.last_error} "

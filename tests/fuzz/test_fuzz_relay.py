@@ -96,7 +96,7 @@ def fuzz_natnet(rng, n, relay, counts):
     dec.feed(info, 0.0, 0)
     dec.feed(modeldef, 0.0, 0)
     c0 = dict(c)
-    ignored = ("drops",)                  # frame-number gaps: not one per input
+    ignored = ("drops", "frame_jumps")    # frame-number gaps: not one per input
     served = 0
     for k in range(n):
         r = rng.random()

@@ -200,3 +200,42 @@ def test_natnet_decoder_bounded_on_bad_counts():
     assert dec.feed(b"\x07\x00\x09\x00abc", 0.0, 0) is None      # size field wrong
     assert counters["decode_errors"] == 5 and counters["other_messages"] == 1
     assert dec.names == {1: "red"} and counters["frames"] == 0
+
+
+def test_natnet_frame_number_gaps_and_jumps():
+    """A gap of k frame numbers is k drops; a jump of RESTART_FRAMES or more (a corrupt
+    number, a restarted Motive) one frame_jump, not billions of drops; an older frame
+    (within RESTART_FRAMES) out_of_order and not passed on."""
+    pytest.importorskip("natnet")
+    from ground.relay.natnet_source import RESTART_FRAMES, NatNetDecoder
+    from hil.wire.natnet import RigidBody, pack_frame, pack_modeldef, pack_server_info
+
+    bodies = [RigidBody("RB1", 1, (0.1, 0.2, 0.3))]
+    counters: dict[str, int] = {}
+    dec = NatNetDecoder(counters)
+    dec.feed(pack_server_info(), 0.0, 0)
+    dec.feed(pack_modeldef(bodies), 0.0, 0)
+    numbers = [10, 11, 14, 13, 15 + RESTART_FRAMES, 2**32 - 1, 2**32 - 1 - 5, 2**32 - 2]
+    passed = [n for n in numbers if dec.feed(pack_frame(n, 0.0, bodies), 0.0, 0) is not None]
+    assert passed == [10, 11, 14, 15 + RESTART_FRAMES, 2**32 - 1]
+    assert counters["drops"] == 2            # 12 and 13 (the late 13 is not a frame)
+    assert counters["frame_jumps"] == 2 and counters["out_of_order"] == 3
+    assert counters["frames"] == 5 and counters["decode_errors"] == 0
+
+
+def test_status_carries_the_recording(rig, tmp_path):
+    """relay.record: its counters in the status, and why it stopped among the warnings
+    (a recorder that cannot write says so in the status, not only on stderr)."""
+    import io
+
+    from ground.relay.record import Recorder
+
+    make, socks, out = rig
+    relay = Relay(make(), {}, out)
+    assert "record" not in relay.status("running", None, "natnet")
+    (tmp_path / "not-a-recording").write_bytes(b"something else")
+    relay.recorder = Recorder(str(tmp_path / "not-a-recording"), out=io.StringIO())
+    doc = relay.status("running", None, "natnet")
+    assert doc["record"]["records"] == 0
+    assert any(w.startswith("relay.record: ") and "something else" in w for w in doc["warnings"])
+    relay.recorder.close()

@@ -82,18 +82,6 @@ def test_from_section_is_the_config():
     assert t.scale == 0.001
 
 
-def test_agrees_with_relay_fallback_formulas():
-    # the relay's loop had the spec's formulas inline until this module came
-    from ground.relay.relay import _spec_planar
-    sec = TransformSection(up="y", units="mm", yaw_deg=-42.0, offset_m=(0.3, -0.7, 0.0))
-    ours, theirs = Transform.from_section(sec).planar, _spec_planar(sec)
-    rng = random.Random(3)
-    for _ in range(100):
-        p = tuple(rng.uniform(-3000, 3000) for _ in range(3))
-        q = tuple(rng.uniform(-1, 1) for _ in range(4))
-        assert ours(p, q) == pytest.approx(theirs(p, q), abs=1e-9)
-
-
 @pytest.mark.parametrize("kw,key,got", [
     ({"up": "x"}, "relay.transform.up", "'x'"),
     ({"units": "cm"}, "relay.transform.units", "'cm'"),
