@@ -131,6 +131,7 @@ class NatNetRelay(VendorRelay):
         self.server = NatNetServer(host, port, bodies, scale=frame.scale, rate_hz=rate_hz)
         self.address = self.server.address
         self._was_present = True
+        self._last_t = 0.0
 
     def _place(self, body: RigidBody, x: float, y: float, theta: float) -> None:
         body.position, body.quaternion = self.frame.to_mocap(x, y, theta)
@@ -144,10 +145,15 @@ class NatNetRelay(VendorRelay):
             self._place(b, x, y, theta)
         changed = b.present != self._was_present
         self._was_present = b.present
+        self._last_t = t
         return self.server.send_frame(t, models_changed=changed)
 
     def resend_last(self) -> None:
-        self.server.resend_frame()
+        # The lockstep's first-pose repeat: the same bodies and time in a frame of a new
+        # number, as Motive's stream goes on (a relay drops a frame number it has seen:
+        # the same bytes again would never reach a flight that was not listening yet);
+        # the flight's lockstep clock drops the copies it does not need by their time.
+        self.server.send_frame(self._last_t)
 
     def wait_client(self, timeout: float) -> bool:
         return self.server.wait_client(timeout)

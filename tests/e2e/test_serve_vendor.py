@@ -81,15 +81,15 @@ def test_natnet_lockstep_one_frame_a_tick(tmp_path):
         seen, seq = 0, 1
         deadline = time.monotonic() + 60
         while seen < TICKS and time.monotonic() < deadline and p.poll() is None:
-            if len(client.frames) > seen:
-                # answer each new frame once (the first may come again: the hand-shake's
-                # repeat, the same bytes, the same frame number)
-                numbers = {f.prefix.frame_number for f in client.frames}
-                if len(numbers) > seen:
-                    seen = len(numbers)
-                    valve(vs, board, seq)
-                    seq += 1
-                    continue
+            # answer each new time once, as the flight's lockstep clock does (the first
+            # frame may come again until answered: the same time in a frame of a new
+            # number, which a relay forwards)
+            times = {f.suffix.timestamp for f in list(client.frames)}
+            if len(times) > seen:
+                seen = len(times)
+                valve(vs, board, seq)
+                seq += 1
+                continue
             time.sleep(0.0005)
         res = finish(p)
     finally:
@@ -101,10 +101,14 @@ def test_natnet_lockstep_one_frame_a_tick(tmp_path):
     assert (res["ended"], res["ticks"]) == ("duration", TICKS)
     assert [(b.name, b.id_num) for b in client.descs[0].rigid_bodies] == [("red", 1),
                                                                           ("ghost", 2)]
+    numbers = [f.prefix.frame_number for f in client.frames]
+    assert numbers == list(range(1, len(numbers) + 1))     # every frame a new number
     frames = {}
-    for f in client.frames:
-        frames.setdefault(f.prefix.frame_number, f)
+    for f in client.frames:                  # by tick: the first frame of each time
+        frames.setdefault(round(f.suffix.timestamp / DT) + 1, f)
     assert sorted(frames) == list(range(1, TICKS + 1))
+    repeats = [f for f in client.frames if f.suffix.timestamp == 0.0][1:]
+    assert all(f.rigid_bodies == frames[1].rigid_bodies for f in repeats)   # the same pose
     log = read_log(tmp_path / "shim.fswlog")
     x, y, th = log.column("true_x"), log.column("true_y"), log.column("true_theta")
     assert np.ptp(x) > 0 and np.ptp(th) > 0        # it moved: the check below means something
