@@ -437,10 +437,6 @@ def _serve_mocap(args, cfg):
 
         from hil.wire.mocap import Relay
 
-        import inspect
-
-        if "sign_key" not in inspect.signature(Relay).parameters:   # (until it can)
-            raise ConfigError("--sign-key: this checkout's pose relay cannot sign yet")
         try:
             key = pose_key(read_key(args.sign_key))
         except ValueError as exc:

@@ -175,3 +175,68 @@ def test_bad_options_one_line_exit_2(argv, message):
                        text=True, timeout=60)
     assert p.returncode == 2 and p.stdout == ""
     assert p.stderr.count("\n") == 1 and message in p.stderr, p.stderr
+
+
+def test_sign_key_signs_the_pose_packets(tmp_path):
+    """--mocap pose --sign-key FILE: 72-byte packets, the tag of the key derived from
+    the link key file (flightsw.wire.pose_key), counters increasing."""
+    from flightsw.keyfile import new_key
+    from flightsw.wire import POSE_FLAG_SIGNED, pose_key, pose_tag, unpack_pose
+
+    link = new_key()
+    kf = tmp_path / "red.key"
+    kf.write_text(link.hex() + "\n")
+    kf.chmod(0o600)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(0.05)
+    board = free_udp_port()
+    p = subprocess.Popen(
+        [sys.executable, "-m", "hil", "serve", "--transport", "udp", "--udp-port", str(board),
+         "--timing", "lockstep", "--duration", "0.01", "--json", "--start-timeout", "60",
+         "--platform", f"127.0.0.1:{rx.getsockname()[1]}", "--sign-key", str(kf)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    vs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    got = []
+    try:
+        assert "signed poses to 127.0.0.1:" in readline_within(p, 60.0)
+        valve(vs, board, 0, air=False, duties=[0.0] * N)
+        seq, times = 1, set()
+        deadline = time.monotonic() + 60
+        while len(times) < 6 and time.monotonic() < deadline and p.poll() is None:
+            try:
+                data = rx.recv(256)
+            except socket.timeout:
+                continue
+            got.append(data)
+            t = unpack_pose(data).time
+            if t not in times:
+                times.add(t)
+                valve(vs, board, seq)
+                seq += 1
+        res = finish(p)
+    finally:
+        vs.close()
+        rx.close()
+        if p.poll() is None:
+            p.kill()
+    assert (res["ended"], res["ticks"]) == ("duration", 6)
+    key = pose_key(link)
+    counters = []
+    for data in got:
+        assert len(data) == 72 and data[5] & POSE_FLAG_SIGNED
+        assert pose_tag(key, data[:64]) == data[64:]
+        counters.append(int.from_bytes(data[56:64], "little"))
+    # strictly increasing, but for the first pose's repeats (the same bytes again)
+    assert sorted(set(counters)) == [c for i, c in enumerate(counters)
+                                      if i == 0 or c != counters[i - 1]]
+
+
+def test_sign_key_refused_one_line(tmp_path):
+    kf = tmp_path / "open.key"
+    kf.write_text("00" * 32 + "\n")
+    kf.chmod(0o644)
+    p = subprocess.run([sys.executable, "-m", "hil", "serve", "--platform", "127.0.0.1:9",
+                        "--sign-key", str(kf)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and p.stdout == "" and p.stderr.count("\n") == 1
+    assert "--sign-key: " in p.stderr and "expected mode 0600" in p.stderr, p.stderr

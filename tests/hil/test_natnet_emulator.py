@@ -152,3 +152,20 @@ def test_commands_answered_as_motive_or_refused(relay):
     assert _ask(port, 6) == relay.server.last_frame                # the last frame again
     assert relay.server.counters["unrecognized"] == 1
 
+
+
+def test_the_first_frames_repeat_has_a_new_number(relay):
+    """Lockstep's repeat of the first frame (until the flight answers): the same bodies
+    and time in a frame of the next number, since a relay drops a number it has seen
+    (the same bytes again never reached a flight that was not listening yet)."""
+    c = Client(relay.address[1])
+    try:
+        relay.send(0.0, 1.5, 2.5, 0.7)
+        relay.resend_last()
+        relay.resend_last()
+        a, b, d = c.wait(c.frames, 3)
+    finally:
+        c.close()
+    assert [f.prefix.frame_number for f in (a, b, d)] == [1, 2, 3]
+    assert a.suffix.timestamp == b.suffix.timestamp == d.suffix.timestamp == 0.0
+    assert a.rigid_bodies == b.rigid_bodies == d.rigid_bodies
