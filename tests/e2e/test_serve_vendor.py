@@ -240,3 +240,50 @@ def test_sign_key_refused_one_line(tmp_path):
                         "--sign-key", str(kf)], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and p.stdout == "" and p.stderr.count("\n") == 1
     assert "--sign-key: " in p.stderr and "expected mode 0600" in p.stderr, p.stderr
+
+
+def test_natnet_real_time(tmp_path):
+    """--timing realtime: the clock starts at the flight's first frame with the air
+    bearing on, a frame a tick goes to the connected client stamped with the tick's
+    simulated time and carrying the state the log records for that time; the serving
+    ends when the frames stop (the board's watchdog + 0.5 s)."""
+    board = free_udp_port()
+    p = subprocess.Popen(
+        [sys.executable, "-m", "hil", "serve", "--transport", "udp", "--udp-port", str(board),
+         "--timing", "realtime", "--json", "--start-timeout", "60", "--mocap", "natnet",
+         "--mocap-port", "0", "--log", str(tmp_path / "shim.fswlog")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    vs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client = None
+    try:
+        first = readline_within(p, 60.0)
+        port = int(re.search(r"\(Motive\) on 127\.0\.0\.1:(\d+);", first).group(1))
+        client = Client(port, timeout=30.0)
+        for seq in range(200):                     # a flight's frames, about 0.4 s of them
+            valve(vs, board, seq)
+            time.sleep(DT)
+        client.wait(client.frames, 20)
+        res = finish(p)                            # ends 2.5 s after the last frame
+    finally:
+        vs.close()
+        if client is not None:
+            client.close()
+        if p.poll() is None:
+            p.kill()
+    assert res["ended"] == "flight ended"
+    log = read_log(tmp_path / "shim.fswlog")
+    t = list(log.column("t"))
+    x, th = log.column("true_x"), log.column("true_theta")
+    frames = list(client.frames)
+    assert [f.prefix.frame_number for f in frames] == list(range(frames[0].prefix.frame_number,
+                                                                 frames[0].prefix.frame_number
+                                                                 + len(frames)))
+    assert np.all(np.diff([f.suffix.timestamp for f in frames]) > 0)
+    for f in frames:
+        k = t.index(f.suffix.timestamp)            # the tick of that simulated time
+        (body,) = f.rigid_bodies
+        assert body.tracking_valid and body.pos[0] == np.float32(x[k])
+        # up = z (the default frame): theta is the quaternion's angle about z
+        qx, qy, qz, qw = body.rot
+        assert 2 * math.atan2(qz, qw) == pytest.approx(math.remainder(th[k], 2 * math.pi),
+                                                       abs=1e-6)
