@@ -109,6 +109,7 @@ class SpotSection:
     port: int = integer(ge=1, le=65535, default=2000)
     rate_hz: float = number("Hz", gt=0, le=10000, default=500.0)
     timeout_s: float = number("s", gt=0, le=10, default=0.05)
+    lost_after: int = integer(ge=0, le=1000, default=2)   # identical answers in a row: lost
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -14,8 +14,11 @@ does not transform them. Each request ends in exactly one of:
 - ``decode_errors``: an answer that is not 104 bytes;
 
 (a body whose three values are those of the last frame bit for bit, under a new time,
-is one the server no longer sees: it is in the frame untracked, counted ``repeated``;
-a real system's values always carry some noise)
+is counted ``repeated``; ``lost_after`` such frames in a row (2 by default) and it is
+one the server no longer sees: in the frame untracked, never as a stale pose. A real
+system's values always carry some noise; one repeat is let through because a
+simulated plant at rest (the first tick, valves closed) repeats exactly once, and a
+pose one frame old is no hazard)
 - ``drops``: no answer within ``timeout_s`` (or the request refused: ICMP port
   unreachable, also counted in ``socket_errors``).
 
@@ -66,13 +69,17 @@ def spot_bodies(platforms) -> dict[int, str]:
 class SpotDecoder:
     """104-byte answers -> :class:`Frame` (the live source's decoder and a replay's).
 
-    ``counters``: updated in place ("frames", "decode_errors", "unchanged"); ``names``:
+    ``counters``: updated in place ("frames", "decode_errors", "unchanged", "repeated");
+    ``lost_after``: identical answers in a row after which a body is lost; ``names``:
     index (0 red, 1 black) -> the body's name (default both, "red" and "black"; an
     index left out is not in the frames). :meth:`feed` never raises.
     """
 
-    def __init__(self, counters: dict[str, int], names: dict[int, str] | None = None):
+    def __init__(self, counters: dict[str, int], names: dict[int, str] | None = None,
+                 lost_after: int = 2):
         self.counters = counters
+        self.lost_after = lost_after       # repeats in a row that make a body lost (0: never)
+        self._repeats: dict[int, int] = {}
         for k in ("frames", "decode_errors", "unchanged", "repeated"):
             counters.setdefault(k, 0)
         self.names = {0: "red", 1: "black"} if names is None else dict(names)
@@ -83,10 +90,13 @@ class SpotDecoder:
     @classmethod
     def from_description(cls, desc: dict, counters: dict[str, int] | None = None):
         names = {int(k): str(v) for k, v in (desc.get("names") or {}).items()}
-        return cls({} if counters is None else counters, names or None)
+        lost_after = desc.get("lost_after", 2)
+        if not isinstance(lost_after, int) or not 0 <= lost_after <= 1000:
+            lost_after = 2          # a recording's header is data: never trusted blindly
+        return cls({} if counters is None else counters, names or None, lost_after)
 
     def describe(self) -> dict:
-        return {"names": {str(k): v for k, v in self._order}}
+        return {"names": {str(k): v for k, v in self._order}, "lost_after": self.lost_after}
 
     def feed(self, data, arrival: float, arrival_ns: int) -> Frame | None:
         v = unpack_spot_mocap(data)
@@ -106,9 +116,13 @@ class SpotDecoder:
             planar = (v[1 + 3 * i], v[2 + 3 * i], v[3 + 3 * i])
             # the server repeats a body it does not see, bit for bit (no flag): a new
             # time with the same values is that body lost, sent untracked, never stale
-            seen = planar != last.get(i)
-            if not seen:
+            if planar == last.get(i):
                 self.counters["repeated"] += 1
+                n = self._repeats.get(i, 0) + 1
+            else:
+                n = 0
+            self._repeats[i] = n
+            seen = self.lost_after == 0 or n < self.lost_after
             last[i] = planar
             bodies.append(Body(name, seen, None, None, planar, 1.0 if seen else 0.0))
         return Frame(arrival, arrival_ns, t if math.isfinite(t) else math.nan, -1, bodies,
@@ -131,7 +145,7 @@ class SpotSource:
         self.counters: dict[str, int] = {"frames": 0, "decode_errors": 0, "drops": 0,
                                          "unchanged": 0, "requests": 0, "late": 0,
                                          "socket_errors": 0}
-        self.decoder = SpotDecoder(self.counters, names)
+        self.decoder = SpotDecoder(self.counters, names, section.lost_after)
         self.sock: socket.socket | None = None
         self._buf = bytearray(SPOT_MOCAP_SIZE + 1)      # one more: a long answer shows
         self._view = memoryview(self._buf)

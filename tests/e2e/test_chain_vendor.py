@@ -65,7 +65,9 @@ def chain(tmp_path, kind: str):
                   f'command_port = {port}\n'
                   f'[relay.transform]\nup = "y"\nunits = "mm"\nyaw_deg = 30.0\n'
                   f'offset_m = [1.0, 2.0, 0.0]\n' if kind == "natnet" else
-                  f'[relay.spot]\nserver = "127.0.0.1"\nport = {port}\nrate_hz = 500.0\n'
+                  # SPOT's client asks as often as it may: in lockstep every answer with
+                  # a new time is one tick, so the polling rate is the run's pace
+                  f'[relay.spot]\nserver = "127.0.0.1"\nport = {port}\nrate_hz = 5000.0\n'
                   f'timeout_s = 0.05\n')
         ground = tmp_path / "ground.toml"
         ground.write_text(
@@ -101,10 +103,12 @@ def test_off_nominal_sac_through_the_whole_chain(tmp_path, direct, kind):
     assert fly.returncode == 0 and flight["ended"] and flight["faults"] == [], fly.stdout
     assert (shim["ended"], shim["ticks"]) == ("duration", 90001)
     assert abs(shim["steady_max_mm"] - direct) <= 0.5, (shim, direct)
-    # every tick had its pose, signed and verified, none refused
-    # (SPOT: one tick without a fresh pose was seen once in 90001, not yet explained;
-    # NatNet: none)
-    assert flight["pose_missing_ticks"] <= (0 if kind == "natnet" else 1)
+    # every tick had its pose, signed and verified, none refused (SPOT: the plant at
+    # rest on the first tick repeats its values once, which relay.spot.lost_after = 2
+    # lets through)
+    assert flight["pose_missing_ticks"] == 0
+    assert sum(flight["pose"][k] for k in flight["pose"]
+               if k not in ("datagrams", "accepted")) == 0, flight["pose"]
     assert flight["pose"]["bad_tag"] == flight["pose"]["unsigned"] == 0
     assert status["platforms"]["platform"]["poses_out"] >= 90001
     assert status["source"]["decode_errors"] == 0

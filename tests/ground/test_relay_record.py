@@ -70,7 +70,7 @@ def test_layout_bytes(tmp_path):
     (n,) = struct.unpack_from("<I", data, 8)
     doc = json.loads(data[12:12 + n])
     assert doc["version"] == 1 and doc["kind"] == "spot"
-    assert doc["describe"] == {"names": {"0": "red", "1": "black"}}
+    assert doc["describe"] == {"names": {"0": "red", "1": "black"}, "lost_after": 2}
     off = 12 + n
     for f in frames:
         length, arrival = struct.unpack_from("<Id", data, off)

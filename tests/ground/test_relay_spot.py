@@ -93,9 +93,15 @@ def test_against_hil_spot_server_by_index():
         srv.set(12.502, 1.3, -0.7, 0.31)
         f2 = collect(src, 1)[0]
         assert f2.bodies[1].planar == (1.3, -0.7, 0.31) and f2.bodies[1].tracked
-        # the other body's values bit for bit again under a new time: not seen
-        assert f2.bodies[0].planar == (0.5, 0.25, -1.0) and not f2.bodies[0].tracked
-        assert f2.bodies[0].quality == 0.0 and src.counters["repeated"] == 1
+        # the other body's values bit for bit again under a new time: one repeat is
+        # let through (a plant at rest), the second in a row is a body not seen
+        assert f2.bodies[0].planar == (0.5, 0.25, -1.0) and f2.bodies[0].tracked
+        assert src.counters["repeated"] == 1
+        srv.set(12.504, 1.35, -0.7, 0.31)
+        f3 = collect(src, 1)[0]
+        assert f3.bodies[0].planar == (0.5, 0.25, -1.0) and not f3.bodies[0].tracked
+        assert f3.bodies[0].quality == 0.0 and src.counters["repeated"] == 2
+        assert f3.bodies[1].tracked
         src.close()
     finally:
         srv.close()
@@ -199,10 +205,19 @@ def test_decoder_nan_time_and_description():
     assert d.feed(answer(math.nan), 5.0, 7) is not None      # NaN never equals: new
     assert d.feed(b"", 0, 0) is None
     assert c == {"frames": 2, "decode_errors": 1, "unchanged": 0, "repeated": 0}
-    # hil's dropout: the time moves on, the platform's values stay: untracked
-    f = d.feed(answer(7.0, black=(0.0, 0.0, 0.0)), 5.0, 7)
-    assert not f.bodies[0].tracked and c["repeated"] == 1
-    f = d.feed(answer(7.002, black=(0.0, 0.0, 1e-9)), 5.0, 7)
-    assert f.bodies[0].tracked and c["repeated"] == 1
+    # hil's dropout: the time moves on, the platform's values stay: the second repeat
+    # in a row is untracked, and so is every one after it until the values change
+    tracked = [d.feed(answer(t, black=(0.0, 0.0, 0.0)), 5.0, 7).bodies[0].tracked
+               for t in (7.0, 7.002, 7.004)]
+    assert tracked == [True, False, False] and c["repeated"] == 3
+    f = d.feed(answer(7.006, black=(0.0, 0.0, 1e-9)), 5.0, 7)
+    assert f.bodies[0].tracked and c["repeated"] == 3
+    assert d.feed(answer(7.008, black=(0.0, 0.0, 1e-9)), 5.0, 7).bodies[0].tracked
     d2 = SpotDecoder.from_description(d.describe())
-    assert d2.names == {1: "black"}
+    assert d2.names == {1: "black"} and d2.lost_after == 2
+    # lost_after = 1: the first repeat is a loss; 0: never (values taken as they come)
+    for n, want in ((1, [False, False]), (0, [True, True])):
+        d3 = SpotDecoder({}, {0: "red"}, lost_after=n)
+        d3.feed(answer(1.0, red=(1.0, 1.0, 0.0)), 0.0, 0)
+        assert [d3.feed(answer(t, red=(1.0, 1.0, 0.0)), 0.0, 0).bodies[0].tracked
+                for t in (1.002, 1.004)] == want
