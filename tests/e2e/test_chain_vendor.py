@@ -14,11 +14,13 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from daemon_kit import free_udp_port  # tests/e2e
 
 from flightsw.config import default_config, dumps, with_overrides
+from flightsw.io import read_log
 from flightsw.keyfile import new_key
 from hil.bench.station import readline_within
 from hil.lockstep.runner import run_scenario
@@ -37,7 +39,9 @@ def direct():
                         "sac").metrics.steady.max_mm
 
 
-def chain(tmp_path, kind: str):
+def chain(tmp_path, kind: str, duration: str = DURATION, hil_args=()):
+    """One run through the chain; (flight's --json, shim's --json, relay status, the
+    flight's CompletedProcess)."""
     key = tmp_path / "platform.key"
     key.write_text(new_key().hex() + "\n")
     key.chmod(0o600)
@@ -55,8 +59,8 @@ def chain(tmp_path, kind: str):
             [sys.executable, "-m", "hil", "serve", "--config", str(flight_cfg), "--mocap", kind,
              "--mocap-port", "0", *(["--mocap-frame", FRAME] if kind == "natnet" else []),
              "--transport", "udp", "--udp-port", str(board), "--scenario", "off-nominal",
-             "--duration", DURATION, "--timing", "lockstep", "--json",
-             "--start-timeout", "120"], stdout=subprocess.PIPE, text=True)
+             "--duration", duration, "--timing", "lockstep", "--json",
+             "--start-timeout", "120", *hil_args], stdout=subprocess.PIPE, text=True)
         procs.append(serve)
         first = readline_within(serve, 60.0)
         port = int(re.search(r"(?:\(Motive\)|SPOT mocap) on 127\.0\.0\.1:(\d+);",
@@ -83,7 +87,7 @@ def chain(tmp_path, kind: str):
                                   str(ground)], stderr=open(tmp_path / "relay.log", "wb"))
         procs.append(relay)
         fly = subprocess.run([sys.executable, "-m", "flightsw", "run", "--config",
-                              str(flight_cfg), "--clock", "lockstep", "--duration", DURATION,
+                              str(flight_cfg), "--clock", "lockstep", "--duration", duration,
                               "--no-log", "--json", "--controller", "sac"],
                              capture_output=True, text=True, timeout=1200)
         out, _ = serve.communicate(timeout=120)
@@ -112,3 +116,35 @@ def test_off_nominal_sac_through_the_whole_chain(tmp_path, direct, kind):
     assert flight["pose"]["bad_tag"] == flight["pose"]["unsigned"] == 0
     assert status["platforms"]["platform"]["poses_out"] >= 90001
     assert status["source"]["decode_errors"] == 0
+
+
+def test_dropouts_an_unknown_body_and_a_body_lost_mid_run(tmp_path):
+    """Motive's frames say the body is untracked for 40 ms at 5 s (a dropout shorter
+    than pose.timeout_s: flown through), carry a rigid body no platform maps, and from
+    20 s on lack the platform's body altogether (lost): the relay counts each and
+    sends UNTRACKED packets, never the last pose; the flight refuses them as
+    untracked and goes SAFE by its own pose timeout, 0.1 s after the last tracked
+    pose; every valve frame from then on is closed."""
+    flight, shim, status, fly = chain(
+        tmp_path, "natnet", duration="30",
+        hil_args=["--extra-body", "ghost", "--dropout", "5:0.04", "--lose-at", "20",
+                  "--log", str(tmp_path / "shim.fswlog")])
+    assert fly.returncode == 1 and flight["faults"] == ["pose_timeout"], fly.stdout
+    relay = status["platforms"]["platform"]
+    assert status["source"]["unknown_names"] == ["ghost"]
+    assert status["source"]["unknown_bodies"] == status["source"]["relayed"] > 10000
+    assert relay["lost"] >= 50                  # 20 s .. SAFE + the shim's last frames
+    assert relay["untracked_out"] >= 20 + relay["lost"]    # the dropout's 20 frames too
+    # one packet a frame, tracked or not
+    assert relay["poses_out"] + relay["untracked_out"] == status["source"]["relayed"]
+    assert flight["pose"]["untracked"] >= 20 + 50
+    assert flight["pose"]["accepted"] == flight["pose"]["datagrams"] - flight["pose"]["untracked"]
+    log = read_log(tmp_path / "shim.fswlog")
+    t = log.column("t")
+    valves = log.records[:, log.fields.index("valve_0"):log.fields.index("valve_7") + 1]
+    assert np.any(valves[(t > 5.04) & (t < 20.0)] > 0.0)     # it flew on after the dropout
+    closed = np.all(valves == 0.0, axis=1) & (log.column("air_bearing") == 0.0)
+    first_closed = t[np.argmax(closed & (t >= 20.0))]
+    # the last tracked pose is at 19.998 s: SAFE 0.1 s later, the closed frame a tick on
+    assert 20.098 <= first_closed <= 20.104, first_closed
+    assert np.all(closed[t >= first_closed])
