@@ -1,4 +1,4 @@
-"""``ground relay run`` as a process, fed by a NatNet server (tests/e2e/natnet_kit.py,
+"""``ground relay run`` as a process, fed by hil's Motive emulator (hil.wire.natnet,
 Motive's side of the protocol) over unicast loopback: two platforms' pose packets
 received on UDP and checked against the table poses the frames were made from (the
 spec's transform: Y-up, millimetres, a yaw and an offset), signed with each platform's
@@ -25,11 +25,12 @@ import pytest
 from flightsw.keyfile import new_key
 from flightsw.wire import POSE_FLAG_SIGNED, POSE_SIGNED_SIZE, pose_key, pose_tag, unpack_pose
 
-from natnet_kit import MotiveServer, mocap_from_table
+from hil.wire.mocapframe import MocapFrame
+from hil.wire.natnet import NatNetServer, RigidBody, pack_frame
 
 pytest.importorskip("natnet")
 
-FRAME = dict(up="y", units="mm", yaw_deg=30.0, offset=(1.0, 2.0, 0.0))
+FRAME = MocapFrame(up="y", units="mm", yaw_deg=30.0, offset_m=(1.0, 2.0, 0.0))
 N = 40
 
 
@@ -55,7 +56,8 @@ def _table(k: int, which: int) -> tuple[float, float, float]:
 
 
 def test_relay_process_natnet_two_platforms(tmp_path):
-    srv = MotiveServer({1: "red", 2: "black", 3: "extra"})
+    srv = NatNetServer("127.0.0.1", 0, [RigidBody("red", 1), RigidBody("black", 2),
+                                         RigidBody("extra", 3)], scale=FRAME.scale)
     rx = {}
     for name in ("red", "black"):
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -79,13 +81,13 @@ def test_relay_process_natnet_two_platforms(tmp_path):
         f'{platforms}'
         f'[relay]\nsource = "natnet"\nstatus_file = "{status_file}"\nsign = true\n'
         f'[relay.natnet]\nserver = "127.0.0.1"\nlocal = "127.0.0.1"\n'
-        f'command_port = {srv.port}\n'
+        f'command_port = {srv.address[1]}\n'
         f'[relay.transform]\nup = "y"\nunits = "mm"\nyaw_deg = 30.0\noffset_m = [1.0, 2.0, 0.0]\n')
     log = tmp_path / "relay.log"
     proc = subprocess.Popen([sys.executable, "-m", "ground", "relay", "run", "-c", str(cfg)],
                             stdout=subprocess.DEVNULL, stderr=open(log, "wb"))
     try:
-        srv.wait_client()
+        assert srv.wait_client(30.0), log.read_text()
         _wait(lambda: status_file.exists() and json.loads(status_file.read_text())["state"]
               == "running", what="the relay to be running")
         sent_at = []
@@ -96,11 +98,12 @@ def test_relay_process_natnet_two_platforms(tmp_path):
             for which, (bid, name) in enumerate(((1, "red"), (2, "black"))):
                 if name == "red" and k == 20:
                     continue                            # red lost in frame 20
-                p, q = mocap_from_table(*_table(k, which), **FRAME)
-                bodies.append((bid, p, q, not (name == "black" and k == 30)))
-            bodies.append((3, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), True))
+                p, q = FRAME.to_mocap(*_table(k, which))
+                bodies.append(RigidBody(name, bid, p, q, FRAME.body_rotation(_table(k, which)[2]),
+                                        tracked=not (name == "black" and k == 30)))
+            bodies.append(RigidBody("extra", 3))
             sent_at.append(time.time())
-            srv.send_frame(number, 1000.0 + k / 100, bodies)
+            srv.stream(pack_frame(number, 1000.0 + k / 100, bodies, scale=FRAME.scale))
             time.sleep(0.005)
         got = {n: [] for n in rx}
         end = time.monotonic() + 10
@@ -193,8 +196,9 @@ def test_relay_without_motive_is_ready_connecting_and_stops_on_sigint(tmp_path):
     path = tmp_path / "notify"
     notify.bind(str(path))
     notify.settimeout(20)
-    port = MotiveServer({})                 # a port nobody answers on once closed
-    dead = port.port
+    port = _s.socket(_s.AF_INET, _s.SOCK_DGRAM)     # a port nobody answers on once closed
+    port.bind(("127.0.0.1", 0))
+    dead = port.getsockname()[1]
     port.close()
     status_file = tmp_path / "relay.json"
     cfg = tmp_path / "ground.toml"
