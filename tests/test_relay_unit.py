@@ -33,6 +33,7 @@ def test_the_relay_unit_says_what_it_must():
     assert last["Service.User"] == ground["Service.User"][-1] == "flightsw-ground"
     assert last["Service.RuntimeDirectory"] == ground["Service.RuntimeDirectory"][-1]
     assert last["Service.RuntimeDirectoryPreserve"] == "yes"
+    assert ground["Service.RuntimeDirectoryPreserve"][-1] == "yes"     # either may restart
     from ground.config import GroundSection, RelaySection
 
     status = {f.name: f.default for f in dataclasses.fields(RelaySection)}["status_file"]
