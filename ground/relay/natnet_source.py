@@ -108,9 +108,18 @@ class NatNetDecoder:
         self.version = None if version is None else self._nn.version.Version(*version)
         self.names: dict[int, str] = dict(names or {})
         self.have_modeldef = names is not None
+        self.names_stale = False        # distrust_names(): bodies untracked until a modeldef
         self.last_number = -1
         self.models_changed = False     # a frame said so: ask for the definitions again
         self.server: dict | None = None
+
+    def distrust_names(self) -> None:
+        """The id -> name map is no longer known to hold (the models changed, or the
+        server went silent and may have restarted with other ids): until the next
+        model definitions every body is untracked (an id may now be another body: its
+        pose under the old name would go to the wrong platform as tracked)."""
+        self.names_stale = True
+        self.have_modeldef = False
 
     @classmethod
     def from_description(cls, desc: dict, counters: dict[str, int] | None = None):
@@ -162,19 +171,23 @@ class NatNetDecoder:
                     names[int(rb.id_num)] = rb.name if rb.name else str(rb.id_num)
                 self.names = names
                 self.have_modeldef = True
+                self.names_stale = False
                 self.counters["modeldefs"] += 1
                 return None
             df = self._nn.data_frame.DataFrame.read_from_buffer(buf, self.version)
+            if df.suffix.tracked_models_changed:
+                # ids may be other bodies from this frame on (its own included)
+                self.distrust_names()
+                self.models_changed = True
             bodies = []
             for rb in df.rigid_bodies or ():
-                tracked = True if rb.tracking_valid is None else bool(rb.tracking_valid)
+                tracked = ((True if rb.tracking_valid is None else bool(rb.tracking_valid))
+                           and not self.names_stale)
                 bodies.append(Body(self.names.get(rb.id_num, str(rb.id_num)), tracked,
                                    tuple(rb.pos), tuple(rb.rot), None,
                                    1.0 if tracked else 0.0))
             number = int(df.prefix.frame_number)
             t = float(df.suffix.timestamp)
-            if df.suffix.tracked_models_changed:
-                self.models_changed = True
         except Exception:        # the library's decoders raise anything on bad bytes
             self.counters["decode_errors"] += 1
             return None
@@ -325,6 +338,11 @@ class NatNetSource:
         if now - self._last_heard >= SILENCE_S and now - self._last_connect >= SILENCE_S:
             self._last_connect = now
             self.counters["reconnects"] += 1
+            # a server silent this long may come back restarted: other rigid-body ids
+            # (the old names would put one body's pose on another platform) and frame
+            # numbers from 1 again (all "out of order" under the old last number)
+            self.decoder.distrust_names()
+            self.decoder.last_number = -1
             self._send(NAT_CONNECT)
 
     def next_frame(self, timeout: float) -> Frame | None:

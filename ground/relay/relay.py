@@ -24,7 +24,7 @@ import time
 from typing import Callable
 
 from ground.relay.clockfile import Offset, read_offsets
-from ground.relay.frames import Frame, Source, SourceError
+from ground.relay.frames import Body, Frame, Source, SourceError
 from ground.relay.sender import PlatformOut, resolve
 from ground.relay.status import STATUS_VERSION, write_status
 
@@ -33,6 +33,7 @@ __all__ = ["Relay", "make_transform", "LATENCY_RING", "MAX_UNKNOWN_NAMES"]
 LATENCY_RING = 4096          # the last 4096 frames' latencies (8 s at 500 Hz)
 MAX_UNKNOWN_NAMES = 32       # names kept of unknown rigid bodies (a flood stays bounded)
 STATUS_PERIOD_S = 1.0
+_AMBIGUOUS = Body("", False, None, None, None, 0.0)   # a name two bodies of a frame had: untracked
 
 
 def make_transform(section) -> Callable:
@@ -73,6 +74,7 @@ class Relay:
         self.unknown_bodies = 0
         self.unknown_names: list[str] = []
         self.no_source_time = 0     # frames of time = "source" without a source time
+        self.duplicate_names = 0    # bodies whose name another body of the frame had
         self.latency_ns = array.array("q", bytes(8 * LATENCY_RING))
         self.latency_count = 0
         self.latency_max_ns = 0
@@ -84,6 +86,16 @@ class Relay:
         """Send every platform its packet for ``frame``."""
         self.frames += 1
         bodies = {b.name: b for b in frame.bodies}
+        if len(bodies) < len(frame.bodies):
+            # a name twice in one frame (two rigid bodies of one name in Motive, a body
+            # named as another's id): which is the platform is unknown, so neither is
+            # sent: the platform's packet is UNTRACKED (not the last of them as it was)
+            seen: set[str] = set()
+            for b in frame.bodies:
+                if b.name in seen:
+                    bodies[b.name] = _AMBIGUOUS
+                    self.duplicate_names += 1
+                seen.add(b.name)
         if len(bodies) > len(self.by_body) or any(n not in self.by_body for n in bodies):
             for n in bodies:
                 if n not in self.by_body:
@@ -160,7 +172,7 @@ class Relay:
                "drops": counters.pop("drops", 0),
                "unknown_bodies": self.unknown_bodies,
                "unknown_names": list(self.unknown_names),
-               "relayed": self.frames}
+               "relayed": self.frames, "duplicate_names": self.duplicate_names}
         src.update(counters)
         platforms = {}
         for o in self.outs:
@@ -175,6 +187,9 @@ class Relay:
         if self.time_mode == "arrival":
             warns += self.clock_file_warnings
             warns += [f"{n}: {w}" for n, w in self.clock_warnings.items() if w]
+        if self.duplicate_names:
+            warns.append(f"{self.duplicate_names} bodies shared a name with another body of "
+                         f"their frame: those platforms were sent untracked")
         if self.no_source_time:
             warns.append(f"{self.no_source_time} frames had no source time (relay.time = "
                          f"'source'): their arrival was sent")
