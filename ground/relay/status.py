@@ -16,14 +16,39 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 import time
 from pathlib import Path
 
-__all__ = ["STATUS_VERSION", "write_status", "read_status", "platform_entry",
+__all__ = ["STATUS_VERSION", "write_status", "read_status", "read_small", "platform_entry",
            "platform_summary"]
 
 STATUS_VERSION = 1
 STALE_S = 5.0        # a status not rewritten for this long: its relay is not running
+MAX_FILE = 1 << 20   # a status or clock file larger than this is not one (~1 kB a platform)
+
+
+def read_small(path: str | Path, limit: int = MAX_FILE) -> bytes:
+    """The bytes of the regular file ``path``, at most ``limit``: ValueError for a
+    larger one or one that is not a regular file (a FIFO would block the reader for
+    good, /dev/zero never end), OSError as open() raises it. Readers call this once a
+    second and on every ``ground platforms``: a file's size must not be their memory."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ValueError(f"{path}: not a regular file")
+        chunks, left = [], limit + 1
+        while left > 0:
+            b = os.read(fd, min(left, 1 << 16))
+            if not b:
+                break
+            chunks.append(b)
+            left -= len(b)
+    finally:
+        os.close(fd)
+    if left <= 0:
+        raise ValueError(f"{path}: larger than {limit} bytes")
+    return b"".join(chunks)
 
 
 def write_status(path: str | Path, status: dict) -> None:
@@ -45,7 +70,7 @@ def read_status(path: str | Path) -> dict | None:
     it is not a status (a file of something else, half-written by hand). Adds
     ``"age_s"``: seconds since it was written (by its own ``written_at``)."""
     try:
-        obj = json.loads(Path(path).read_bytes())
+        obj = json.loads(read_small(path))
     except (OSError, ValueError):
         return None
     if not isinstance(obj, dict) or obj.get("version") != STATUS_VERSION:

@@ -1,13 +1,16 @@
 """The relay against a hostile or changing source (issue 11 review): a Motive that
 restarts with other rigid-body ids, model definitions that change mid-run, two bodies
-of one name in a frame. Each must never put one body's pose on another platform as
-tracked. Real NatNet bytes over loopback (hil's Motive emulator, the relay's NatNet
+of one name in a frame: each must never put one body's pose on another platform as
+tracked; clock files with values no clock has, or that are not files (a FIFO, 2 MiB). Real NatNet bytes over loopback (hil's Motive emulator, the relay's NatNet
 source), real UDP for the pose packets."""
 
 from __future__ import annotations
 
+import json
+import os
 import socket
 import struct
+import threading
 import time
 import types
 
@@ -19,10 +22,13 @@ from flightsw.wire import pack_pose  # noqa: E402
 from ground.config import load_ground_config  # noqa: E402
 from ground.relay import Body, Frame  # noqa: E402
 from ground.relay.natnet_source import NatNetSource  # noqa: E402
+from ground.relay.clockfile import read_offsets  # noqa: E402
 from ground.relay.relay import Relay  # noqa: E402
+from ground.relay.status import read_status  # noqa: E402
 from hil.wire.natnet import NatNetServer, RigidBody, pack_modeldef  # noqa: E402
 
 RED_X, BLUE_X = 1.0, 2.0
+NOW = 1.8e9
 
 
 def _section(port):
@@ -133,3 +139,62 @@ def test_two_bodies_of_one_name_send_untracked(tmp_path):
     finally:
         rx.close()
         out.close()
+
+
+# -- the clock file: values no clock has, files that are not one -----------------------
+
+def _clock(tmp_path, entry, name="clock.json"):
+    path = tmp_path / name
+    path.write_text(json.dumps({"version": 1, "written_at": 0.0, "platforms": {"red": entry}}))
+    return path
+
+
+@pytest.mark.parametrize("entry, stamp_s, warning", [
+    # no measured_at: its drift was extrapolated from 1970 (20 ppm: 11 hours off)
+    ({"offset_s": 37.5, "drift_ppm": 20.0}, None, "clock offset unknown"),
+    ({"offset_s": 1e300, "measured_at": NOW - 1.0}, None, "clock offset unknown"),
+    # measured "in the future" (the ground's clock stepped back): drift not applied
+    ({"offset_s": 37.5, "measured_at": NOW + 1000.0, "drift_ppm": 50.0}, 37.5, "future"),
+    ({"offset_s": 37.5, "measured_at": NOW - 1.0, "drift_ppm": 1e300}, 37.5, "ignored"),
+    ({"offset_s": 37.5, "measured_at": NOW - 10.0, "drift_ppm": 20.0}, 37.5 + 20e-6 * 10.0,
+     None),
+])
+def test_clock_file_values_no_clock_has_are_not_applied(tmp_path, entry, stamp_s, warning):
+    offsets, warnings, _ = read_offsets(_clock(tmp_path, entry), ["red"], NOW)
+    off = offsets["red"]
+    if stamp_s is None:
+        assert off is None
+    else:
+        assert abs(off.to_platform(NOW) - NOW - stamp_s) < 1e-6
+    if warning is None:
+        assert warnings["red"] is None
+    else:
+        assert warning in warnings["red"]
+
+
+def test_clock_and_status_files_that_are_not_files_never_block_or_fill_memory(tmp_path):
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    huge = tmp_path / "huge.json"          # valid JSON, 2 MiB: bounded, not read whole
+    huge.write_text(json.dumps({"version": 1, "platforms": {"red": {
+        "offset_s": 1.0, "measured_at": NOW}}, "pad": "x" * (2 << 20)}))
+    results = {}
+
+    def read():
+        results["fifo"] = read_offsets(fifo, ["red"], NOW)
+        results["status"] = read_status(fifo)
+
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    t.join(5.0)
+    blocked = t.is_alive()
+    if blocked:                             # let the old reader go: a writer comes
+        fd = os.open(fifo, os.O_WRONLY)
+        os.close(fd)
+        t.join(5.0)
+    assert not blocked, "reading a FIFO as the clock/status file blocked its reader"
+    assert results["fifo"][0] == {"red": None} and "not a regular file" in results["fifo"][2][0]
+    assert results["status"] is None
+    offsets, _, file_warnings = read_offsets(huge, ["red"], NOW)
+    assert offsets == {"red": None} and "larger than" in file_warnings[0]
+    assert read_status(huge) is None
