@@ -39,6 +39,14 @@ __all__ = ["add_parser", "main", "solve", "read_points", "Calibration", "section
 COLLINEAR_M = 1e-4          # points within 0.1 mm (rms) of one line: no rotation about it
 SCALE_WARN = 0.01           # the best-fit scale 1% off 1: the units are likely wrong
 TILT_WARN_DEG = 5.0         # the table normal this far from the mocap's up axis: warn
+# Table points mirrored against the mocap's (x and y swapped, one of them negated: a
+# left-handed listing) fit exactly when they all lie on the table's plane, by the
+# proper rotation that turns the table over, which reverses every heading the relay
+# sends. So a fit whose table normal is more than MIRROR_DEG from the mocap's up axis,
+# while a mirror would explain the points within MIRROR_TOL_M (rms) as well, is refused;
+# with points off the plane the rotation is determined and only warned about.
+MIRROR_DEG = 90.0
+MIRROR_TOL_M = 1e-3
 _A_Y = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
 
@@ -88,7 +96,8 @@ class Calibration:
 
 def solve(mocap, table, *, units: str = "m", up: str = "z", names=None) -> Calibration:
     """The transform from ``mocap`` (n, 3) (source units) to ``table`` (n, 3) (m).
-    Raises ConfigError (one line) on fewer than 3 points or points on one line."""
+    Raises ConfigError (one line) on fewer than 3 points, points on one line, or table
+    points that a mirror fits as well as a rotation that turns the table over."""
     p = np.asarray(mocap, dtype=float)
     t = np.asarray(table, dtype=float)
     n = len(p)
@@ -117,6 +126,14 @@ def solve(mocap, table, *, units: str = "m", up: str = "z", names=None) -> Calib
     ax = _A_Y if up == "y" else np.eye(3)
     normal = r @ ax.T @ np.array([0.0, 0.0, 1.0])   # the mocap's up axis, in table axes
     tilt = math.degrees(math.acos(max(-1.0, min(1.0, float(normal[2])))))
+    r_mirror = vt.T @ np.diag([1.0, 1.0, -d]) @ u.T     # the best improper fit
+    rms_mirror = float(np.sqrt(np.mean(np.sum(((a @ r_mirror.T + (ct - r_mirror @ ca)) - t)
+                                              ** 2, axis=1))))
+    if tilt > MIRROR_DEG and rms_mirror <= float(np.sqrt(np.mean(resid ** 2))) + MIRROR_TOL_M:
+        raise ConfigError(f"point: expected table points that are a rotation of the mocap "
+                          f"points, got a mirror image (the fit turns the table over: its "
+                          f"normal {tilt:.0f} deg from the mocap's {up} axis, every heading "
+                          f"reversed); are table x and y swapped or one negated? (or --up)")
     # the yaw: R @ A.T's x axis (the table x of an untilted frame) projected on the table
     m = r @ ax.T @ np.array([1.0, 0.0, 0.0])
     yaw = math.degrees(math.atan2(m[1], m[0]))

@@ -10,6 +10,8 @@ import json
 import os
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 import types
@@ -198,3 +200,32 @@ def test_clock_and_status_files_that_are_not_files_never_block_or_fill_memory(tm
     offsets, _, file_warnings = read_offsets(huge, ["red"], NOW)
     assert offsets == {"red": None} and "larger than" in file_warnings[0]
     assert read_status(huge) is None
+
+
+# -- calibrate: a mirrored points file ---------------------------------------------------
+
+@pytest.mark.parametrize("mirror", ["swap_xy", "negate_y"])
+def test_calibrate_refuses_mirrored_table_points(tmp_path, mirror):
+    """Table points listed mirrored against the mocap's (x and y swapped, or y negated:
+    a left-handed table frame), all on the table's plane: before, a perfect fit (rms 0)
+    by a rotation that turns the table over, printed with exit 0 and a warning about
+    --up; the relay with that matrix reversed the sign of every heading."""
+    table = [[0.0, 0.0], [3.0, 0.0], [3.0, 2.0], [0.0, 2.0], [1.2, 0.7]]
+    mocap = [[x * 1000.0, y * 1000.0, 0.0] for x, y in table]    # mm, z up: the identity
+    listed = ([[y, x] for x, y in table] if mirror == "swap_xy"
+              else [[x, -y] for x, y in table])
+    f = tmp_path / "points.toml"
+    f.write_text('units = "mm"\nup = "z"\n' + "".join(
+        f"[[point]]\nmocap = {m!r}\ntable = {t!r}\n" for m, t in zip(mocap, listed)))
+    r = subprocess.run([sys.executable, "-m", "ground", "relay", "calibrate", str(f)],
+                       capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PYTHONPATH": os.getcwd()})
+    assert r.returncode == 2 and r.stdout == "", r.stdout
+    assert len(r.stderr.splitlines()) == 1 and "mirror image" in r.stderr
+    # the unmirrored listing of the same points still solves, exactly
+    f.write_text('units = "mm"\nup = "z"\n' + "".join(
+        f"[[point]]\nmocap = {m!r}\ntable = {t!r}\n" for m, t in zip(mocap, table)))
+    r = subprocess.run([sys.executable, "-m", "ground", "relay", "calibrate", str(f),
+                        "--json"], capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PYTHONPATH": os.getcwd()})
+    assert r.returncode == 0 and json.loads(r.stdout)["tilt_deg"] == pytest.approx(0.0, abs=1e-9)
