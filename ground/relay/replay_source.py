@@ -10,7 +10,10 @@ The frames' ``arrival`` is now (the relay's clock as it replays); their
 the recorded arrival when the source had none (motioncapture), so that ``relay.time =
 "source"`` replays the original capture times. After a header that comes again (the
 recorded source reopened) the pace starts again from its first record: the time the
-source was away is not waited for.
+source was away is not waited for; nor is a pause of more than MAX_GAP_S between two
+records, nor recorded arrivals that go backwards (a clock stepped while recording):
+the pace starts again there (``pace_resets``), so that no recording can stall a
+replay.
 
 A truncated tail (a relay killed mid-write) or a corrupt record ends the replay
 cleanly, counted (``truncated``, ``corrupt``); ``finished`` is then True, as at the
@@ -26,6 +29,8 @@ import time
 from flightsw.wire import (RECORDING_HEADER, RECORDING_MAGIC, RECORDING_MAX_HEADER,
                           RECORDING_MAX_RAW, RECORDING_RECORD, RECORDING_VERSION)
 from ground.relay.frames import Frame, SourceError
+
+MAX_GAP_S = 1.0     # a longer pause between two recorded frames is not waited for
 
 __all__ = ["ReplaySource", "RecordingReader", "decoder_for", "KINDS"]
 
@@ -131,7 +136,8 @@ class ReplaySource:
     def __init__(self, section):
         self.path = section.file
         self.speed = float(section.speed)
-        self.counters: dict[str, int] = {"frames": 0, "decode_errors": 0, "drops": 0}
+        self.counters: dict[str, int] = {"frames": 0, "decode_errors": 0, "drops": 0,
+                                         "pace_resets": 0}
         self.finished = False
         self.record_kind: str | None = None
         self._f = None
@@ -140,6 +146,7 @@ class ReplaySource:
         self._describe: dict = {}
         self._pending = None            # (arrival, raw) read, not yet due
         self._base: tuple[float, float] | None = None   # (recorded arrival, monotonic)
+        self._last_rec: float | None = None              # the last record's arrival
 
     def open(self) -> None:
         if self._f is not None:
@@ -200,6 +207,11 @@ class ReplaySource:
             rec_arrival, raw = self._pending
             now = time.monotonic()
             if self.speed > 0:
+                last = self._last_rec
+                if self._base is not None and last is not None and not (
+                        0.0 <= rec_arrival - last <= MAX_GAP_S):
+                    self.counters["pace_resets"] += 1
+                    self._base = None
                 if self._base is None:
                     self._base = (rec_arrival, now)
                 due = self._base[1] + (rec_arrival - self._base[0]) / self.speed
@@ -209,6 +221,7 @@ class ReplaySource:
                         return None
                     time.sleep(due - now)
             self._pending = None
+            self._last_rec = rec_arrival
             frame = self._decoder.feed(raw, time.time(), time.perf_counter_ns())
             if frame is not None:
                 if not math.isfinite(frame.source_time):

@@ -59,9 +59,14 @@ def write_status(path: str | Path, status: dict) -> None:
     data = json.dumps(status, indent=1, allow_nan=False).encode() + b"\n"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     try:
-        os.write(fd, data)
-    finally:
+        view = memoryview(data)
+        while view:                 # os.write may write less (a filesystem nearly full)
+            view = view[os.write(fd, view):]
+    except BaseException:
         os.close(fd)
+        os.unlink(tmp)              # never a half status in place, nor left behind
+        raise
+    os.close(fd)
     os.replace(tmp, path)
 
 

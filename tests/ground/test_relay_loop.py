@@ -239,3 +239,27 @@ def test_status_carries_the_recording(rig, tmp_path):
     assert doc["record"]["records"] == 0
     assert any(w.startswith("relay.record: ") and "something else" in w for w in doc["warnings"])
     relay.recorder.close()
+
+
+def test_status_write_short_writes_and_a_full_disk(tmp_path, monkeypatch):
+    """os.write may write less than asked (a filesystem nearly full): the rest is
+    written; when it fails (ENOSPC) the old status stays whole and no temporary file
+    is left behind."""
+    import errno
+    import os
+
+    path = tmp_path / "relay.json"
+    write_status(path, {"version": 1, "state": "old", "written_at": 1.0})
+    real = os.write
+    monkeypatch.setattr(os, "write", lambda fd, b: real(fd, bytes(b[:7])))
+    doc = {"version": 1, "state": "running", "written_at": 2.0, "pad": "x" * 1000}
+    write_status(path, doc)
+    assert json.loads(path.read_text()) == doc
+
+    def full(fd, b):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(os, "write", full)
+    with pytest.raises(OSError):
+        write_status(path, {"version": 1, "state": "new", "written_at": 3.0})
+    assert json.loads(path.read_text()) == doc
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["relay.json"]

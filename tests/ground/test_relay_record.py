@@ -113,6 +113,28 @@ def test_replay_pace(tmp_path):
     src.close()
 
 
+def test_a_long_pause_or_a_clock_step_back_never_stalls_a_replay(tmp_path):
+    """Recorded arrivals 1e6 s apart (a relay left recording over a weekend with its
+    source away) or going backwards (its clock stepped): at speed 1 the replay does not
+    wait them out, it starts its pace again (pace_resets); a gap of 0.002 s is kept."""
+    frames, d = spot_frames(4)
+    frames[2].arrival += 1e6            # 1e6 s after the second frame
+    frames[3].arrival = frames[2].arrival - 50.0     # then 50 s back
+    p = tmp_path / "r.rec"
+    record(p, "spot", d.describe(), frames)
+    src = ReplaySource(ReplaySection(file=str(p), speed=1.0))
+    src.open()
+    got = []
+    for _ in range(4):
+        f = src.next_frame(2.0)         # each due within 2 s (the first gap: 2 ms)
+        assert f is not None
+        got.append(f.source_time)
+    assert got == [50.0, 50.002, 50.004, 50.006]
+    assert src.counters["pace_resets"] == 2
+    assert src.next_frame(2.0) is None and src.finished
+    src.close()
+
+
 def test_truncated_and_corrupt_end_cleanly(tmp_path):
     frames, d = spot_frames(10)
     p = tmp_path / "r.rec"
