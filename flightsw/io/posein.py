@@ -293,9 +293,10 @@ class UdpPoseSource(PoseSourceBase):
         self._tags = TagChecker(key, self._raw, native_tags) if key is not None else None
         self.signing_backend = "off" if self._tags is None else self._tags.backend
         self._require_signed = cfg.require_signed
-        # The last verified counter (-1: none yet). Kept across reset() and resyncs:
-        # a packet of an earlier run, replayed, stays refused.
-        self._last_counter = -1.0
+        # The last verified counter, its high and low u32 halves (-1: none yet). Kept
+        # across reset() and resyncs: a packet of an earlier run, replayed, stays refused.
+        self._last_hi = -1.0
+        self._last_lo = -1.0
         self._pending = bytearray(4)         # FIONREAD's int, as bytes
         self._ioctl = fcntl.ioctl
         self._fionread = termios.FIONREAD
@@ -491,15 +492,17 @@ class UdpPoseSource(PoseSourceBase):
                 if not tags.check():
                     c[_BAD_TAG] = c[_BAD_TAG] + 1.0
                     return have
-                # u64 little-endian, assembled in floats (no int made): exact below
-                # 2**53, and a counter is microseconds since the epoch (~2**50.6 now)
-                cnt = (b[56] + 256.0 * b[57] + 65536.0 * b[58] + 16777216.0 * b[59]
-                       + 4294967296.0 * b[60] + 1099511627776.0 * b[61]
-                       + 281474976710656.0 * b[62] + 72057594037927936.0 * b[63])
-                if cnt <= self._last_counter:
+                # u64 little-endian as two u32 halves assembled in floats (no int
+                # made; each half exact), compared high half first: exact over the
+                # whole range (one float of 64 bits would round above 2**53 and refuse
+                # a counter one above the last as a replay)
+                hi = (b[60] + 256.0 * b[61] + 65536.0 * b[62] + 16777216.0 * b[63])
+                lo = (b[56] + 256.0 * b[57] + 65536.0 * b[58] + 16777216.0 * b[59])
+                if hi < self._last_hi or (hi == self._last_hi and lo <= self._last_lo):
                     c[_REPLAYED] = c[_REPLAYED] + 1.0
                     return have
-                self._last_counter = cnt
+                self._last_hi = hi
+                self._last_lo = lo
         elif n != POSE_SIZE:
             c[_BAD_SIZE] = c[_BAD_SIZE] + 1.0
             return have
