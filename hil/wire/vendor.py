@@ -27,88 +27,16 @@ frame, which ``send`` replaces after the flight's valve frame has answered the l
 
 from __future__ import annotations
 
-import collections
-import math
-
-import numpy as np
-
+from hil.wire.mocap import ImperfectMocap
 from hil.wire.mocapframe import MocapFrame
 from hil.wire.natnet import NatNetServer, RigidBody
 from hil.wire.spot_server import SpotServer
 
 __all__ = ["VendorRelay", "NatNetRelay", "SpotRelay"]
 
-_TWO_PI = 2.0 * math.pi
-
-
-class VendorRelay:
-    """The imperfections shared by both vendors (as :class:`hil.wire.mocap.Relay`)."""
-
-    def __init__(self, *, lose_at: float | None = None, **imperfect):
-        self.lose_at = lose_at
-        self.set_imperfections(**imperfect)
-
-    def set_imperfections(self, *, latency_s: float = 0.0,
-                          noise: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                          drop: float = 0.0, dropouts=(), dropout_silent: bool = False,
-                          seed: int = 0, period_s: float = 0.002) -> None:
-        """The pose relay's keywords (:class:`hil.wire.mocap.Relay`); the shim sets
-        them on a relay made (and bound) before it."""
-        self.rng = np.random.default_rng(seed)
-        self.noise = noise
-        self.drop = drop
-        self.dropouts = [(float(a), float(a) + float(b)) for a, b in dropouts]
-        self.silent = dropout_silent
-        self._history = collections.deque(maxlen=int(round(latency_s / period_s)) + 1)
-        self.sent = 0
-        self.untracked = 0
-        self.dropped = 0
-
-    def in_dropout(self, t: float) -> bool:
-        return (any(a <= t < b for a, b in self.dropouts)
-                or (self.lose_at is not None and t >= self.lose_at))
-
-    def lost(self, t: float) -> bool:
-        return self.lose_at is not None and t >= self.lose_at
-
-    def send(self, t: float, x: float, y: float, theta: float,
-             stamp: float | None = None) -> bool:
-        """The plant's pose at simulated time ``t`` out in the vendor's protocol
-        (stamped with ``t``: the source's own time); whether something went out."""
-        self._history.append((x, y, theta))
-        x, y, theta = self._history[0]
-        sx, sy, sth = self.noise
-        if sx or sy or sth:
-            nx, ny, nth = self.rng.normal(0.0, 1.0, 3)
-            x, y, theta = x + sx * nx, y + sy * ny, theta + sth * nth
-        if self.drop and self.rng.random() < self.drop:
-            self.dropped += 1
-            return False
-        tracked = True
-        if self.in_dropout(t):
-            if self.silent:
-                self.dropped += 1
-                return False
-            tracked = False
-            self.untracked += 1
-        ok = self._emit(t, x, y, math.remainder(theta, _TWO_PI), tracked)
-        if ok:
-            self.sent += 1
-        else:
-            self.dropped += 1
-        return ok
-
-    def _emit(self, t: float, x: float, y: float, theta: float, tracked: bool) -> bool:
-        raise NotImplementedError
-
-    def resend_last(self) -> None:
-        pass
-
-    def wait_client(self, timeout: float) -> bool:
-        return True
-
-    def close(self) -> None:
-        pass
+class VendorRelay(ImperfectMocap):
+    """The imperfections shared by both vendors: :class:`hil.wire.mocap.ImperfectMocap`
+    (``lose_at`` among them); a vendor's output in ``_emit``."""
 
 
 class NatNetRelay(VendorRelay):
@@ -137,7 +65,7 @@ class NatNetRelay(VendorRelay):
         body.position, body.quaternion = self.frame.to_mocap(x, y, theta)
         body.rotation = self.frame.body_rotation(theta)
 
-    def _emit(self, t, x, y, theta, tracked):
+    def _emit(self, t, stamp, x, y, theta, tracked):
         b = self.body
         b.present = not self.lost(t)
         b.tracked = tracked
@@ -173,7 +101,7 @@ class SpotRelay(VendorRelay):
         self.address = self.server.address
         self._last = None
 
-    def _emit(self, t, x, y, theta, tracked):
+    def _emit(self, t, stamp, x, y, theta, tracked):
         if tracked or self._last is None:
             self._last = (x, y, theta)
         self.server.set(t, *self._last)     # the time moves on; an untracked pose does not
