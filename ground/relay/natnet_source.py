@@ -32,6 +32,7 @@ from __future__ import annotations
 import collections
 import math
 import select
+import socket
 import struct
 import time
 
@@ -217,7 +218,8 @@ class NatNetSource:
         self.section = section
         self.connect_timeout_s = connect_timeout_s
         self.counters: dict[str, int] = {"frames": 0, "decode_errors": 0, "drops": 0,
-                                         "socket_errors": 0, "reconnects": 0, "overruns": 0}
+                                         "socket_errors": 0, "reconnects": 0, "overruns": 0,
+                                         "foreign": 0}
         self.client = None
         self.decoder: NatNetDecoder | None = None
         self._queue: collections.deque[Frame] = collections.deque()
@@ -237,7 +239,33 @@ class NatNetSource:
                               f"NatNetClient.__process_message to route datagrams through "
                               f"(this relay knows natnet 0.3); pip install 'natnet>=0.3,<0.4'")
 
+        try:        # only Motive's datagrams are taken (its host; any of its ports)
+            server_ip = socket.gethostbyname(self.section.server)
+        except OSError as exc:
+            raise SourceError(f"natnet: relay.natnet.server: expected a host name or "
+                              f"address, got {self.section.server!r} ({exc})") from None
+
         class _Client(nn.NatNetClient):
+            def _NatNetClient__process_socket(self, in_socket, recv_buffer_size=64 * 1024,
+                                              send_keep_alive=False):
+                # the library's own, but a datagram from another host than the server's
+                # is counted and dropped (stray senders on the network, a second
+                # Motive on the same multicast group; not a forger: NatNet has no
+                # authentication)
+                if send_keep_alive:
+                    self.send_request(self.NAT_KEEPALIVE)
+                try:
+                    data, addr = in_socket.recvfrom(recv_buffer_size)
+                except (BlockingIOError, socket.timeout):
+                    return False
+                if not data:
+                    return False
+                if addr[0] != server_ip:
+                    source.counters["foreign"] += 1
+                    return True
+                self._NatNetClient__process_message(nn.packet_buffer.PacketBuffer(data))
+                return True
+
             def _NatNetClient__process_message(self, buffer):
                 data = bytes(buffer.data)
                 source._datagram(data)

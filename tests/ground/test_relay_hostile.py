@@ -229,3 +229,30 @@ def test_calibrate_refuses_mirrored_table_points(tmp_path, mirror):
                         "--json"], capture_output=True, text=True, timeout=60,
                        env={**os.environ, "PYTHONPATH": os.getcwd()})
     assert r.returncode == 0 and json.loads(r.stdout)["tilt_deg"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_datagrams_from_another_host_than_motive_are_counted_and_dropped():
+    """A frame from another host (127.0.0.2 here; Motive is 127.0.0.1) at the relay's
+    socket, with a newer frame number and another pose: counted ``foreign``, never a
+    frame; Motive's own go on."""
+    from hil.wire.natnet import pack_frame
+
+    server = NatNetServer("127.0.0.1", 0, [RigidBody("red", 1, (RED_X, 0, 0))])
+    src = NatNetSource(_section(server.address[1]))
+    stray = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        stray.bind(("127.0.0.2", 0))
+        src.open()
+        assert _frames(server, src, 2) == [[("red", RED_X)], [("red", RED_X)]]
+        forged = pack_frame(10_000, 5.0, [RigidBody("red", 1, (BLUE_X, 0, 0))])
+        for client in server.clients:
+            for _ in range(3):
+                stray.sendto(forged, client)
+        assert src.next_frame(0.3) is None
+        assert src.counters["foreign"] == 3
+        assert _frames(server, src, 2, t0=1.0) == [[("red", RED_X)], [("red", RED_X)]]
+        assert src.counters["drops"] == 0
+    finally:
+        stray.close()
+        src.close()
+        server.close()
