@@ -59,7 +59,9 @@ def _checkout_version() -> str | None:
         return None
 
 
-def _version() -> str:
+def _find_version() -> str:
+    # (not named _version: importing flightsw._version below binds that name in this
+    # module to the submodule, and a function of that name would be shadowed by it)
     v = _checkout_version()
     if v is not None:
         return v
@@ -79,6 +81,6 @@ def _version() -> str:
 def __getattr__(name: str):
     # only called for names not in the module: after the first call __version__ is
     if name == "__version__":
-        v = globals()["__version__"] = _version()
+        v = globals()["__version__"] = _find_version()
         return v
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

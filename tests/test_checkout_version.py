@@ -130,3 +130,13 @@ def test_the_version_is_asked_for_only_when_used(clone, tmp_path):
             "v = flightsw.__version__\n"
             "print('setuptools_scm' in sys.modules, vars(flightsw)['__version__'] == v)\n")
     assert _python(code, clone, cwd=tmp_path) == "False False\nTrue True\n"
+
+
+def test_version_after_the_version_module_was_imported(tmp_path):
+    """Something that imports flightsw._version first (a tool listing every module)
+    binds that name in flightsw: __version__ must still be computed (a function of
+    that name was shadowed: TypeError 'module' object is not callable)."""
+    r = subprocess.run([sys.executable, "-c",
+                        "import flightsw._version, flightsw; print(flightsw.__version__)"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip().startswith("0."), r.stderr
