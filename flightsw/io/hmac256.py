@@ -35,8 +35,8 @@ result differs from :mod:`hmac`'s on a known vector (checked at construction),
 :class:`TagChecker` uses :mod:`hmac` instead and says so: ``backend`` is
 ``"libcrypto"`` or ``"hashlib"`` (correct, but allocating per signed packet).
 
-Requirements (tests/flightsw/io/test_hmac256.py): HMAC-1 the tag equals
-``flightsw.wire.pose_tag`` for any key and packet, on both backends; HMAC-2 a check
+Requirements (tests/flightsw/io/test_posein_signed.py, test_pose_signing_edges.py):
+HMAC-1 the tag equals ``flightsw.wire.pose_tag`` for any key and packet, on both backends; HMAC-2 a check
 with libcrypto makes no object (tracemalloc and flightsw.host.allocprobe).
 """
 

@@ -76,14 +76,21 @@ filter attaches (not Linux), a guarded read after five quiet ticks flushes them.
 :attr:`UdpPoseSource.signing_backend` how tags are checked ("libcrypto", "hashlib"
 or "off").
 
-Requirements (tests/flightsw/io/test_posein.py): POSE-1 each rejection reason is counted and none
-raises; POSE-2 arbitrary datagrams never raise and never pass an invalid pose, and
-the source agrees with a plain model of these rules (tests/fuzz); POSE-3 no
-allocation per tick (tests/flightsw/tick/test_hot_path.py, signed packets too); POSE-4
-zero-length and junk datagrams do not starve valid ones; POSE-5 no single packet
-locks the sender out, a restarted sender is followed; POSE-6 a signed packet with a
-wrong tag, a replayed one, an unsigned one where a tag is required are refused and
-counted, and change nothing (tests/flightsw/io/test_posein_signed.py).
+Requirements (tests/flightsw/io/test_posein.py): POSE-1 each rejection reason is
+counted and none raises; POSE-2 arbitrary datagrams never raise and never pass an
+invalid pose, and the source agrees with a plain model of these rules (tests/fuzz);
+POSE-3 no allocation per tick (tests/flightsw/tick/test_hot_path.py, signed packets
+too); POSE-4 zero-length and junk datagrams do not starve valid ones; POSE-5 no
+single packet locks the sender out, a restarted sender is followed.
+
+Requirements of signed packets (tests/flightsw/io/test_posein_signed.py): SIGN-1 a
+packet with any byte of its tag or of its signed part changed is refused as
+rx_bad_tag and changes no state of the stream; SIGN-2 a replayed packet (the same bytes again, an older or
+equal counter) is rx_replayed; SIGN-3 an unsigned packet where a tag is required is
+rx_unsigned; SIGN-4 a valid signed packet delivers exactly the pose sent, and without
+a key a signed packet is taken on its pose; SIGN-5 configuration errors name the
+key, what was expected and what was found; SIGN-6 the tag is checked through
+libcrypto as hmac computes it, allocating nothing (flightsw.io.hmac256).
 """
 
 from __future__ import annotations
