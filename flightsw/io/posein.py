@@ -85,9 +85,9 @@ single packet locks the sender out, a restarted sender is followed.
 
 Requirements of signed packets (tests/flightsw/io/test_posein_signed.py): SIGN-1 a
 packet with any byte of its tag or of its signed part changed is refused as
-rx_bad_tag and changes no state of the stream; SIGN-2 a replayed packet (the same bytes again, an older or
-equal counter) is rx_replayed; SIGN-3 an unsigned packet where a tag is required is
-rx_unsigned; SIGN-4 a valid signed packet delivers exactly the pose sent, and without
+rx_bad_tag and changes no state of the stream; SIGN-2 a replayed packet (the same
+bytes again, an older or equal counter) is rx_replayed; SIGN-3 an unsigned packet
+where a tag is required is rx_unsigned; SIGN-4 a valid signed packet delivers exactly the pose sent, and without
 a key a signed packet is taken on its pose; SIGN-5 configuration errors name the
 key, what was expected and what was found; SIGN-6 the tag is checked through
 libcrypto as hmac computes it, allocating nothing (flightsw.io.hmac256).
