@@ -128,8 +128,10 @@ def test_usage_and_refusals(station):
 
 def test_watch_during_a_run(station):
     c = station.config
-    serve = station.platforms["red"].serve("nominal", 8.0)
-    code, out, _ = ground(c, "--json", "run", "red", "--controller", "sac", "--duration", "8")
+    # 30 s: the lockstep run takes about 5 s of wall time, well past the CLI calls
+    # below, one of which must find it still in progress (8 s took 1.3 s, a race lost)
+    serve = station.platforms["red"].serve("nominal", 30.0)
+    code, out, _ = ground(c, "--json", "run", "red", "--controller", "sac", "--duration", "30")
     assert code == 0
     run = json.loads(out)["run"]
 
