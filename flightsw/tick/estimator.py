@@ -161,7 +161,7 @@ class Estimator:
             self._th_raw = th
             o[EST_VALID] = 1.0
             o[EST_POSE_ACCEPTED] = o[EST_POSE_ACCEPTED] + 1.0
-            self._write(x, y, self._th)
+            self._anchored(t, tc, x, y, self._th)
             return
         if seq <= self._seq:
             o[EST_POSE_REPEATED] = o[EST_POSE_REPEATED] + 1.0
@@ -178,11 +178,10 @@ class Estimator:
             o[EST_POSE_INVALID] = o[EST_POSE_INVALID] + 1.0
             self._extrapolate(t)
             return
-        a = 1.0 - self._exp(-self._wc * dt)
-        inv = 1.0 / dt
-        self._vx = self._vx + a * ((x - self._x) * inv - self._vx)
-        self._vy = self._vy + a * ((y - self._y) * inv - self._vy)
-        self._w = self._w + a * (dth * inv - self._w)
+        if not self._take(t, tc, dt, x, y, dth):
+            o[EST_POSE_INVALID] = o[EST_POSE_INVALID] + 1.0
+            self._extrapolate(t)
+            return
         self._th = self._th + dth
         self._th_raw = th
         self._x = x
@@ -191,7 +190,30 @@ class Estimator:
         self._tc = tc
         self._t_acc = t
         o[EST_POSE_ACCEPTED] = o[EST_POSE_ACCEPTED] + 1.0
-        self._write(x, y, self._th)
+        self._taken(t, x, y, self._th)
+
+    # -- what a pose that passed the checks does (a subclass's other estimate) ------
+
+    def _anchored(self, t: float, tc: float, x: float, y: float, th: float) -> None:
+        """A first pose, or the first of a new stream: position and attitude from it
+        (th unwrapped), the velocity held."""
+        self._write(x, y, th)
+
+    def _take(self, t: float, tc: float, dt: float, x: float, y: float,
+              dth: float) -> bool:
+        """A pose that passed every check, ``dt`` (s) after the last accepted, its
+        attitude step ``dth`` in (-pi, pi]: the filtered difference. False: refused
+        after all (counted invalid); here always True."""
+        a = 1.0 - self._exp(-self._wc * dt)
+        inv = 1.0 / dt
+        self._vx = self._vx + a * ((x - self._x) * inv - self._vx)
+        self._vy = self._vy + a * ((y - self._y) * inv - self._vy)
+        self._w = self._w + a * (dth * inv - self._w)
+        return True
+
+    def _taken(self, t: float, x: float, y: float, th: float) -> None:
+        """After a pose was taken: the estimate out (th unwrapped)."""
+        self._write(x, y, th)
 
     def _write(self, x: float, y: float, th: float) -> None:
         o = self._out

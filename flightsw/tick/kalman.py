@@ -45,7 +45,10 @@ from __future__ import annotations
 import array
 import math
 
-__all__ = ["AxisKalman", "riccati_steady_state"]
+from flightsw.tick.estimator import (EST_OMEGA, EST_THETA, EST_VX, EST_VY, EST_X, EST_Y,
+                                     Estimator)
+
+__all__ = ["AxisKalman", "KalmanEstimator", "riccati_steady_state"]
 
 _TWO_PI = 2.0 * math.pi
 # offsets in the state array
@@ -147,6 +150,24 @@ class AxisKalman:
         s[_TM] = t_c
         return True
 
+    def would_take(self, t_c: float, z: float) -> bool:
+        """Whether :meth:`update` would take ``z`` at ``t_c`` (the gate alone; nothing
+        changes), so that three axes can be judged before any is moved."""
+        s = self.s
+        if s[_INIT] == 0.0:
+            return True
+        dt = t_c - s[_TM]
+        if not dt > 0.0:
+            return False
+        if self.gate2 == 0.0:
+            return True
+        nu = z - (s[_P] + dt * s[_V])
+        if self.wrap:
+            nu = self._remainder(nu, _TWO_PI)
+        S = (s[_P00] + 2.0 * dt * s[_P01] + dt * dt * s[_P11]
+             + self.q * dt * dt * dt / 3.0 + self.r)
+        return not nu * nu > self.gate2 * S
+
     def estimate(self, t: float, out, i: int) -> None:
         """The state predicted to time ``t`` (s; at or after the last measurement):
         ``out[i]`` position, ``out[i + 1]`` velocity, ``out[i + 2]`` the position's
@@ -180,3 +201,80 @@ def riccati_steady_state(q: float, r: float, dt: float, iterations: int = 100000
             return n00, n01, n11
         p00, p01, p11 = n00, n01, n11
     raise ArithmeticError("riccati_steady_state: no convergence")
+
+
+class KalmanEstimator(Estimator):
+    """:class:`flightsw.tick.estimator.Estimator`'s checks (plausibility, order,
+    continuity, the counts), with the estimate of three :class:`AxisKalman` (x, y,
+    theta) instead of the filtered difference. ``q_m``, ``r_m``: the position's
+    process noise (m^2/s^3) and measurement variance (m^2); ``q_rad``, ``r_rad`` the
+    attitude's (rad^2/s^3, rad^2); ``gate_sigma`` (0: none); ``latency_s``: how long
+    before its stamp a pose was captured (applied then, predicted to the tick).
+
+    The estimate at a tick at time t is the filters' state predicted to the last
+    pose's stamp plus the tick time since it was taken: the stamp's time base (the
+    relay's clock, or the simulator's) need not be the tick's.
+
+    NOT YET WIRED (issue 12): the pipeline builds :class:`Estimator`; a gated pose is
+    counted as ``pose_invalid``.
+    """
+
+    def __init__(self, cfg, pose_in, est_out, limits=None, *, q_m: float = 0.04,
+                 r_m: float = 4e-8, q_rad: float = 0.04, r_rad: float = 2.5e-7,
+                 gate_sigma: float = 0.0, latency_s: float = 0.0):
+        self._fx = AxisKalman(q_m, r_m, gate_sigma)
+        self._fy = AxisKalman(q_m, r_m, gate_sigma)
+        self._fth = AxisKalman(q_rad, r_rad, gate_sigma, wrap=True)
+        self._latency = latency_s
+        self._est = array.array("d", bytes(8 * 9))
+        super().__init__(cfg, pose_in, est_out, limits)
+
+    def reset(self) -> None:
+        super().reset()
+        self._fx.reset()
+        self._fy.reset()
+        self._fth.reset()
+
+    def _anchored(self, t, tc, x, y, th):
+        # a new anchor: the filters start again from it (nothing carried across)
+        self._fx.reset()
+        self._fy.reset()
+        self._fth.reset()
+        tm = tc - self._latency
+        self._fx.update(tm, x)
+        self._fy.update(tm, y)
+        self._fth.update(tm, th)
+        self._out_at(tc)
+
+    def _take(self, t, tc, dt, x, y, dth):
+        tm = tc - self._latency
+        th = self._th + dth             # unwrapped: the innovation is on the circle anyway
+        if not (self._fx.would_take(tm, x) and self._fy.would_take(tm, y)
+                and self._fth.would_take(tm, th)):
+            return False
+        self._fx.update(tm, x)
+        self._fy.update(tm, y)
+        self._fth.update(tm, th)
+        return True
+
+    def _taken(self, t, x, y, th):
+        self._out_at(self._tc)
+
+    def _extrapolate(self, t):
+        if not self.ready:
+            return
+        self._out_at(self._tc + (t - self._t_acc))
+
+    def _out_at(self, te: float) -> None:
+        """The estimate at ``te`` (the stamps' time base, s) into the est group."""
+        e = self._est
+        self._fx.estimate(te, e, 0)
+        self._fy.estimate(te, e, 3)
+        self._fth.estimate(te, e, 6)
+        o = self._out
+        o[EST_X] = e[0]
+        o[EST_VX] = e[1]
+        o[EST_Y] = e[3]
+        o[EST_VY] = e[4]
+        o[EST_THETA] = e[6]
+        o[EST_OMEGA] = e[7]

@@ -152,3 +152,68 @@ def test_a_step_allocates_nothing():
         seen = probe.run(step, pairs[1000:])
     assert AllocProbe.within(seen, base), (sorted(seen)[-3:], sorted(base))
     assert kf.initialised and out[2] > 0.0
+
+
+# -- the estimator stage built on it (not yet selectable by configuration) -------------
+
+def _stage(**kw):
+    from flightsw.config import default_config
+    from flightsw.tick.kalman import KalmanEstimator
+    from flightsw.tick.record import GROUPS
+
+    cfg = default_config()
+    pose = array.array("d", bytes(8 * len(GROUPS["pose"])))
+    est = array.array("d", bytes(8 * len(GROUPS["est"])))
+    return KalmanEstimator(cfg.estimator, pose, est, cfg.pose_limits, **kw), pose, est
+
+
+def _put(pose, seq, t, x, y, th, fresh=1.0):
+    pose[0], pose[1], pose[2], pose[3], pose[4], pose[5], pose[6] = fresh, seq, t, x, y, th, 1.0
+
+
+def test_the_stage_tracks_constant_velocity_and_gates_an_outlier():
+    from flightsw.tick.estimator import (EST_OMEGA, EST_POSE_ACCEPTED, EST_POSE_INVALID,
+                                         EST_THETA, EST_VX, EST_X)
+
+    st, pose, est = _stage(q_m=5e-5, r_m=4e-8, q_rad=5e-5, r_rad=2.5e-7, gate_sigma=6.0,
+                           latency_s=0.01)
+    for k in range(3000):
+        t = k * DT
+        c = t - 0.01                    # stamped now, captured 10 ms before
+        _put(pose, k + 1, 100.0 + t, 1.0 + 0.1 * c, 1.0, math.remainder(3.0 + 0.5 * c, 2 * math.pi))
+        st.update(t)
+    # the pose stamped at 100 + t was captured 10 ms before: the estimate is the truth now
+    assert est[EST_X] == pytest.approx(1.0 + 0.1 * t, abs=1e-9)
+    assert est[EST_VX] == pytest.approx(0.1, abs=1e-7)
+    assert est[EST_THETA] == pytest.approx(3.0 + 0.5 * t, abs=1e-7)     # unwrapped
+    assert est[EST_OMEGA] == pytest.approx(0.5, abs=1e-6)
+    accepted = est[EST_POSE_ACCEPTED]
+    k += 1
+    c = k * DT - 0.01
+    _put(pose, k + 1, 100.0 + k * DT, 1.5 + 0.1 * c, 1.0, math.remainder(3.0 + 0.5 * c, 2 * math.pi))
+    st.update(k * DT)
+    assert est[EST_POSE_INVALID] == 1 and est[EST_POSE_ACCEPTED] == accepted
+    assert est[EST_X] == pytest.approx(1.0 + 0.1 * k * DT, abs=1e-9)    # predicted on
+
+
+def test_kalman_off_nominal_sac_with_mocap_noise(monkeypatch):
+    """A first measurement of issue 12's claim, in process (the stage swapped in for
+    the differentiator): off-nominal SAC, 180 s, 0.2 mm / 0.5 mrad of pose noise: the
+    differentiator's steady-state maximum is 10.0 mm against 6.75 mm without noise;
+    the filter's within 5 % of the noise-free figure."""
+    import functools
+
+    import flightsw.tick.pipeline as pipeline
+    from flightsw.config import default_config
+    from flightsw.tick.kalman import KalmanEstimator
+    from hil.lockstep.runner import run_scenario
+    from hil.model.scenario import PoseNoise, builtin_scenarios
+
+    off = builtin_scenarios()["off-nominal"]
+    cfg = default_config()
+    clean = run_scenario(cfg, off, "sac").metrics.steady.max_mm
+    noise = PoseNoise(position_m=(2e-4, 2e-4), attitude_rad=5e-4, seed=1)
+    monkeypatch.setattr(pipeline, "Estimator", functools.partial(
+        KalmanEstimator, q_m=5e-5, r_m=(2e-4) ** 2, q_rad=5e-5, r_rad=(5e-4) ** 2))
+    filtered = run_scenario(cfg, off, "sac", pose_noise=noise).metrics.steady.max_mm
+    assert abs(filtered - clean) <= 0.05 * clean, (filtered, clean)
