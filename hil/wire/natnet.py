@@ -74,6 +74,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hil.wire.udp import server_socket
+
 __all__ = ["NatNetServer", "RigidBody", "NATNET_VERSION", "MOTIVE_VERSION",
            "pack_server_info", "pack_modeldef", "pack_frame", "MAX_CLIENTS"]
 
@@ -215,13 +217,7 @@ class NatNetServer:
         self.bodies = bodies
         self.scale = scale
         self.rate_hz = rate_hz
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.sock.bind((host, port))
-        except OSError as exc:
-            self.sock.close()
-            raise OSError(f"NatNet command port {host}:{port}: {exc.strerror or exc}") from None
-        self.sock.settimeout(0.1)
+        self.sock = server_socket(host, port, "NatNet command port")
         self.address = self.sock.getsockname()
         self.clients: list[tuple[str, int]] = []
         self.counters = dict.fromkeys(("connects", "keepalives", "requests", "bad_requests",

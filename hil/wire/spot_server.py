@@ -22,6 +22,7 @@ import socket
 import threading
 
 from flightsw.wire import SPOT_MOCAP_REQUEST_MAX, pack_spot_mocap
+from hil.wire.udp import server_socket
 
 __all__ = ["SpotServer", "spot_index"]
 
@@ -44,13 +45,7 @@ class SpotServer:
                  other: tuple[float, float, float] = (0.0, 0.0, 0.0)):
         self.index = index
         self.other = other
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.sock.bind((host, port))
-        except OSError as exc:
-            self.sock.close()
-            raise OSError(f"SPOT mocap port {host}:{port}: {exc.strerror or exc}") from None
-        self.sock.settimeout(0.1)
+        self.sock = server_socket(host, port, "SPOT mocap port")
         self.address = self.sock.getsockname()
         self.answer: bytes | None = None
         self.counters = dict.fromkeys(("requests", "answers", "unanswered", "bad_requests",
