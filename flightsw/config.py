@@ -169,11 +169,48 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    # First-order low-pass on the finite-difference velocity and angular rate.
-    # 5 Hz here: under 0.01 Hz the estimate lags by 16 s (a run is minutes); at most
-    # half the loop rate (checked across values: above Nyquist it filters nothing),
-    # and 5000 Hz is half the fastest loop.
-    velocity_cutoff_hz: float = number("Hz", ge=0.01, le=5000)
+    """How poses become the state estimate (flightsw.tick.estimator, .kalman; README,
+    "Estimator", for how to choose the values)."""
+
+    # "kalman": a constant-velocity Kalman filter per axis (flightsw.tick.kalman), the
+    # shipped default: it tracks best under mocap noise (README, "Estimator"). The
+    # "difference" of successive poses through a low-pass is the first wave's, kept
+    # to compare the thesis' deterministic figures with both.
+    kind: str = choice("kalman", "difference", default="kalman")
+    # kind = "difference": first-order low-pass on the finite-difference velocity and
+    # angular rate. 5 Hz here: under 0.01 Hz the estimate lags by 16 s (a run is
+    # minutes); at most half the loop rate (checked across values: above Nyquist it
+    # filters nothing), and 5000 Hz is half the fastest loop.
+    velocity_cutoff_hz: float = number("Hz", ge=0.01, le=5000, default=5.0)
+    # kind = "kalman": the motion capture's noise, one standard deviation (its
+    # datasheet's, or a recorded static pose's). From 1 um / 1 urad (no system is
+    # better; the innovation variance never approaches a subnormal) to 10 cm / 0.1 rad
+    # (nothing worse tracks anything).
+    position_noise_m: float = number("m, standard deviation", ge=1e-6, le=0.1,
+                                     default=2e-4)
+    attitude_noise_rad: float = number("rad, standard deviation", ge=1e-6, le=0.1,
+                                       default=5e-4)
+    # ... the platform's unmodelled acceleration, as a white-noise spectral density
+    # (m^2/s^3 = (m/s^2)^2/Hz; rad^2/s^3): larger follows faster, smaller smooths more.
+    # From 1e-12 (a model trusted to 1 um/s^2) to 100 (10 m/s^2 in a second: nothing
+    # floating on this table).
+    position_process_noise: float = number("m^2/s^3", ge=1e-12, le=100, default=1.25e-4)
+    attitude_process_noise: float = number("rad^2/s^3", ge=1e-12, le=100, default=1.25e-4)
+    # A pose whose innovation is beyond this many standard deviations is refused and
+    # counted (pose_gated): an outlier or a glitch. 0: no gate; otherwise at least 2
+    # (a 2-sigma gate refuses 5 % of good poses), at most 1000.
+    gate_sigma: float = number("standard deviations, 0: no gate", ge=0, le=1000,
+                               default=6.0)
+    # How long before its stamp a pose was captured: the mocap's latency when the
+    # relay stamps on arrival (applied then, the state predicted to the tick). 0 when
+    # the stamp is the capture time. At most half a second: no mocap is slower.
+    latency_s: float = number("s", ge=0, le=0.5, default=0.0)
+    # The estimate's standard deviation past which it is no longer known: SAFE (fault
+    # "estimator"), as after a pose timeout. It grows in a dropout and with every
+    # refused pose (by 2 in variance: a real step of the platform is followed after a
+    # few). From 1 mm / 1 mrad to 10 m / 10 rad.
+    max_position_sd_m: float = number("m", ge=0.001, le=10, default=0.05)
+    max_attitude_sd_rad: float = number("rad", ge=0.001, le=10, default=0.1)
 
 
 @dataclass(frozen=True)
@@ -630,6 +667,11 @@ def _check_io(cfg: FlightConfig, source: str, errs: _Errors | None = None,
             if cfg.pose.timeout_s < 1.0 / rate:
                 bad("pose.timeout_s", f"expected at least one tick ({1.0 / rate:g} s), "
                     f"got {cfg.pose.timeout_s:g}")
+    with _skip():
+        g = cfg.estimator.gate_sigma
+        if 0 < g < 2:
+            bad("estimator.gate_sigma", f"expected 0 (no gate) or at least 2 (a "
+                f"narrower gate refuses good poses), got {g!r}")
     with _skip():
         for i, entry in enumerate(cfg.pose.allow):
             try:

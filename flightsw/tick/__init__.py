@@ -13,8 +13,9 @@ Modules, in the order a tick runs them (wired in one place, :mod:`.pipeline`):
   offset a stage uses is a name bound from it at import (:func:`.record.offsets`).
 - :mod:`.kernels`: the allocation-free loops the stages share (``fill``: every reset's zeroing).
 - :mod:`.estimator`: the pose checked and bounded, velocity by a filtered difference.
-- :mod:`.kalman`: a Kalman filter per axis behind the same checks (issue 12: built
-  and tested, not yet selectable by the configuration).
+- :mod:`.kalman`: a Kalman filter per axis behind the same checks, with latency
+  compensation and innovation gating (``estimator.kind``: "kalman", the default, or
+  "difference"); ``make_estimator`` picks one.
 - :mod:`.guidance`: the desired pose and rate on the thesis' circle.
 - :mod:`.control`: the position controllers (PD, SAC) and the attitude PD.
 - :mod:`.allocation`: force and torque to nozzle thrusts (geometry apart from method).

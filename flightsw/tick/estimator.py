@@ -72,8 +72,9 @@ class Estimator:
 
     ``pose_in``: the record's "pose" group (7 values: fresh, seq, capture time s,
     x m, y m, theta rad, quality).
-    ``est_out``: the "est" group (11 values: valid, x m, y m, theta rad, vx m/s,
-    vy m/s, omega rad/s, then the accepted/repeated/missing/invalid counts).
+    ``est_out``: the "est" group (valid, x m, y m, theta rad, vx m/s, vy m/s,
+    omega rad/s, the accepted/repeated/missing/invalid counts, then the Kalman
+    filter's fields, left 0.0 here).
     ``limits``: what a plausible pose is (default: no position bound, the theta and
     time bounds of the shipped [pose] section).
     """
@@ -179,8 +180,7 @@ class Estimator:
             self._extrapolate(t)
             return
         if not self._take(t, tc, dt, x, y, dth):
-            o[EST_POSE_INVALID] = o[EST_POSE_INVALID] + 1.0
-            self._extrapolate(t)
+            self._extrapolate(t)        # refused after all: counted by _take
             return
         self._th = self._th + dth
         self._th_raw = th
@@ -203,7 +203,8 @@ class Estimator:
               dth: float) -> bool:
         """A pose that passed every check, ``dt`` (s) after the last accepted, its
         attitude step ``dth`` in (-pi, pi]: the filtered difference. False: refused
-        after all (counted invalid); here always True."""
+        after all, counted by the override under its own reason (the Kalman filter's
+        gate); here always True."""
         a = 1.0 - self._exp(-self._wc * dt)
         inv = 1.0 / dt
         self._vx = self._vx + a * ((x - self._x) * inv - self._vx)

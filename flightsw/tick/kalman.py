@@ -1,10 +1,8 @@
 """A Kalman filter per axis (x, y, theta) of a constant-velocity model, for pose
-estimation that motion-capture noise and latency do not disturb (issue 12).
+estimation that motion-capture noise and latency do not disturb.
 
-STATUS: the filter of one axis, with latency compensation and innovation gating, and
-its tests (tests/flightsw/tick/test_kalman.py). Not yet wired into the pipeline
-(``estimator.kind``), the record or the configuration: the differentiator of
-:mod:`.estimator` is what flies.
+``estimator.kind = "kalman"`` (the shipped default) flies it; its keys are the
+[estimator] section's (flightsw.config.EstimatorConfig; README, "Estimator").
 
 **The model**, per axis, state (position p, velocity v), in SI units (m, m/s; rad,
 rad/s for the attitude), driven by white acceleration noise of spectral density ``q``
@@ -23,7 +21,7 @@ q smooths more.
 pose it took (``t_m``): a pose captured at ``t_c`` (> t_m: the pose input keeps them
 in order) is predicted to from ``t_m`` and then applied, and the estimate a tick
 needs is the state predicted from ``t_m`` to the tick's time, without changing the
-state (:meth:`AxisKalman.estimate`). So a pose that arrives 10 ms after its capture
+state. So a pose that arrives 10 ms after its capture
 is applied where it belongs, and the estimate at the tick is 10 ms ahead of it.
 
 **The attitude on the circle.** With ``wrap`` the innovation is taken in (-pi, pi]
@@ -31,163 +29,67 @@ is applied where it belongs, and the estimate at the tick is 10 ms ahead of it.
 innovation; the state is the continuous (unwrapped) attitude the controllers use.
 
 **Innovation gating.** A pose whose innovation nu has nu^2 > g^2 S (S = P00 + r, g
-``gate_sigma``) is refused (:meth:`AxisKalman.update` returns False) and changes
-nothing: an outlier or a glitch, counted by the caller apart from faults. A run of
-refusals longer than the caller allows, or a position variance P00 grown past its
-bound in a dropout, is the caller's fault to raise (a pose timeout's SAFE).
+``gate_sigma``) is refused and moves no state: an outlier or a glitch, counted apart
+from faults (``pose_gated``). The three axes are judged before any moves: a pose is
+one measurement, refused whole. A refused axis's
+covariance is then doubled (:data:`INFLATE`): one outlier costs nothing measurable
+(the next pose is taken with a gain a little larger), but a platform that really
+moved (bumped by hand) widens the gate by sqrt 2 per refused pose until its poses
+are taken again, so it is followed, not refused for ever. A run of refusals that
+nothing ends, or a dropout long enough, grows a standard deviation past
+``estimator.max_position_sd_m`` / ``max_attitude_sd_rad``: ``est_lost``, and the
+safety monitor ends the run in SAFE (fault "estimator"), as after a pose timeout.
+Short dropouts are bridged by prediction.
 
-**Allocation-free.** The state and covariance live in an ``array('d')`` made once;
-every step is float arithmetic on it (the hot-path rules of :mod:`flightsw.tick`).
+**Allocation-free and fast.** The three axes share the measurement time, the step and
+its powers; the state is float attributes and the step one straight run of float
+arithmetic (no call per axis, no array indexing: 3.4 us a pose here against 12 us
+for three filter objects), under the hot-path rules of :mod:`flightsw.tick`.
+
+Requirements (tests/flightsw/tick/test_kalman.py): KF-1 the filter equals the
+matrix equations of its model tick for tick (1e-12) and its covariance converges to
+the discrete Riccati solution; KF-2 a pose is applied at its capture time (stamp -
+``latency_s``) and the state predicted to the tick: constant velocity is exact at any
+latency; KF-3 the attitude's innovation is on the circle, its state continuous;
+KF-4 a pose beyond the gate moves nothing and is counted ``pose_gated``, a real step
+is followed after a few refusals, and a standard deviation past its bound sets
+``est_lost`` (SAFE); KF-5 a step allocates nothing.
 """
 
 from __future__ import annotations
 
-import array
 import math
 
 from flightsw.tick.estimator import (EST_OMEGA, EST_THETA, EST_VX, EST_VY, EST_X, EST_Y,
                                      Estimator)
+from flightsw.tick.record import offsets
 
-__all__ = ["AxisKalman", "KalmanEstimator", "riccati_steady_state"]
+__all__ = ["KalmanEstimator", "make_estimator", "riccati_steady_state", "INFLATE",
+           "AXES"]
 
 _TWO_PI = 2.0 * math.pi
-# offsets in the state array
-_P, _V, _P00, _P01, _P11, _TM, _INIT = 0, 1, 2, 3, 4, 5, 6
+# A refused axis's covariance is multiplied by this: the gate widens by sqrt(INFLATE)
+# per refused pose, so a platform that really moved is taken again after a few (a
+# 10 cm/s bump after about 6 at 500 Hz), and a stream refused for ever reaches
+# max_*_sd within some 20 poses (from the steady state to 5 cm).
+INFLATE = 2.0
+# the axes, in the order of state()
+AXES = ("x", "y", "theta")
+# the velocity's variance at an anchor ((m/s)^2, (rad/s)^2): nothing is known of it
+P0_VEL = 1.0
 
-
-class AxisKalman:
-    """One axis: ``q`` process noise (units^2/s^3), ``r`` measurement variance
-    (units^2), ``gate_sigma`` (refuse beyond this many standard deviations of the
-    innovation; 0: no gate), ``wrap``: the axis is an angle (innovation on the
-    circle). ``p0_vel``: the velocity variance at the first pose (units^2/s^2)."""
-
-    def __init__(self, q: float, r: float, gate_sigma: float = 0.0, wrap: bool = False,
-                 p0_vel: float = 1.0):
-        if not (q > 0.0 and r > 0.0 and gate_sigma >= 0.0 and p0_vel > 0.0):
-            raise ValueError(f"AxisKalman: expected q > 0, r > 0, gate_sigma >= 0, "
-                             f"p0_vel > 0, got q={q!r} r={r!r} gate_sigma={gate_sigma!r} "
-                             f"p0_vel={p0_vel!r}")
-        self.q = q
-        self.r = r
-        self.gate2 = gate_sigma * gate_sigma
-        self.wrap = wrap
-        self.p0_vel = p0_vel
-        self.s = array.array("d", bytes(8 * 7))   # p, v, P00, P01, P11, t_m, initialised
-        self.nu = 0.0           # the last innovation (units) ...
-        self.S = 0.0            # ... and its variance (units^2)
-        self._remainder = math.remainder
-
-    def reset(self) -> None:
-        s = self.s
-        i = 0
-        while i < 7:
-            s[i] = 0.0
-            i += 1
-
-    @property
-    def initialised(self) -> bool:
-        return self.s[_INIT] != 0.0
-
-    def _predict(self, dt: float) -> None:
-        """The state and covariance moved on by ``dt`` (s, >= 0)."""
-        s = self.s
-        q = self.q
-        p00 = s[_P00]
-        p01 = s[_P01]
-        p11 = s[_P11]
-        dt2 = dt * dt
-        s[_P] = s[_P] + dt * s[_V]
-        s[_P00] = p00 + 2.0 * dt * p01 + dt2 * p11 + q * dt2 * dt / 3.0
-        s[_P01] = p01 + dt * p11 + q * dt2 / 2.0
-        s[_P11] = p11 + q * dt
-
-    def update(self, t_c: float, z: float) -> bool:
-        """Apply the measurement ``z`` (units) captured at ``t_c`` (s). The first one
-        initialises (position z, velocity 0, variances r and p0_vel). Returns False,
-        changing nothing, when the innovation is beyond the gate or ``t_c`` is not
-        after the last measurement's time."""
-        s = self.s
-        if s[_INIT] == 0.0:
-            s[_P] = z
-            s[_V] = 0.0
-            s[_P00] = self.r
-            s[_P01] = 0.0
-            s[_P11] = self.p0_vel
-            s[_TM] = t_c
-            s[_INIT] = 1.0
-            self.nu = 0.0
-            self.S = self.r
-            return True
-        dt = t_c - s[_TM]
-        if not dt > 0.0:
-            return False
-        # the prediction to t_c, computed before it is committed (a refused pose
-        # changes nothing)
-        q = self.q
-        p00 = s[_P00]
-        p01 = s[_P01]
-        p11 = s[_P11]
-        dt2 = dt * dt
-        xp = s[_P] + dt * s[_V]
-        a00 = p00 + 2.0 * dt * p01 + dt2 * p11 + q * dt2 * dt / 3.0
-        a01 = p01 + dt * p11 + q * dt2 / 2.0
-        a11 = p11 + q * dt
-        nu = z - xp
-        if self.wrap:
-            nu = self._remainder(nu, _TWO_PI)
-        S = a00 + self.r
-        self.nu = nu
-        self.S = S
-        if self.gate2 > 0.0 and nu * nu > self.gate2 * S:
-            return False
-        k0 = a00 / S
-        k1 = a01 / S
-        s[_P] = xp + k0 * nu
-        s[_V] = s[_V] + k1 * nu
-        s[_P00] = a00 - k0 * a00
-        s[_P01] = a01 - k0 * a01
-        s[_P11] = a11 - k1 * a01
-        s[_TM] = t_c
-        return True
-
-    def would_take(self, t_c: float, z: float) -> bool:
-        """Whether :meth:`update` would take ``z`` at ``t_c`` (the gate alone; nothing
-        changes), so that three axes can be judged before any is moved."""
-        s = self.s
-        if s[_INIT] == 0.0:
-            return True
-        dt = t_c - s[_TM]
-        if not dt > 0.0:
-            return False
-        if self.gate2 == 0.0:
-            return True
-        nu = z - (s[_P] + dt * s[_V])
-        if self.wrap:
-            nu = self._remainder(nu, _TWO_PI)
-        S = (s[_P00] + 2.0 * dt * s[_P01] + dt * dt * s[_P11]
-             + self.q * dt * dt * dt / 3.0 + self.r)
-        return not nu * nu > self.gate2 * S
-
-    def estimate(self, t: float, out, i: int) -> None:
-        """The state predicted to time ``t`` (s; at or after the last measurement):
-        ``out[i]`` position, ``out[i + 1]`` velocity, ``out[i + 2]`` the position's
-        variance. The filter itself does not move."""
-        s = self.s
-        dt = t - s[_TM]
-        if dt < 0.0:
-            dt = 0.0
-        out[i] = s[_P] + dt * s[_V]
-        out[i + 1] = s[_V]
-        out[i + 2] = (s[_P00] + 2.0 * dt * s[_P01] + dt * dt * s[_P11]
-                      + self.q * dt * dt * dt / 3.0)
+(EST_POSE_GATED, EST_VAR_X, EST_VAR_Y, EST_VAR_THETA, EST_VAR_VX, EST_VAR_VY,
+ EST_VAR_OMEGA, EST_NU_X, EST_NU_Y, EST_NU_THETA, EST_LOST) = offsets(
+    "est", "pose_gated", "est_var_x", "est_var_y", "est_var_theta", "est_var_vx",
+    "est_var_vy", "est_var_omega", "est_nu_x", "est_nu_y", "est_nu_theta", "est_lost")
 
 
 def riccati_steady_state(q: float, r: float, dt: float, iterations: int = 1000000,
                          tol: float = 1e-20) -> tuple[float, float, float]:
-    """The steady-state posterior covariance (P00, P01, P11) of the model with a
-    measurement every ``dt`` s, by iterating the discrete Riccati recursion to its
-    fixed point (off the hot path: tests, tuning). Raises ArithmeticError if it does
-    not converge."""
+    """The steady-state posterior covariance (P00, P01, P11) of one axis's model with
+    a measurement every ``dt`` s, by iterating the discrete Riccati recursion to its
+    fixed point (off the hot path: tuning, the README's table of what a choice of q
+    and r gives). Raises ArithmeticError if it does not converge."""
     p00, p01, p11 = r, 0.0, 1.0
     dt2 = dt * dt
     for _ in range(iterations):
@@ -205,57 +107,147 @@ def riccati_steady_state(q: float, r: float, dt: float, iterations: int = 100000
 
 class KalmanEstimator(Estimator):
     """:class:`flightsw.tick.estimator.Estimator`'s checks (plausibility, order,
-    continuity, the counts), with the estimate of three :class:`AxisKalman` (x, y,
-    theta) instead of the filtered difference. ``q_m``, ``r_m``: the position's
-    process noise (m^2/s^3) and measurement variance (m^2); ``q_rad``, ``r_rad`` the
-    attitude's (rad^2/s^3, rad^2); ``gate_sigma`` (0: none); ``latency_s``: how long
-    before its stamp a pose was captured (applied then, predicted to the tick).
+    continuity, the counts), with the estimate of a Kalman filter per axis (x, y,
+    theta) instead of the filtered difference. ``cfg``: the [estimator] section
+    (:class:`flightsw.config.EstimatorConfig`): the noises, ``gate_sigma``,
+    ``latency_s`` (how long before its stamp a pose was captured: applied then,
+    predicted to the tick), the standard deviations past which the estimate is lost.
 
     The estimate at a tick at time t is the filters' state predicted to the last
     pose's stamp plus the tick time since it was taken: the stamp's time base (the
     relay's clock, or the simulator's) need not be the tick's.
 
-    NOT YET WIRED (issue 12): the pipeline builds :class:`Estimator`; a gated pose is
-    counted as ``pose_invalid``.
+    Writes, beyond the base's: ``pose_gated``, the variances ``est_var_*`` predicted
+    to the tick, the innovations ``est_nu_*`` of the last pose judged, ``est_lost``.
     """
 
-    def __init__(self, cfg, pose_in, est_out, limits=None, *, q_m: float = 0.04,
-                 r_m: float = 4e-8, q_rad: float = 0.04, r_rad: float = 2.5e-7,
-                 gate_sigma: float = 0.0, latency_s: float = 0.0):
-        self._fx = AxisKalman(q_m, r_m, gate_sigma)
-        self._fy = AxisKalman(q_m, r_m, gate_sigma)
-        self._fth = AxisKalman(q_rad, r_rad, gate_sigma, wrap=True)
-        self._latency = latency_s
-        self._est = array.array("d", bytes(8 * 9))
+    def __init__(self, cfg, pose_in, est_out, limits=None):
+        self._qp = cfg.position_process_noise          # m^2/s^3
+        self._rp = cfg.position_noise_m ** 2           # m^2
+        self._qa = cfg.attitude_process_noise          # rad^2/s^3
+        self._ra = cfg.attitude_noise_rad ** 2         # rad^2
+        # no gate: an infinite one (nu^2 <= inf * S holds for every finite nu)
+        self._g2 = cfg.gate_sigma ** 2 if cfg.gate_sigma > 0.0 else math.inf
+        self._latency = cfg.latency_s
+        self._var_p_max = cfg.max_position_sd_m ** 2
+        self._var_a_max = cfg.max_attitude_sd_rad ** 2
         super().__init__(cfg, pose_in, est_out, limits)
 
     def reset(self) -> None:
         super().reset()
-        self._fx.reset()
-        self._fy.reset()
-        self._fth.reset()
+        self._init(0.0, 0.0, 0.0, 0.0)
+
+    def _init(self, tm, x, y, th) -> None:
+        """The filters at an anchor: the pose at ``tm`` (s), velocity 0, variances
+        r and P0_VEL."""
+        self._tm = tm           # the time the state is at (the last pose's capture)
+        self._kx = x            # position m
+        self._kvx = 0.0         # velocity m/s
+        self._kx00 = self._rp   # covariance: m^2, m^2/s, m^2/s^2
+        self._kx01 = 0.0
+        self._kx11 = P0_VEL
+        self._ky = y
+        self._kvy = 0.0
+        self._ky00 = self._rp
+        self._ky01 = 0.0
+        self._ky11 = P0_VEL
+        self._kt = th           # attitude rad, unwrapped
+        self._kvt = 0.0         # rate rad/s
+        self._kt00 = self._ra
+        self._kt01 = 0.0
+        self._kt11 = P0_VEL
+
+    def state(self, axis: str) -> tuple[float, float, float, float, float]:
+        """One axis's filter ("x", "y" or "theta"): position, velocity, P00, P01, P11
+        at the last pose's capture time (off the hot path: tests, diagnostics)."""
+        k = {"x": "x", "y": "y", "theta": "t"}[axis]
+        g = self.__dict__
+        return (g[f"_k{k}"], g[f"_kv{k}"], g[f"_k{k}00"], g[f"_k{k}01"], g[f"_k{k}11"])
 
     def _anchored(self, t, tc, x, y, th):
         # a new anchor: the filters start again from it (nothing carried across)
-        self._fx.reset()
-        self._fy.reset()
-        self._fth.reset()
-        tm = tc - self._latency
-        self._fx.update(tm, x)
-        self._fy.update(tm, y)
-        self._fth.update(tm, th)
+        self._init(tc - self._latency, x, y, th)
         self._out_at(tc)
 
     def _take(self, t, tc, dt, x, y, dth):
         tm = tc - self._latency
-        th = self._th + dth             # unwrapped: the innovation is on the circle anyway
-        if not (self._fx.would_take(tm, x) and self._fy.would_take(tm, y)
-                and self._fth.would_take(tm, th)):
-            return False
-        self._fx.update(tm, x)
-        self._fy.update(tm, y)
-        self._fth.update(tm, th)
-        return True
+        h = tm - self._tm       # > 0: capture times increase (the base's checks)
+        h2 = h * h
+        o = self._out
+        # the prediction to tm of each axis and its innovation, judged before any
+        # moves. F = [[1, h], [0, 1]], Q = q [[h^3/3, h^2/2], [h^2/2, h]], H = [1, 0].
+        q = self._qp
+        qh3 = q * h2 * h / 3.0
+        r = self._rp
+        g2 = self._g2
+        x01 = self._kx01
+        x11 = self._kx11
+        ax00 = self._kx00 + 2.0 * h * x01 + h2 * x11 + qh3
+        nux = x - (self._kx + h * self._kvx)
+        sx = ax00 + r
+        y01 = self._ky01
+        y11 = self._ky11
+        ay00 = self._ky00 + 2.0 * h * y01 + h2 * y11 + qh3
+        nuy = y - (self._ky + h * self._kvy)
+        sy = ay00 + r
+        qa = self._qa
+        t01 = self._kt01
+        t11 = self._kt11
+        at00 = self._kt00 + 2.0 * h * t01 + h2 * t11 + qa * h2 * h / 3.0
+        # on the circle: the unwrapped pose against the unwrapped state, in (-pi, pi]
+        nut = self._remainder(self._th + dth - (self._kt + h * self._kvt), _TWO_PI)
+        st = at00 + self._ra
+        o[EST_NU_X] = nux
+        o[EST_NU_Y] = nuy
+        o[EST_NU_THETA] = nut
+        okx = nux * nux <= g2 * sx
+        oky = nuy * nuy <= g2 * sy
+        okt = nut * nut <= g2 * st
+        if okx and oky and okt:
+            qh2 = q * h2 / 2.0
+            qh = q * h
+            ax01 = x01 + h * x11 + qh2
+            k0 = ax00 / sx
+            k1 = ax01 / sx
+            self._kx = self._kx + h * self._kvx + k0 * nux
+            self._kvx = self._kvx + k1 * nux
+            self._kx00 = ax00 - k0 * ax00
+            self._kx01 = ax01 - k0 * ax01
+            self._kx11 = x11 + qh - k1 * ax01
+            ay01 = y01 + h * y11 + qh2
+            k0 = ay00 / sy
+            k1 = ay01 / sy
+            self._ky = self._ky + h * self._kvy + k0 * nuy
+            self._kvy = self._kvy + k1 * nuy
+            self._ky00 = ay00 - k0 * ay00
+            self._ky01 = ay01 - k0 * ay01
+            self._ky11 = y11 + qh - k1 * ay01
+            at01 = t01 + h * t11 + qa * h2 / 2.0
+            k0 = at00 / st
+            k1 = at01 / st
+            self._kt = self._kt + h * self._kvt + k0 * nut
+            self._kvt = self._kvt + k1 * nut
+            self._kt00 = at00 - k0 * at00
+            self._kt01 = at01 - k0 * at01
+            self._kt11 = t11 + qa * h - k1 * at01
+            self._tm = tm
+            return True
+        # refused: an outlier, or the platform really moved (its model is then what is
+        # wrong): the refused axes' gates widen. The state stays at its own time.
+        if not okx:
+            self._kx00 = self._kx00 * INFLATE
+            self._kx01 = x01 * INFLATE
+            self._kx11 = x11 * INFLATE
+        if not oky:
+            self._ky00 = self._ky00 * INFLATE
+            self._ky01 = y01 * INFLATE
+            self._ky11 = y11 * INFLATE
+        if not okt:
+            self._kt00 = self._kt00 * INFLATE
+            self._kt01 = t01 * INFLATE
+            self._kt11 = t11 * INFLATE
+        o[EST_POSE_GATED] = o[EST_POSE_GATED] + 1.0
+        return False
 
     def _taken(self, t, x, y, th):
         self._out_at(self._tc)
@@ -266,15 +258,44 @@ class KalmanEstimator(Estimator):
         self._out_at(self._tc + (t - self._t_acc))
 
     def _out_at(self, te: float) -> None:
-        """The estimate at ``te`` (the stamps' time base, s) into the est group."""
-        e = self._est
-        self._fx.estimate(te, e, 0)
-        self._fy.estimate(te, e, 3)
-        self._fth.estimate(te, e, 6)
+        """The estimate at ``te`` (the stamps' time base, s) into the est group: each
+        axis's state and variances predicted from the state's time; the state itself
+        does not move."""
+        h = te - self._tm
+        if h < 0.0:
+            h = 0.0
         o = self._out
-        o[EST_X] = e[0]
-        o[EST_VX] = e[1]
-        o[EST_Y] = e[3]
-        o[EST_VY] = e[4]
-        o[EST_THETA] = e[6]
-        o[EST_OMEGA] = e[7]
+        q = self._qp
+        qh = q * h
+        qh3 = qh * h / 3.0
+        o[EST_X] = self._kx + h * self._kvx
+        o[EST_VX] = self._kvx
+        vx = self._kx00 + h * (2.0 * self._kx01 + h * self._kx11) + h * qh3
+        o[EST_VAR_X] = vx
+        o[EST_VAR_VX] = self._kx11 + qh
+        o[EST_Y] = self._ky + h * self._kvy
+        o[EST_VY] = self._kvy
+        vy = self._ky00 + h * (2.0 * self._ky01 + h * self._ky11) + h * qh3
+        o[EST_VAR_Y] = vy
+        o[EST_VAR_VY] = self._ky11 + qh
+        qa = self._qa * h
+        o[EST_THETA] = self._kt + h * self._kvt
+        o[EST_OMEGA] = self._kvt
+        vt = self._kt00 + h * (2.0 * self._kt01 + h * self._kt11) + h * qa * h / 3.0
+        o[EST_VAR_THETA] = vt
+        o[EST_VAR_OMEGA] = self._kt11 + qa
+        # (the checks before keep the state finite; were it not, the monitor's own
+        # check of the estimate ends the run)
+        if vx > self._var_p_max or vy > self._var_p_max or vt > self._var_a_max:
+            o[EST_LOST] = 1.0
+
+
+def make_estimator(cfg, pose_in, est_out, limits=None) -> Estimator:
+    """The estimator ``cfg.kind`` names ("kalman" or "difference"), on the record's
+    "pose" and "est" groups."""
+    if cfg.kind == "kalman":
+        return KalmanEstimator(cfg, pose_in, est_out, limits)
+    if cfg.kind == "difference":
+        return Estimator(cfg, pose_in, est_out, limits)
+    raise ValueError(f"make_estimator: estimator.kind: expected 'kalman' or 'difference', "
+                     f"got {cfg.kind!r}")

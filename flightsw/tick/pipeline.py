@@ -4,7 +4,7 @@ One tick, at tick time ``t`` (s since the run started):
 
     clock     the tick time into the record
     pose      newest pose from the PoseSource into the record
-    estimate  velocity and rate from successive poses (flightsw.tick.estimator)
+    estimate  the state from successive poses (flightsw.tick.kalman, or .estimator)
     guidance  desired pose and rate on the circle (flightsw.tick.guidance)
     position  PD or SAC force, table frame (flightsw.tick.control)
     attitude  attitude PD torque (flightsw.tick.control.attitude)
@@ -45,7 +45,7 @@ from flightsw.config import FlightConfig
 from flightsw.tick.control.attitude import AttitudePD
 from flightsw.tick.control.pd import PositionPD
 from flightsw.tick.control.sac import SAC
-from flightsw.tick.estimator import Estimator
+from flightsw.tick.kalman import make_estimator
 from flightsw.tick.guidance import CircleGuidance
 from flightsw.tick.ports import (Actuator, NullActuator, NullTelemetry, PoseSource, TelemetrySink,
                                  require)
@@ -146,7 +146,7 @@ class Pipeline:
 
         unit = cfg.control.gain_length_unit_m
         which = controller or cfg.control.position
-        self.estimator = Estimator(cfg.estimator, self._pose, est_group, cfg.pose_limits)
+        self.estimator = make_estimator(cfg.estimator, self._pose, est_group, cfg.pose_limits)
         self.guidance = CircleGuidance(cfg.guidance, des_group, est)
         if which == "pd":
             self.position = PositionPD(cfg.control.pd, unit, est, des, cmd[CMD_FX:CMD_FY + 1])

@@ -10,6 +10,9 @@ valves stage, so the command of that very tick is already zero. Ways out:
 
 - normal end (``run.duration_s`` reached): no fault;
 - pose timeout: no accepted pose for ``pose.timeout_s`` (``Fault.POSE_TIMEOUT``);
+- the estimate lost: the Kalman filter's standard deviation past
+  ``estimator.max_position_sd_m`` / ``max_attitude_sd_rad``, in a dropout or a run of
+  refused poses (``est_lost``; ``Fault.ESTIMATOR``);
 - no pose within ``pose.start_timeout_s`` of arming (``Fault.NO_POSE``);
 - geofence: the estimate closer than ``safety.geofence_margin_m`` to a table edge;
 - ``safety.max_consecutive_slips`` missed deadlines in a row (``Fault.SLIPS``);
@@ -44,8 +47,8 @@ __all__ = ["State", "Fault", "SafetyMonitor"]
 # Offsets in the groups the monitor takes from the pipeline (Pipeline.group), bound from
 # the record (a field missing from its group fails at import): it reads the "est",
 # "des" and "cmd" groups and writes the "loop" group's state and faults.
-EST_VALID, EST_X, EST_Y, EST_POSE_ACCEPTED = offsets(
-    "est", "est_valid", "est_x", "est_y", "pose_accepted")
+EST_VALID, EST_X, EST_Y, EST_POSE_ACCEPTED, EST_LOST = offsets(
+    "est", "est_valid", "est_x", "est_y", "pose_accepted", "est_lost")
 (DES_TRACK_ERR,) = offsets("des", "track_err")
 CMD_FX, CMD_FY, CMD_TAU = offsets("cmd", "cmd_fx", "cmd_fy", "cmd_tau")
 LOOP_STATE, LOOP_FAULTS = offsets("loop", "state", "faults")
@@ -70,6 +73,7 @@ class Fault(enum.IntFlag):
     LINK_LOST = 128
     WATCHDOG = 256          # a tick ran past loop.watchdog_s (flightsw.host.watchdog)
     NON_FINITE = 512        # a command or the estimate was NaN or infinite
+    ESTIMATOR = 1024        # the estimate's uncertainty past its bound (est_lost)
 
     @classmethod
     def names(cls, bits: int) -> list[str]:
@@ -174,6 +178,9 @@ class SafetyMonitor:
         # RUNNING
         if t - self.t_last_pose > self._timeout + 1e-9:   # (not on rounding at the edge)
             self._safe(t, Fault.POSE_TIMEOUT)
+            return
+        if est[EST_LOST] != 0.0:
+            self._safe(t, Fault.ESTIMATOR)
             return
         x = est[EST_X]
         y = est[EST_Y]

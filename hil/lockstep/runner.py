@@ -167,6 +167,7 @@ def _noise(noise: PoseNoise | None, n: int) -> tuple[list, list, list]:
 def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None = None, *,
                  duration_s: float | None = None, pose_noise: PoseNoise | None = None,
                  substeps: int = 1, valves: str = "ideal",
+                 latency_s: float = 0.0, pose_offsets=(), impulses=(),
                  progress: Callable[[int, int], None] | None = None) -> RunResult:
     """Fly ``scenario`` with ``cfg`` (``controller`` overrides ``control.position``).
 
@@ -175,6 +176,15 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     for it, :func:`ideal_valves_config`). The run lasts ``duration_s`` (default: the
     scenario's) unless a fault ends it in SAFE first; the ticks after that still run
     (valves closed), as the plant goes on.
+
+    The motion capture's and the world's events, for the estimator's tests:
+
+    - ``latency_s``: each pose is the plant's of that long ago (rounded to ticks),
+      stamped at the tick it is delivered, as the wire relay does (hil.wire.mocap);
+    - ``pose_offsets``: (t s, dx m, dy m, dtheta rad), added to the pose delivered at
+      the tick nearest t (an outlier, a glitch);
+    - ``impulses``: (t s, dvx m/s, dvy m/s, domega rad/s), added to the plant's
+      velocity after the tick nearest t (the platform bumped by hand).
 
     ``progress(k, n)`` is called after every 500 ticks (1 s simulated at 500 Hz) and at
     the end, with the ticks done and the run's; it costs nothing per tick (the loop runs
@@ -196,6 +206,20 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     monitor = SafetyMonitor(cfg, pipe, None)
     pipe.set_monitor(monitor)
     nx, ny, nth = _noise(pose_noise if pose_noise is not None else scenario.pose_noise, n)
+    if pose_offsets:
+        nx, ny, nth = list(nx), list(ny), list(nth)     # (the no-noise lists are shared)
+        for t_o, dx, dy, dth in pose_offsets:
+            k = int(round(t_o / dt))
+            if 0 <= k < n:
+                nx[k] += dx
+                ny[k] += dy
+                nth[k] += dth
+    kicks = {int(round(t_i / dt)): (dvx, dvy, dw) for t_i, dvx, dvy, dw in impulses}
+    delay = int(round(latency_s / dt))
+    if delay < 0:
+        raise ValueError(f"run_scenario: latency_s: expected >= 0, got {latency_s!r}")
+    # the plant's poses of the last ``delay`` ticks (x, y, theta), oldest first
+    history = [(plant.state[0], plant.state[1], plant.state[2])] * (delay + 1)
 
     width = pipe.layout.size
     record = np.empty((n, width))
@@ -218,12 +242,21 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
         for first in range(0, n, chunk):
             for k in range(first, min(n, first + chunk)):
                 t = k * dt
-                put(k + 1, t, state[0] + nx[k], state[1] + ny[k],
-                    remainder(state[2] + nth[k], _TWO_PI))
+                if delay:
+                    history.append((state[0], state[1], state[2]))
+                    px, py, pth = history.pop(0)
+                else:
+                    px, py, pth = state[0], state[1], state[2]
+                put(k + 1, t, px + nx[k], py + ny[k], remainder(pth + nth[k], _TWO_PI))
                 actuator.t = t
                 tick(t)                  # its actuate stage commands the valve model
                 true[k] = state_np
                 record[k] = values
+                if kicks and k in kicks:
+                    dvx, dvy, dw = kicks[k]
+                    state[3] += dvx
+                    state[4] += dvy
+                    state[5] += dw
                 step(t, dt)
                 force[k] = force_np
             if progress is not None:

@@ -10,17 +10,18 @@ import pytest
 from conftest import buf
 from flightsw.config import EstimatorConfig
 from flightsw.tick.estimator import Estimator
-from flightsw.tick.record import offsets
+from flightsw.tick.record import GROUPS, offsets
 
 DT = 0.002
 # offsets in the "est" group
 VALID, X, Y, TH, VX, VY, W, ACC, REP, MISS, INV = range(11)
+N_EST = len(GROUPS["est"])       # then the Kalman filter's fields (0.0 here)
 
 
 class Harness:
     def __init__(self, cutoff_hz=5.0, limits=None):
         self.pose = buf(7)
-        self.est = buf(11)
+        self.est = buf(N_EST)
         self.e = Estimator(EstimatorConfig(velocity_cutoff_hz=cutoff_hz), self.pose, self.est,
                            limits)
 
@@ -91,7 +92,7 @@ def test_bad_pose_neither_spikes_nor_reaches_the_estimate(bad):
     # velocity held, position extrapolated along it: no trace of 99 m or NaN
     assert h.est[VX] == v_before
     assert h.est[X] == pytest.approx(0.05 * t, abs=1e-6)
-    assert all(math.isfinite(h.est[i]) for i in range(11))
+    assert all(math.isfinite(h.est[i]) for i in range(N_EST))
     counter = {"repeated": REP, "older": REP, "nan": INV, "inf": INV, "missing": MISS,
                "time": INV}[bad]
     assert h.est[counter] == 1
@@ -174,14 +175,14 @@ def test_reset_forgets_everything():
     h = Harness()
     settled(h, 10)
     h.e.reset()
-    assert not h.e.ready and all(h.est[i] == 0.0 for i in range(11))
+    assert not h.e.ready and all(h.est[i] == 0.0 for i in range(N_EST))
     # sequence numbers may start again from 1 after a reset
     h.feed(0.0, 1, 0.0, 5.0, 5.0, 0.0)
     assert h.est[ACC] == 1 and h.est[X] == 5.0
 
 
 def test_wrong_buffer_sizes_are_named():
-    with pytest.raises(ValueError, match=r"^Estimator: est_out: expected 11 values, got 6$"):
+    with pytest.raises(ValueError, match=rf"^Estimator: est_out: expected {N_EST} values, got 6$"):
         Estimator(EstimatorConfig(velocity_cutoff_hz=5.0), buf(7), buf(6))
 
 

@@ -1,34 +1,65 @@
-"""The per-axis Kalman filter (flightsw.tick.kalman), alone: against numpy's matrix
-equations of the same model tick for tick, its covariance against the discrete
-Riccati equation's solution (scipy), latency compensated exactly for constant
-velocity, the attitude's innovation on the circle, a gated pose changing nothing,
-and no allocation per step (the zero-slack probe)."""
+"""KF-1..5: the Kalman estimator stage (flightsw.tick.kalman) on its own: against
+numpy's matrix equations of the same model tick for tick, its covariance against the
+discrete Riccati equation's solution (scipy), latency compensated exactly for
+constant velocity, the attitude's innovation on the circle, the gate (an outlier
+refused and counted, a real step followed, a lost estimate flagged), and no
+allocation per tick (the zero-slack probe)."""
 
 from __future__ import annotations
 
 import array
+import dataclasses
 import math
 import random
 
 import numpy as np
 import pytest
 
+from flightsw.config import default_config
 from flightsw.host.allocprobe import AllocProbe
 from flightsw.host.rt import gc_paused
-from flightsw.tick.kalman import AxisKalman, riccati_steady_state
+from flightsw.tick.estimator import (EST_OMEGA, EST_POSE_ACCEPTED, EST_POSE_INVALID,
+                                     EST_THETA, EST_VX, EST_VY, EST_X, EST_Y)
+from flightsw.tick.kalman import (EST_LOST, EST_NU_THETA, EST_NU_X, EST_POSE_GATED,
+                                  EST_VAR_OMEGA, EST_VAR_THETA, EST_VAR_VX, EST_VAR_X,
+                                  EST_VAR_Y, INFLATE, KalmanEstimator, make_estimator,
+                                  riccati_steady_state)
+from flightsw.tick.record import GROUPS
 
-Q, R = 0.04, (2e-4) ** 2          # 0.2 m/s^2 over 1 s; 0.2 mm of mocap noise
+QP, RP = 1e-3, (2e-4) ** 2        # m^2/s^3, m^2 (the position's)
+QA, RA = 2e-3, (5e-4) ** 2        # rad^2/s^3, rad^2 (the attitude's)
 DT = 0.002
 
 
+def _stage(**kw):
+    """The stage on the shipped [estimator] section, ``kw`` its keys changed; its
+    "pose" and "est" buffers."""
+    cfg = default_config()
+    pose = array.array("d", bytes(8 * len(GROUPS["pose"])))
+    est = array.array("d", bytes(8 * len(GROUPS["est"])))
+    ecfg = dataclasses.replace(cfg.estimator, **kw)
+    return KalmanEstimator(ecfg, pose, est, cfg.pose_limits), pose, est
+
+
+def _model(**kw):
+    base = dict(position_process_noise=QP, position_noise_m=math.sqrt(RP),
+                attitude_process_noise=QA, attitude_noise_rad=math.sqrt(RA))
+    base.update(kw)
+    return _stage(**base)
+
+
+def _put(pose, seq, t, x, y, th, fresh=1.0):
+    pose[0], pose[1], pose[2], pose[3], pose[4], pose[5], pose[6] = fresh, seq, t, x, y, th, 1.0
+
+
 class Twin:
-    """The same model in numpy's matrix form: x (2,), P (2, 2)."""
+    """One axis of the same model in numpy's matrix form: x (2,), P (2, 2)."""
 
     def __init__(self, q, r, p0_vel=1.0):
         self.q, self.r, self.p0_vel = q, r, p0_vel
         self.x = self.P = self.t = None
 
-    def update(self, t, z):
+    def update(self, t, z, wrap=False):
         if self.x is None:
             self.x = np.array([z, 0.0])
             self.P = np.diag([self.r, self.p0_vel])
@@ -42,178 +73,253 @@ class Twin:
         P = F @ self.P @ F.T + Qd
         S = (H @ P @ H.T)[0, 0] + self.r
         K = (P @ H.T / S)[:, 0]
-        self.x = x + K * (z - x[0])
+        nu = z - x[0]
+        if wrap:
+            nu = math.remainder(nu, 2 * math.pi)
+        self.x = x + K * nu
         self.P = (np.eye(2) - np.outer(K, H[0])) @ P
         self.t = t
 
 
+def _close(a, b, tol=1e-12):
+    return abs(a - b) <= tol * max(abs(b), 1e-300)
+
+
 def test_tick_for_tick_against_the_matrix_equations():
+    """KF-1: irregular steps as real poses come, three axes, theta through +-pi."""
     rng = random.Random(7)
-    kf, twin = AxisKalman(Q, R), Twin(Q, R)
-    t, truth = 0.0, 1.0
+    st, pose, est = _model(gate_sigma=0.0)
+    twins = {"x": Twin(QP, RP), "y": Twin(QP, RP), "theta": Twin(QA, RA)}
+    t = 0.0
     for k in range(5000):
-        t += DT * rng.uniform(0.5, 3.0)          # irregular steps, as real poses come
-        truth += 0.1 * DT
-        z = truth + rng.gauss(0.0, 2e-4)
-        assert kf.update(t, z)
-        twin.update(t, z)
-        s = kf.s
-        assert abs(s[0] - twin.x[0]) <= 1e-12 and abs(s[1] - twin.x[1]) <= 1e-12, k
-        assert abs(s[2] - twin.P[0, 0]) <= 1e-12 * twin.P[0, 0] + 1e-300
-        assert abs(s[3] - twin.P[0, 1]) <= 1e-12 * abs(twin.P[0, 1]) + 1e-300
-        assert abs(s[4] - twin.P[1, 1]) <= 1e-12 * twin.P[1, 1] + 1e-300
+        t += DT * rng.uniform(0.5, 3.0)
+        truth = (1.0 + 0.1 * t, 1.2 - 0.05 * t, 3.0 + 0.4 * t)
+        z = (truth[0] + rng.gauss(0.0, 2e-4), truth[1] + rng.gauss(0.0, 2e-4),
+             math.remainder(truth[2] + rng.gauss(0.0, 5e-4), 2 * math.pi))
+        _put(pose, k + 1, t, *z)
+        st.update(t)
+        assert est[EST_POSE_ACCEPTED] == k + 1
+        # the twins get what the stage's filters see: theta unwrapped by the base
+        twins["x"].update(t, z[0])
+        twins["y"].update(t, z[1])
+        twins["theta"].update(t, st._th, wrap=True)
+        for axis, tw in twins.items():
+            p, v, p00, p01, p11 = st.state(axis)
+            assert abs(p - tw.x[0]) <= 1e-12 * max(1.0, abs(tw.x[0])), (k, axis)
+            assert abs(v - tw.x[1]) <= 1e-12, (k, axis)
+            assert _close(p00, tw.P[0, 0]) and _close(p11, tw.P[1, 1]), (k, axis)
+            assert abs(p01 - tw.P[0, 1]) <= 1e-12 * abs(tw.P[0, 1]) + 1e-300, (k, axis)
+    # the record: the state predicted to the tick's stamp (here the pose's own)
+    assert est[EST_X] == st.state("x")[0] and est[EST_VAR_X] == st.state("x")[2]
+    assert est[EST_THETA] > math.pi                     # unwrapped, continuous
 
 
 def test_the_covariance_converges_to_the_riccati_solution():
     linalg = pytest.importorskip("scipy.linalg")
     F = np.array([[1.0, DT], [0.0, 1.0]])
-    Qd = Q * np.array([[DT ** 3 / 3, DT ** 2 / 2], [DT ** 2 / 2, DT]])
+    Qd = QP * np.array([[DT ** 3 / 3, DT ** 2 / 2], [DT ** 2 / 2, DT]])
     H = np.array([[1.0, 0.0]])
-    prior = linalg.solve_discrete_are(F.T, H.T, Qd, np.array([[R]]))   # P before an update
-    K = prior @ H.T / (prior[0, 0] + R)
+    prior = linalg.solve_discrete_are(F.T, H.T, Qd, np.array([[RP]]))   # P before an update
+    K = prior @ H.T / (prior[0, 0] + RP)
     post = (np.eye(2) - K @ H) @ prior
-    kf = AxisKalman(Q, R)
+    st, pose, est = _model()
     for k in range(20000):
-        kf.update(k * DT, 0.0)
-    got = np.array([[kf.s[2], kf.s[3]], [kf.s[3], kf.s[4]]])
+        _put(pose, k + 1, k * DT, 1.0, 1.0, 0.0)
+        st.update(k * DT)
+    _, _, p00, p01, p11 = st.state("x")
+    got = np.array([[p00, p01], [p01, p11]])
     assert np.allclose(got, post, rtol=1e-9, atol=0), (got, post)
-    assert np.allclose(riccati_steady_state(Q, R, DT), (post[0, 0], post[0, 1], post[1, 1]),
+    assert np.allclose(riccati_steady_state(QP, RP, DT), (post[0, 0], post[0, 1], post[1, 1]),
                        rtol=1e-9, atol=0)
+    assert est[EST_VAR_X] == pytest.approx(post[0, 0], rel=1e-9)
+    assert est[EST_VAR_VX] == pytest.approx(post[1, 1], rel=1e-9)
 
 
-@pytest.mark.parametrize("latency_s", [0.0, 0.005, 0.02])
+@pytest.mark.parametrize("latency_s", [0.0, 0.005, 0.01, 0.02])
 def test_latency_is_compensated_for_constant_velocity(latency_s):
-    """Poses captured at t - latency, applied at the tick t: the estimate at t is the
-    truth at t (constant velocity, no noise), whatever the latency."""
-    kf = AxisKalman(Q, R, p0_vel=1.0)
-    v, out = 0.3, array.array("d", bytes(24))
+    """KF-2: poses stamped at the tick t, captured latency_s before: the estimate at t
+    is the truth at t (constant velocity, no noise), whatever the latency."""
+    st, pose, est = _model(latency_s=latency_s)
     for k in range(3000):
         t = k * DT
-        tc = t - latency_s
-        kf.update(tc, 1.0 + v * tc)
-        kf.estimate(t, out, 0)
-    assert out[0] == pytest.approx(1.0 + v * t, abs=1e-9)
-    assert out[1] == pytest.approx(v, abs=1e-7)
-    # without the prediction to the tick, the latency would cost v * latency
-    assert abs(kf.s[0] - (1.0 + v * t)) == pytest.approx(v * latency_s, abs=1e-9)
+        c = t - latency_s
+        _put(pose, k + 1, 100.0 + t, 1.0 + 0.1 * c, 1.0 - 0.2 * c,
+             math.remainder(3.0 + 0.5 * c, 2 * math.pi))
+        st.update(t)
+    assert est[EST_X] == pytest.approx(1.0 + 0.1 * t, abs=1e-9)
+    assert est[EST_Y] == pytest.approx(1.0 - 0.2 * t, abs=1e-9)
+    assert est[EST_VX] == pytest.approx(0.1, abs=1e-7)
+    assert est[EST_THETA] == pytest.approx(3.0 + 0.5 * t, abs=1e-7)     # unwrapped
+    assert est[EST_OMEGA] == pytest.approx(0.5, abs=1e-6)
+    # the filter's own state is at the capture time: latency_s behind the tick
+    assert st.state("x")[0] == pytest.approx(1.0 + 0.1 * (t - latency_s), abs=1e-9)
+    # between poses the estimate is predicted on by the tick's time
+    pose[0] = 0.0
+    st.update(t + 0.001)
+    assert est[EST_X] == pytest.approx(1.0 + 0.1 * (t + 0.001), abs=1e-9)
 
 
 def test_the_attitude_innovation_is_on_the_circle():
-    """Turning at 1 rad/s through +-pi, the poses wrapped into (-pi, pi] as a mocap
-    sends them: every innovation is small, the state continuous (unwrapped)."""
-    kf = AxisKalman(Q, R, wrap=True)
+    """KF-3: turning at 1 rad/s through +-pi, wrapped as a mocap sends it: every
+    innovation small, the state continuous."""
+    st, pose, est = _model()
     th0 = math.pi - 0.5
     for k in range(2000):
         t = k * DT
-        th = th0 + 1.0 * t
-        assert kf.update(t, math.remainder(th, 2 * math.pi))
+        _put(pose, k + 1, t, 1.0, 1.0, math.remainder(th0 + 1.0 * t, 2 * math.pi))
+        st.update(t)
         if k > 200:
-            assert abs(kf.nu) < 1e-3, (k, kf.nu)
-    assert kf.s[0] == pytest.approx(th0 + 1.0 * t, abs=1e-6)   # past pi, not wrapped
-    assert kf.s[1] == pytest.approx(1.0, abs=1e-4)
+            assert abs(est[EST_NU_THETA]) < 1e-3, (k, est[EST_NU_THETA])
+    assert est[EST_THETA] == pytest.approx(th0 + 1.0 * t, abs=1e-6)   # past pi
+    assert est[EST_OMEGA] == pytest.approx(1.0, abs=1e-4)
+    assert est[EST_POSE_GATED] == 0
 
 
-def test_a_gated_pose_changes_nothing_and_the_next_is_taken():
-    kf = AxisKalman(Q, R, gate_sigma=5.0)
-    for k in range(1000):
-        assert kf.update(k * DT, 1.0)
-    before = bytes(kf.s)
-    assert not kf.update(1000 * DT, 1.5)          # 0.5 m off: thousands of sigmas
-    assert bytes(kf.s) == before and kf.nu == pytest.approx(0.5)
-    assert kf.nu * kf.nu > 25.0 * kf.S
-    assert kf.update(1001 * DT, 1.0 + 1e-4)       # half a sigma of noise: taken
-    # not after the last measurement: refused
-    assert not kf.update(1001 * DT, 1.0)
-    assert not kf.update(1000 * DT, 1.0)
+def _settle(st, pose, n=1000, x=1.0, v=0.0):
+    for k in range(n):
+        _put(pose, k + 1, k * DT, x + v * k * DT, 1.0, 0.5)
+        st.update(k * DT)
+    return n
 
 
-def test_bad_parameters_name_what_was_expected():
-    for kw in ({"q": 0.0, "r": R}, {"q": Q, "r": -1.0}, {"q": Q, "r": R, "gate_sigma": -1.0}):
-        with pytest.raises(ValueError, match="expected q > 0"):
-            AxisKalman(**kw)
+def test_an_outlier_is_refused_counted_and_moves_no_state():
+    """KF-4: 3 cm off (inside the jump bound, 5.4 cm at a 2 ms step: only the gate
+    sees it): refused, counted pose_gated (not invalid), the state unmoved, its
+    covariance doubled; the next good pose taken."""
+    st, pose, est = _model(gate_sigma=6.0)
+    k = _settle(st, pose)
+    before = st.state("x")
+    y_before = st.state("y")
+    _put(pose, k + 1, k * DT, 1.03, 1.0, 0.5)
+    st.update(k * DT)
+    assert est[EST_POSE_GATED] == 1 and est[EST_POSE_INVALID] == 0
+    assert est[EST_POSE_ACCEPTED] == k
+    assert est[EST_NU_X] == pytest.approx(0.03, abs=1e-6)
+    after = st.state("x")
+    assert after[:2] == before[:2]
+    assert after[2:] == tuple(INFLATE * c for c in before[2:])
+    assert st.state("y") == y_before                # the axis that passed: untouched
+    assert est[EST_X] == pytest.approx(1.0, abs=1e-9)
+    _put(pose, k + 2, (k + 1) * DT, 1.0 + 1e-4, 1.0, 0.5)   # half a sigma: taken
+    st.update((k + 1) * DT)
+    assert est[EST_POSE_ACCEPTED] == k + 1 and est[EST_POSE_GATED] == 1
+    assert est[EST_LOST] == 0
 
 
-def test_a_step_allocates_nothing():
-    kf = AxisKalman(Q, R, gate_sigma=5.0, wrap=True)
-    out = array.array("d", bytes(24))
-    ts = [k * DT for k in range(4000)]
-    zs = [math.remainder(0.3 * t + 2e-4 * math.sin(977.0 * t), 2 * math.pi) for t in ts]
-    pairs = [(ts[k], zs[k] if k % 97 else zs[k] + 1.0) for k in range(len(ts))]  # gated too
-    for t, z in pairs[:1000]:
-        kf.update(t, z)
-
-    def step(a):
-        kf.update(a[0], a[1])
-        kf.estimate(a[0] + 0.001, out, 0)
-
-    probe = AllocProbe()
-    with gc_paused():
-        base = probe.baseline(pairs[1000:])
-        seen = probe.run(step, pairs[1000:])
-    assert AllocProbe.within(seen, base), (sorted(seen)[-3:], sorted(base))
-    assert kf.initialised and out[2] > 0.0
+def test_a_real_step_is_followed_after_a_few_refusals():
+    """KF-4: at rest, then bumped to 10 cm/s: the first poses off the model are
+    refused, each widening the gate, then the new motion is taken and followed (the
+    shipped defaults)."""
+    st, pose, est = _stage()
+    k0 = _settle(st, pose)
+    for j in range(1, 500):
+        k = k0 + j
+        _put(pose, k + 1, k * DT, 1.0 + 0.1 * j * DT, 1.0, 0.5)
+        st.update(k * DT)
+    assert 1 <= est[EST_POSE_GATED] <= 20
+    assert est[EST_X] == pytest.approx(1.0 + 0.1 * j * DT, abs=1e-4)
+    assert est[EST_VX] == pytest.approx(0.1, abs=1e-3)
+    assert est[EST_LOST] == 0
 
 
-# -- the estimator stage built on it (not yet selectable by configuration) -------------
+def test_a_stream_refused_for_ever_loses_the_estimate():
+    """KF-4: a pose refused again and again grows the covariance past its bound:
+    est_lost (the monitor's SAFE, tests/flightsw/tick/test_safety.py)."""
+    st, pose, est = _model(gate_sigma=6.0, max_position_sd_m=0.001)
+    k0 = _settle(st, pose)
+    refused = 0
+    for j in range(1, 40):
+        k = k0 + j
+        _put(pose, k + 1, k * DT, 1.0 + (0.04 if j % 2 else -0.04), 1.0, 0.5)
+        st.update(k * DT)
+        refused = est[EST_POSE_GATED]
+        if est[EST_LOST]:
+            break
+    assert est[EST_LOST] == 1.0 and refused == j
+    assert est[EST_VAR_X] > 0.001 ** 2
 
-def _stage(**kw):
-    from flightsw.config import default_config
-    from flightsw.tick.kalman import KalmanEstimator
-    from flightsw.tick.record import GROUPS
+
+def test_a_dropout_is_bridged_and_its_variance_grows_as_the_model_says():
+    st, pose, est = _model(max_position_sd_m=0.001)
+    k = _settle(st, pose, v=0.05)
+    t_last = (k - 1) * DT
+    _, _, p00, p01, p11 = st.state("x")
+    pose[0] = 0.0
+    for h in (0.01, 0.1, 0.3):
+        st.update(t_last + h)
+        assert est[EST_X] == pytest.approx(1.0 + 0.05 * (t_last + h), abs=1e-6)
+        want = p00 + 2 * h * p01 + h * h * p11 + QP * h ** 3 / 3
+        assert est[EST_VAR_X] == pytest.approx(want, rel=1e-12)
+        assert est[EST_LOST] == (1.0 if want > 1e-6 else 0.0)
+    assert est[EST_LOST] == 1.0                       # 0.3 s: past 1 mm
+
+
+def test_an_anchor_restarts_the_filters():
+    st, pose, est = _model()
+    k = _settle(st, pose, v=0.05)
+    _put(pose, k + 1, 500.0, 2.0, 1.5, -1.0, fresh=2.0)     # a new stream
+    st.update(k * DT)
+    assert st.state("x") == (2.0, 0.0, RP, 0.0, 1.0)
+    assert est[EST_X] == 2.0 and est[EST_VX] == 0.0 and est[EST_THETA] == pytest.approx(
+        0.5 + math.remainder(-1.0 - 0.5, 2 * math.pi))
+
+
+def test_the_kind_picks_the_stage_and_bad_kinds_are_named():
+    from flightsw.tick.estimator import Estimator
 
     cfg = default_config()
     pose = array.array("d", bytes(8 * len(GROUPS["pose"])))
     est = array.array("d", bytes(8 * len(GROUPS["est"])))
-    return KalmanEstimator(cfg.estimator, pose, est, cfg.pose_limits, **kw), pose, est
+    assert type(make_estimator(cfg.estimator, pose, est)) is KalmanEstimator
+    diff = dataclasses.replace(cfg.estimator, kind="difference")
+    assert type(make_estimator(diff, pose, est)) is Estimator
+    with pytest.raises(ValueError, match="estimator.kind: expected 'kalman' or "
+                                         "'difference', got 'magic'"):
+        make_estimator(dataclasses.replace(cfg.estimator, kind="magic"), pose, est)
 
 
-def _put(pose, seq, t, x, y, th, fresh=1.0):
-    pose[0], pose[1], pose[2], pose[3], pose[4], pose[5], pose[6] = fresh, seq, t, x, y, th, 1.0
+def test_a_tick_allocates_nothing():
+    """KF-5: poses taken, refused by the gate, missing; the zero-slack probe."""
+    st, pose, est = _model(gate_sigma=6.0)
+    n = 4000
+    rows = []
+    for k in range(n):
+        t = k * DT
+        x = 1.0 + 0.03 * t + 2e-4 * math.sin(977.0 * t) + (0.03 if k % 97 == 0 else 0.0)
+        rows.append((float(k % 13 != 0), float(k + 1), t, x, 1.0,
+                     math.remainder(3.0 + 0.3 * t, 2 * math.pi)))
+    update = st.update
+
+    def step(r):
+        pose[0], pose[1], pose[2], pose[3], pose[4], pose[5] = r
+        update(r[2])
+
+    for r in rows[:1000]:
+        step(r)
+    probe = AllocProbe()
+    with gc_paused():
+        base = probe.baseline(rows[1000:])
+        seen = probe.run(step, rows[1000:])
+    assert AllocProbe.within(seen, base), (sorted(seen)[-3:], sorted(base))
+    assert est[EST_POSE_GATED] > 0 and est[EST_POSE_ACCEPTED] > 3000
 
 
-def test_the_stage_tracks_constant_velocity_and_gates_an_outlier():
-    from flightsw.tick.estimator import (EST_OMEGA, EST_POSE_ACCEPTED, EST_POSE_INVALID,
-                                         EST_THETA, EST_VX, EST_X)
-
-    st, pose, est = _stage(q_m=5e-5, r_m=4e-8, q_rad=5e-5, r_rad=2.5e-7, gate_sigma=6.0,
-                           latency_s=0.01)
+def test_the_stage_tracks_constant_velocity_with_the_shipped_defaults():
+    st, pose, est = _stage(latency_s=0.01)
     for k in range(3000):
         t = k * DT
         c = t - 0.01                    # stamped now, captured 10 ms before
         _put(pose, k + 1, 100.0 + t, 1.0 + 0.1 * c, 1.0, math.remainder(3.0 + 0.5 * c, 2 * math.pi))
         st.update(t)
-    # the pose stamped at 100 + t was captured 10 ms before: the estimate is the truth now
     assert est[EST_X] == pytest.approx(1.0 + 0.1 * t, abs=1e-9)
-    assert est[EST_VX] == pytest.approx(0.1, abs=1e-7)
-    assert est[EST_THETA] == pytest.approx(3.0 + 0.5 * t, abs=1e-7)     # unwrapped
-    assert est[EST_OMEGA] == pytest.approx(0.5, abs=1e-6)
+    assert est[EST_VY] == pytest.approx(0.0, abs=1e-9)
+    assert est[EST_VAR_Y] > 0 and est[EST_VAR_THETA] > 0 and est[EST_VAR_OMEGA] > 0
+    # a 0.5 m jump: the base's speed bound refuses it first (invalid, not gated)
     accepted = est[EST_POSE_ACCEPTED]
     k += 1
     c = k * DT - 0.01
     _put(pose, k + 1, 100.0 + k * DT, 1.5 + 0.1 * c, 1.0, math.remainder(3.0 + 0.5 * c, 2 * math.pi))
     st.update(k * DT)
     assert est[EST_POSE_INVALID] == 1 and est[EST_POSE_ACCEPTED] == accepted
+    assert est[EST_POSE_GATED] == 0
     assert est[EST_X] == pytest.approx(1.0 + 0.1 * k * DT, abs=1e-9)    # predicted on
-
-
-def test_kalman_off_nominal_sac_with_mocap_noise(monkeypatch):
-    """A first measurement of issue 12's claim, in process (the stage swapped in for
-    the differentiator): off-nominal SAC, 180 s, 0.2 mm / 0.5 mrad of pose noise: the
-    differentiator's steady-state maximum is 10.0 mm against 6.75 mm without noise;
-    the filter's within 5 % of the noise-free figure."""
-    import functools
-
-    import flightsw.tick.pipeline as pipeline
-    from flightsw.config import default_config
-    from flightsw.tick.kalman import KalmanEstimator
-    from hil.lockstep.runner import run_scenario
-    from hil.model.scenario import PoseNoise, builtin_scenarios
-
-    off = builtin_scenarios()["off-nominal"]
-    cfg = default_config()
-    clean = run_scenario(cfg, off, "sac").metrics.steady.max_mm
-    noise = PoseNoise(position_m=(2e-4, 2e-4), attitude_rad=5e-4, seed=1)
-    monkeypatch.setattr(pipeline, "Estimator", functools.partial(
-        KalmanEstimator, q_m=5e-5, r_m=(2e-4) ** 2, q_rad=5e-5, r_rad=(5e-4) ** 2))
-    filtered = run_scenario(cfg, off, "sac", pose_noise=noise).metrics.steady.max_mm
-    assert abs(filtered - clean) <= 0.05 * clean, (filtered, clean)

@@ -81,6 +81,30 @@ def test_pose_timeout_closes_the_valves_in_the_same_tick(cfg):
     assert r.air() == 0.0                                       # safety.air_bearing_in_safe
 
 
+def test_a_lost_estimate_ends_the_run_in_the_same_tick(cfg):
+    """The Kalman filter's position variance grows in a dropout (q h^3 / 3 and the
+    covariance's own terms); past estimator.max_position_sd_m the run ends with
+    ESTIMATOR alone, before a (longer) pose timeout, the valves closed that tick."""
+    r = Rig(cfg, **{"pose.timeout_s": 10.0, "estimator.max_position_sd_m": 0.001})
+    for _ in range(100):
+        r.tick()
+    assert np.any(r.valves() > 0.0)
+    est = r.p.estimator
+    _, _, p00, p01, p11 = est.state("x")
+    q = cfg.estimator.position_process_noise
+    t_last = (r.k - 1) * DT
+    while r.m.state == State.RUNNING:
+        t = r.tick(pose=False)
+    assert r.m.faults == Fault.ESTIMATOR and Fault.names(r.m.faults) == ["estimator"]
+    assert np.all(r.valves() == 0.0)
+    h = t - t_last
+    var = p00 + 2 * h * p01 + h * h * p11 + q * h ** 3 / 3
+    assert var > 1e-6 and r.p.values[r.i["est_lost"]] == 1.0
+    h -= DT                                   # the tick before: still within the bound
+    assert p00 + 2 * h * p01 + h * h * p11 + q * h ** 3 / 3 <= 1e-6
+    assert 0.1 < t - t_last < 10.0
+
+
 def test_air_bearing_may_stay_on_in_safe(cfg):
     r = Rig(cfg, **{"safety.air_bearing_in_safe": True})
     r.tick()
@@ -90,7 +114,9 @@ def test_air_bearing_may_stay_on_in_safe(cfg):
 
 
 def test_geofence(cfg):
-    r = Rig(cfg)
+    # (at 5 m/s, past any platform: the differentiator follows, the Kalman filter's
+    # gate would refuse it as a glitch, tests/flightsw/tick/test_kalman.py)
+    r = Rig(cfg, **{"estimator.kind": "difference"})
     x = 1.752
     for _ in range(20):
         r.tick()
