@@ -19,6 +19,7 @@ configuration error (one line on stderr; ``config check``: one line per problem)
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -104,6 +105,10 @@ def _parser() -> argparse.ArgumentParser:
     lsub = lg.add_subparsers(dest="action", required=True, metavar="ACTION")
     ls = lsub.add_parser("show", help="header and size of a log")
     ls.add_argument("file", type=Path)
+    ln = lsub.add_parser("noise", help="the motion capture's noise in a log's poses: "
+                         "what estimator.position_noise_m and attitude_noise_rad take")
+    ln.add_argument("file", type=Path)
+    ln.add_argument("--json", action="store_true", help="print one JSON object")
     lc = lsub.add_parser("csv", help="a log as CSV")
     lc.add_argument("file", type=Path)
     lc.add_argument("--out", type=Path, help="CSV file (default: standard output)")
@@ -227,6 +232,8 @@ def cmd_log(args) -> int:
     except OSError as exc:
         raise ConfigError(f"{args.file}: expected a readable onboard log, got "
                           f"{type(exc).__name__}: {exc.strerror or exc}") from None
+    if args.action == "noise":
+        return _log_noise(args, log)
     if args.action == "show":
         # the reader let through JSON-like header values only: json.dumps cannot fail
         h = {k: v for k, v in log.header.items() if k not in ("fields", "units", "config")}
@@ -254,6 +261,34 @@ def cmd_log(args) -> int:
     finally:
         if args.out:
             out.close()
+    return 0
+
+
+def _log_noise(args, log) -> int:
+    """``log noise``: flightsw.io.posenoise on the log's poses; the [estimator] lines
+    to paste. Too few regular poses: one line, exit status 2."""
+    from flightsw.io.posenoise import pose_noise
+
+    try:
+        n = pose_noise(*(log.column(c) for c in ("pose_fresh", "pose_seq", "pose_time",
+                                                  "pose_x", "pose_y", "pose_theta")))
+    except ValueError as exc:
+        raise ConfigError(f"{args.file}: {exc}") from None
+    if args.json:
+        print(json.dumps({**dataclasses.asdict(n), "position_noise_m": n.position_m}))
+        return 0
+    print(f"{args.file}: {n.poses} poses, {n.triples} runs of three at {n.step_s * 1e3:.3g} ms")
+    print(f"  x      {n.x_m * 1e3:.4f} mm    (RMS {n.x_rms_m * 1e3:.4f} mm)")
+    print(f"  y      {n.y_m * 1e3:.4f} mm    (RMS {n.y_rms_m * 1e3:.4f} mm)")
+    print(f"  theta  {n.theta_rad * 1e3:.4f} mrad  (RMS {n.theta_rms_rad * 1e3:.4f} mrad)")
+    worst = max(n.x_rms_m / n.x_m if n.x_m else 1.0, n.y_rms_m / n.y_m if n.y_m else 1.0,
+                n.theta_rms_rad / n.theta_rad if n.theta_rad else 1.0)
+    if worst > 1.5:
+        print(f"  the RMS is {worst:.1f} times the robust figure: the stream has outliers "
+              f"(the filter's gate refuses them; README, Estimator)")
+    print("[estimator]   # to paste (README, Estimator: how to choose the rest)")
+    print(f"position_noise_m = {max(n.position_m, 1e-6):.3g}")
+    print(f"attitude_noise_rad = {max(n.theta_rad, 1e-6):.3g}")
     return 0
 
 

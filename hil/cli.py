@@ -4,7 +4,8 @@
                [--format png|pdf|svg] [--mat DIR [--force]]
     hil run --scenario NAME|FILE[:NAME] --controller pd|sac [--config FILE] [--json]
             [--duration S] [--noise-m SIGMA] [--noise-rad SIGMA] [--seed N]
-            [--substeps N] [--out DIR] [--format png|pdf|svg] [--mat FILE [--force]]
+            [--substeps N] [--latency S] [--estimator kalman|difference]
+            [--out DIR] [--format png|pdf|svg] [--mat FILE [--force]]
     hil serve --platform HOST:PORT [--transport serial|udp] [--device DEV] [--udp-port P]
               [--framing spot|checked] [--timing lockstep|realtime] [--valves ideal|pwm]
               [--scenario NAME|FILE] [--duration S] [--config FILE] [...]
@@ -74,6 +75,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--noise-rad", type=float, metavar="SIGMA", help="Gaussian attitude noise, rad")
     r.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     r.add_argument("--substeps", type=int, default=1, help="plant Euler sub-steps per tick")
+    r.add_argument("--latency", type=float, default=0.0, metavar="S",
+                   help="pose latency: each pose the plant's of S before, stamped when "
+                        "delivered (as the wire relay sends it)")
+    r.add_argument("--estimator", choices=("kalman", "difference"),
+                   help="estimator.kind for this run (default: the configuration's)")
     r.add_argument("--out", type=Path,
                    help="write SCENARIO-CONTROLLER.json (the summary), .csv (the record) "
                         "and .png (a figure, with the figures extra) into this folder")
@@ -253,6 +259,7 @@ def cmd_thesis(args) -> int:
 
 
 def cmd_run(args) -> int:
+    from flightsw.config import with_overrides
     from hil.lockstep.runner import run_scenario
 
     _positive("duration", args.duration)
@@ -260,11 +267,15 @@ def cmd_run(args) -> int:
     _positive("noise-rad", args.noise_rad, strict=False)
     _positive("substeps", args.substeps)
     _positive("csv-every", args.csv_every)
+    if not 0.0 <= args.latency <= 1.0:          # (NaN fails it too)
+        raise ConfigError(f"--latency: expected a number in [0, 1] (s), got {args.latency!r}")
     formats = figures.parse_formats(args.format)
     _need_mat(args.mat)
     if args.mat is not None:
         _mat_free([args.mat], args.force)
     cfg = load_config(args.config)
+    if args.estimator is not None:
+        cfg = with_overrides(cfg, **{"estimator.kind": args.estimator})
     scen = get_scenario(args.scenario)
     noise = None
     if args.noise_m is not None or args.noise_rad is not None:
@@ -274,7 +285,7 @@ def cmd_run(args) -> int:
     try:
         res = run_scenario(cfg, scen, args.controller, duration_s=args.duration,
                            pose_noise=noise, substeps=args.substeps,
-                           progress=bar.set if bar else None)
+                           latency_s=args.latency, progress=bar.set if bar else None)
     finally:
         if bar:
             bar.close()

@@ -233,16 +233,18 @@ class KalmanEstimator(Estimator):
             self._tm = tm
             return True
         # refused: an outlier, or the platform really moved (its model is then what is
-        # wrong): the refused axes' gates widen. The state stays at its own time.
-        if not okx:
+        # wrong): the refused axes' gates widen. The state stays at its own time. Not
+        # past the bound that loses the estimate (est_lost, SAFE): a stream refused
+        # for ever cannot grow the covariance to infinity (and the gain to NaN).
+        if not okx and self._kx00 < self._var_p_max:
             self._kx00 = self._kx00 * INFLATE
             self._kx01 = x01 * INFLATE
             self._kx11 = x11 * INFLATE
-        if not oky:
+        if not oky and self._ky00 < self._var_p_max:
             self._ky00 = self._ky00 * INFLATE
             self._ky01 = y01 * INFLATE
             self._ky11 = y11 * INFLATE
-        if not okt:
+        if not okt and self._kt00 < self._var_a_max:
             self._kt00 = self._kt00 * INFLATE
             self._kt01 = t01 * INFLATE
             self._kt11 = t11 * INFLATE

@@ -237,6 +237,16 @@ def test_a_stream_refused_for_ever_loses_the_estimate():
             break
     assert est[EST_LOST] == 1.0 and refused == j
     assert est[EST_VAR_X] > 0.001 ** 2
+    # on and on (the monitor has ended the run; the tick goes on): the covariance
+    # never grows past twice its bound, the estimate stays finite; the stream's
+    # +4 cm half, once taken, is followed, its -4 cm half refused by the speed bound
+    for j in range(j + 1, 5000):
+        k = k0 + j
+        _put(pose, k + 1, k * DT, 1.0 + (0.04 if j % 2 else -0.04), 1.0, 0.5)
+        st.update(k * DT)
+        assert st.state("x")[2] <= INFLATE * 0.001 ** 2
+    assert all(math.isfinite(v) for v in est)
+    assert est[EST_POSE_GATED] + est[EST_POSE_INVALID] + est[EST_POSE_ACCEPTED] == k   # every pose
 
 
 def test_a_dropout_is_bridged_and_its_variance_grows_as_the_model_says():
