@@ -71,6 +71,9 @@ def report(folder: Path, figures: bool = False, formats=("png",)) -> dict:
     out["lateness_max_us"] = round(float(log.column("late").max() * 1e6), 1)
     out["poses_accepted"] = int(last[idx["pose_accepted"]])
     out["pose_missing_ticks"] = int(last[idx["pose_missing"]])
+    out["poses_invalid"] = int(last[idx["pose_invalid"]])
+    # the Kalman filter's gate (logs of releases before it have no such field)
+    out["poses_gated"] = int(last[idx["pose_gated"]]) if "pose_gated" in idx else None
     out["force_saturated_ticks"] = int(last[idx["sat_force"]])
     if figures:
         paths = _figures(folder, log, meta, formats)
@@ -124,6 +127,11 @@ def format_report(r: dict) -> str:
                      f"max {r['steady_max_mm']:.2f} mm, RMS {r['steady_rms_mm']:.2f} mm")
     if r.get("transient_max_mm") is not None:
         lines.append(f"  first {TRANSIENT_END_S:g} s: max {r['transient_max_mm']:.1f} mm")
+    if r.get("poses_accepted") is not None:
+        gated = r.get("poses_gated")
+        lines.append(f"  poses: {r['poses_accepted']} accepted, {r.get('poses_invalid', 0)} "
+                     f"invalid, {'-' if gated is None else gated} refused by the gate, "
+                     f"{r.get('pose_missing_ticks', 0)} ticks without one")
     live = r.get("live") or {}
     sent = f" of {live['sent']} sent ({live['missing']} missing)" if "sent" in live else ""
     lines.append(f"  live telemetry: {live.get('frames', 0)} frames{sent}, "

@@ -351,6 +351,12 @@ class Flight:
             **stats,
             "pose": {name[3:]: int(v[idx[name]]) for name in RX_FIELDS},
             "pose_missing_ticks": int(v[idx["pose_missing"]]),
+            # what the estimator made of the poses the source passed on
+            "estimator": {"kind": self.cfg.estimator.kind,
+                          "accepted": int(v[idx["pose_accepted"]]),
+                          "repeated": int(v[idx["pose_repeated"]]),
+                          "invalid": int(v[idx["pose_invalid"]]),
+                          "gated": int(v[idx["pose_gated"]])},
             "force_saturated_ticks": int(v[idx["sat_force"]]),
             "tracking_error_max_mm": round(m.err_max * 1000.0, 3),
             "steady_max_mm": round(m.err_steady_max * 1000.0, 3) if m.err_steady_n else None,
@@ -395,6 +401,10 @@ def format_summary(s: dict) -> str:
     rejected = sum(v for k, v in p.items() if k not in ("datagrams", "accepted", "superseded"))
     lines.append(f"  poses: {p['accepted']} accepted of {p['datagrams']} datagrams, "
                  f"{rejected} rejected, {s['pose_missing_ticks']} ticks without a new pose")
+    e = s.get("estimator")
+    if e:
+        lines.append(f"  estimator ({e['kind']}): {e['accepted']} taken, {e['invalid']} "
+                     f"implausible, {e['repeated']} repeated, {e['gated']} refused by the gate")
     if s["steady_max_mm"] is not None:
         lines.append(f"  tracking error (from {STEADY_START_S:g} s): max "
                      f"{mm_text(s['steady_max_mm'])}, RMS {mm_text(s['steady_rms_mm'])}")

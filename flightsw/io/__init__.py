@@ -12,6 +12,8 @@
 - :mod:`.logexport`: a log (or a simulation's series) out as CSV, NPZ, MATLAB .mat or
   Parquet, every value to the bit, with units and configuration (scipy and pyarrow
   imported only when asked for: the ``export`` extra).
+- :mod:`.posenoise`: the motion capture's noise measured from a log's poses (``flightsw
+  log noise``: what ``estimator.position_noise_m`` and ``attitude_noise_rad`` take).
 
 Byte layouts are not here but in :mod:`flightsw.wire` (one module, documented in
 docs/interfaces.md). Nothing here imports :mod:`flightsw.host` or

@@ -1,4 +1,8 @@
-"""Velocity and angular-rate estimation from successive poses.
+"""Velocity and angular-rate estimation from successive poses: the pose checks every
+estimator shares, and the first release's differentiator (``estimator.kind =
+"difference"``; the default Kalman filter, :mod:`flightsw.tick.kalman`, is built on
+the checks here through the hooks ``_anchored``, ``_take``, ``_taken`` and
+``_extrapolate``).
 
 The motion capture gives x, y, theta only. The estimator differentiates successive
 accepted poses over their capture-time difference and passes the result through a

@@ -111,6 +111,9 @@ def test_off_nominal_sac_through_the_whole_chain(tmp_path, direct, kind):
     # rest on the first tick repeats its values once, which relay.spot.lost_after = 2
     # lets through)
     assert flight["pose_missing_ticks"] == 0
+    e = flight["estimator"]
+    assert e["kind"] == "kalman" and e["gated"] == e["invalid"] == e["repeated"] == 0
+    assert e["accepted"] == flight["pose"]["accepted"]
     assert sum(flight["pose"][k] for k in flight["pose"]
                if k not in ("datagrams", "accepted")) == 0, flight["pose"]
     assert flight["pose"]["bad_tag"] == flight["pose"]["unsigned"] == 0

@@ -83,6 +83,10 @@ def test_deploy_run_collect_report(station, wheels):
                          duration_s=60.0)
     assert abs(rep["steady_max_mm"] - clean.metrics.steady.max_mm) <= 0.5
     assert rep["faults"] == [] and rep["release"] == status["release"]
+    # the estimator's counts from the log: every pose taken by the (default) Kalman
+    # filter, none refused (the shim sends clean poses)
+    assert rep["poses_accepted"] > 29000 and rep["poses_gated"] == rep["poses_invalid"] == 0
+    assert "refused by the gate" in station.ground("report", run)[1]
     # what the run record holds
     meta = json.loads((station.runs / run / "run.json").read_text())
     assert meta["scenario"] == "off-nominal" and meta["live"]["frames"] > 2500
