@@ -667,6 +667,16 @@ def _check_io(cfg: FlightConfig, source: str, errs: _Errors | None = None,
             if cfg.pose.timeout_s < 1.0 / rate:
                 bad("pose.timeout_s", f"expected at least one tick ({1.0 / rate:g} s), "
                     f"got {cfg.pose.timeout_s:g}")
+    # The bound past which the estimate is lost must exceed the mocap's own noise:
+    # the filter's variance right after a pose is below r, and at the bound every run
+    # would end in SAFE at its first pose.
+    for bound, noise in (("max_position_sd_m", "position_noise_m"),
+                         ("max_attitude_sd_rad", "attitude_noise_rad")):
+        with _skip():
+            b_, n_ = getattr(cfg.estimator, bound), getattr(cfg.estimator, noise)
+            if not b_ > 2.0 * n_:
+                bad(f"estimator.{bound}", f"expected more than twice estimator.{noise} "
+                    f"({2.0 * n_!r}), got {b_!r}")
     with _skip():
         g = cfg.estimator.gate_sigma
         if 0 < g < 2:

@@ -67,6 +67,7 @@ from flightsw.tick.record import offsets
 __all__ = ["KalmanEstimator", "make_estimator", "riccati_steady_state", "INFLATE",
            "AXES"]
 
+_PI = math.pi
 _TWO_PI = 2.0 * math.pi
 # A refused axis's covariance is multiplied by this: the gate widens by sqrt(INFLATE)
 # per refused pose, so a platform that really moved is taken again after a few (a
@@ -194,8 +195,11 @@ class KalmanEstimator(Estimator):
         t01 = self._kt01
         t11 = self._kt11
         at00 = self._kt00 + 2.0 * h * t01 + h2 * t11 + qa * h2 * h / 3.0
-        # on the circle: the unwrapped pose against the unwrapped state, in (-pi, pi]
-        nut = self._remainder(self._th + dth - (self._kt + h * self._kvt), _TWO_PI)
+        # on the circle: the unwrapped pose against the unwrapped state, in [-pi, pi]
+        # (nearly always small already: the call only when it is not)
+        nut = self._th + dth - (self._kt + h * self._kvt)
+        if not -_PI <= nut <= _PI:
+            nut = self._remainder(nut, _TWO_PI)
         st = at00 + self._ra
         o[EST_NU_X] = nux
         o[EST_NU_Y] = nuy
@@ -264,9 +268,24 @@ class KalmanEstimator(Estimator):
         axis's state and variances predicted from the state's time; the state itself
         does not move."""
         h = te - self._tm
-        if h < 0.0:
-            h = 0.0
         o = self._out
+        if h <= 0.0:
+            # at the state's own time (a pose just taken, no latency): the state and
+            # its covariance as they are (the posterior variance is below r, which
+            # the bounds exceed: flightsw.config's check)
+            o[EST_X] = self._kx
+            o[EST_VX] = self._kvx
+            o[EST_VAR_X] = self._kx00
+            o[EST_VAR_VX] = self._kx11
+            o[EST_Y] = self._ky
+            o[EST_VY] = self._kvy
+            o[EST_VAR_Y] = self._ky00
+            o[EST_VAR_VY] = self._ky11
+            o[EST_THETA] = self._kt
+            o[EST_OMEGA] = self._kvt
+            o[EST_VAR_THETA] = self._kt00
+            o[EST_VAR_OMEGA] = self._kt11
+            return
         q = self._qp
         qh = q * h
         qh3 = qh * h / 3.0

@@ -912,6 +912,19 @@ BOUNDS = [
     ("loop.rate_hz", "a number in [1, 10000] (Hz)", 1.0, 10000.0, False, None, LOOP_1HZ),
     ("estimator.velocity_cutoff_hz", "a number in [0.01, 5000] (Hz)", 0.01, 5000.0,
      False, None, {}, LOOP_10KHZ),
+    ("estimator.position_noise_m", "a number in [1e-06, 0.1] (m, standard deviation)",
+     1e-6, 0.1, False, None, {}, {"estimator.max_position_sd_m": 10.0}),
+    ("estimator.attitude_noise_rad", "a number in [1e-06, 0.1] (rad, standard deviation)",
+     1e-6, 0.1, False, None, {}, {"estimator.max_attitude_sd_rad": 10.0}),
+    ("estimator.position_process_noise", "a number in [1e-12, 100] (m^2/s^3)", 1e-12, 100.0),
+    ("estimator.attitude_process_noise", "a number in [1e-12, 100] (rad^2/s^3)", 1e-12, 100.0),
+    ("estimator.gate_sigma", "a number in [0, 1000] (standard deviations, 0: no gate)",
+     0.0, 1000.0),
+    ("estimator.latency_s", "a number in [0, 0.5] (s)", 0.0, 0.5),
+    ("estimator.max_position_sd_m", "a number in [0.001, 10] (m)", 0.001, 10.0, False, None,
+     {"estimator.position_noise_m": 1e-4}),
+    ("estimator.max_attitude_sd_rad", "a number in [0.001, 10] (rad)", 0.001, 10.0, False,
+     None, {"estimator.attitude_noise_rad": 1e-4}),
     ("guidance.radius_m", "a number in [0.01, 25] (m)", 0.01, 25.0, False, None, {},
      WIDE_CIRCLE),
     ("guidance.period_s", "a number in [1, 10000000] (s)", 1.0, 1e7),
@@ -1051,6 +1064,40 @@ def test_velocity_cutoff_at_most_half_the_loop_rate(rate, cutoff):
         cfg = load_with(**{**also, "loop.rate_hz": rate,
                            "estimator.velocity_cutoff_hz": rate / 2})
         assert cfg.estimator.velocity_cutoff_hz == rate / 2
+
+
+def test_the_estimators_values_that_must_agree():
+    assert errors(text_with(**{"estimator.gate_sigma": 1.5})) == [
+        "platform.toml: estimator.gate_sigma: expected 0 (no gate) or at least 2 (a narrower "
+        "gate refuses good poses), got 1.5"]
+    assert load_with(**{"estimator.gate_sigma": 0.0}).estimator.gate_sigma == 0.0
+    assert load_with(**{"estimator.gate_sigma": 2.0}).estimator.gate_sigma == 2.0
+    # the bound past which the estimate is lost above the mocap's own noise
+    assert errors(text_with(**{"estimator.position_noise_m": 0.025})) == [
+        "platform.toml: estimator.max_position_sd_m: expected more than twice "
+        "estimator.position_noise_m (0.05), got 0.05"]
+    assert errors(text_with(**{"estimator.max_attitude_sd_rad": 0.001})) == [
+        "platform.toml: estimator.max_attitude_sd_rad: expected more than twice "
+        "estimator.attitude_noise_rad (0.001), got 0.001"]
+    assert errors(text_with(**{"estimator.kind": "magic"})) == [
+        "platform.toml: estimator.kind: expected one of 'kalman', 'difference', got 'magic'"]
+
+
+def test_the_estimators_keys_have_defaults():
+    """A configuration of the first release ([estimator] with velocity_cutoff_hz alone)
+    still loads, and flies the Kalman filter with the documented defaults."""
+    from flightsw.config import default_config_text, load_config_text
+
+    text = default_config_text()
+    head, rest = text.split("[estimator]\n", 1)
+    rest = rest[rest.index("\n[") + 1:]
+    cfg = load_config_text(head + "[estimator]\nvelocity_cutoff_hz = 5.0\n\n" + rest)
+    e = cfg.estimator
+    assert (e.kind, e.position_noise_m, e.attitude_noise_rad, e.position_process_noise,
+            e.attitude_process_noise, e.gate_sigma, e.latency_s, e.max_position_sd_m,
+            e.max_attitude_sd_rad) == ("kalman", 2e-4, 5e-4, 1.25e-4, 1.25e-4, 6.0, 0.0,
+                                       0.05, 0.1)
+    assert e == default_config().estimator
 
 
 def test_min_time_step_at_most_the_max():
