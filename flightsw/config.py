@@ -201,9 +201,10 @@ class EstimatorConfig:
     # (a 2-sigma gate refuses 5 % of good poses), at most 1000.
     gate_sigma: float = number("standard deviations, 0: no gate", ge=0, le=1000,
                                default=6.0)
-    # How long before its stamp a pose was captured: the mocap's latency when the
-    # relay stamps on arrival (applied then, the state predicted to the tick). 0 when
-    # the stamp is the capture time. At most half a second: no mocap is slower.
+    # kind = "kalman" (the difference ignores it): how long before its stamp a pose
+    # was captured: the mocap's latency when the relay stamps on arrival (applied
+    # then, the state predicted to the tick). 0 when the stamp is the capture time.
+    # At most half a second: no mocap is slower.
     latency_s: float = number("s", ge=0, le=0.5, default=0.0)
     # The estimate's standard deviation past which it is no longer known: SAFE (fault
     # "estimator"), as after a pose timeout. It grows in a dropout and with every
@@ -677,6 +678,23 @@ def _check_io(cfg: FlightConfig, source: str, errs: _Errors | None = None,
             if not b_ > 2.0 * n_:
                 bad(f"estimator.{bound}", f"expected more than twice estimator.{noise} "
                     f"({2.0 * n_!r}), got {b_!r}")
+    # ... and the filter's prediction from the first pose (velocity variance P0_VEL)
+    # over the latency and a slow mocap's step (50 ms) must stay inside it, or every
+    # run would end in SAFE at its first tick (a large latency or process noise).
+    for bound, noise, q in (("max_position_sd_m", "position_noise_m", "position_process_noise"),
+                            ("max_attitude_sd_rad", "attitude_noise_rad",
+                             "attitude_process_noise")):
+        with _skip():
+            from flightsw.tick.kalman import P0_VEL
+
+            e = cfg.estimator
+            b_, r_, q_ = getattr(e, bound), getattr(e, noise) ** 2, getattr(e, q)
+            h = e.latency_s + 0.05
+            sd = math.sqrt(r_ + P0_VEL * h * h + q_ * h ** 3 / 3.0)
+            if b_ > 2.0 * math.sqrt(r_) and not b_ > sd:
+                bad(f"estimator.{bound}", f"expected more than the estimate's standard "
+                    f"deviation 50 ms + estimator.latency_s after the first pose with "
+                    f"estimator.{q} ({sd:.3g}), got {b_!r}")
     with _skip():
         g = cfg.estimator.gate_sigma
         if 0 < g < 2:

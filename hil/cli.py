@@ -77,7 +77,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--substeps", type=int, default=1, help="plant Euler sub-steps per tick")
     r.add_argument("--latency", type=float, default=0.0, metavar="S",
                    help="pose latency: each pose the plant's of S before, stamped when "
-                        "delivered (as the wire relay sends it)")
+                        "delivered (as the wire relay sends it); the flight compensates it "
+                        "only with estimator.latency_s set (--config)")
     r.add_argument("--estimator", choices=("kalman", "difference"),
                    help="estimator.kind for this run (default: the configuration's)")
     r.add_argument("--out", type=Path,

@@ -58,10 +58,17 @@ def pose_noise(fresh, seq, time_s, x, y, theta, step_tolerance: float = 0.05
     ``fresh`` (pose_fresh: only records with a new pose count), ``seq``, ``time_s``
     (capture time, s), ``x``, ``y`` (m), ``theta`` (rad, as sent: wrapped). Triples
     count when their sequence numbers are consecutive and both steps are within
-    ``step_tolerance`` of the median step. Raises ValueError when fewer than 100
-    triples are found (too short a log, or poses too irregular)."""
+    ``step_tolerance`` of the median step; a record with a non-finite value is left
+    out (its neighbours then form no triple across it). Raises ValueError when fewer
+    than 100 triples are found (too short a log, or poses too irregular)."""
     fresh = np.asarray(fresh, dtype=float)
     take = fresh != 0.0
+    # a non-finite or absurd value (another source than the UDP one, which refuses
+    # them at the door) is no pose: left out, its triples with it
+    with np.errstate(all="ignore"):
+        for c in (seq, time_s, x, y, theta):
+            c = np.asarray(c, dtype=float)
+            take &= np.isfinite(c) & (np.abs(c) < 1e12)
     seq = np.asarray(seq, dtype=float)[take]
     t = np.asarray(time_s, dtype=float)[take]
     cols = [np.asarray(c, dtype=float)[take] for c in (x, y, theta)]

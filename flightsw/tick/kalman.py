@@ -24,27 +24,32 @@ needs is the state predicted from ``t_m`` to the tick's time, without changing t
 state. So a pose that arrives 10 ms after its capture
 is applied where it belongs, and the estimate at the tick is 10 ms ahead of it.
 
-**The attitude on the circle.** With ``wrap`` the innovation is taken in (-pi, pi]
+**The attitude on the circle.** The innovation is taken in [-pi, pi]
 (``math.remainder``, one step, never a loop), so a pose crossing +-pi is a small
 innovation; the state is the continuous (unwrapped) attitude the controllers use.
 
 **Innovation gating.** A pose whose innovation nu has nu^2 > g^2 S (S = P00 + r, g
 ``gate_sigma``) is refused and moves no state: an outlier or a glitch, counted apart
 from faults (``pose_gated``). The three axes are judged before any moves: a pose is
-one measurement, refused whole. A refused axis's
-covariance is then doubled (:data:`INFLATE`): one outlier costs nothing measurable
-(the next pose is taken with a gain a little larger), but a platform that really
-moved (bumped by hand) widens the gate by sqrt 2 per refused pose until its poses
-are taken again, so it is followed, not refused for ever. A run of refusals that
-nothing ends, or a dropout long enough, grows a standard deviation past
-``estimator.max_position_sd_m`` / ``max_attitude_sd_rad``: ``est_lost``, and the
-safety monitor ends the run in SAFE (fault "estimator"), as after a pose timeout.
-Short dropouts are bridged by prediction.
+one measurement, refused whole. A refused axis's covariance then grows until that
+innovation would pass with room (:data:`INFLATE`): a lone outlier costs one pose
+taken with a high gain (nothing measurable in the tracking), and a platform that
+really moved (bumped by hand) is taken again at the next pose or the one after, so
+it is followed, not refused for ever. A dropout, or a stream refused on and on,
+grows a standard deviation past ``estimator.max_position_sd_m`` /
+``max_attitude_sd_rad``: ``est_lost``, and the safety monitor ends the run in SAFE
+(fault "estimator"), as after a pose timeout. Short dropouts are bridged by
+prediction.
+
+**The first pose** starts the filter at rest (velocity variance :data:`P0_VEL`, a
+centimetre per second), so a bad first pose is no velocity; the first pose of a new
+stream (``pose_fresh`` = 2) restarts the position and holds the velocity.
 
 **Allocation-free and fast.** The three axes share the measurement time, the step and
 its powers; the state is float attributes and the step one straight run of float
-arithmetic (no call per axis, no array indexing: 3.4 us a pose here against 12 us
-for three filter objects), under the hot-path rules of :mod:`flightsw.tick`.
+arithmetic (no call per axis, no array indexing: the estimate stage costs about
+3.5 us more than the differentiator's here, three filter objects cost 9.5 us
+more), under the hot-path rules of :mod:`flightsw.tick`.
 
 Requirements (tests/flightsw/tick/test_kalman.py): KF-1 the filter equals the
 matrix equations of its model tick for tick (1e-12) and its covariance converges to
@@ -60,8 +65,8 @@ from __future__ import annotations
 
 import math
 
-from flightsw.tick.estimator import (EST_OMEGA, EST_THETA, EST_VX, EST_VY, EST_X, EST_Y,
-                                     Estimator)
+from flightsw.tick.estimator import (EST_OMEGA, EST_POSE_ACCEPTED, EST_THETA, EST_VX,
+                                     EST_VY, EST_X, EST_Y, Estimator)
 from flightsw.tick.record import offsets
 
 __all__ = ["KalmanEstimator", "make_estimator", "riccati_steady_state", "INFLATE",
@@ -69,15 +74,21 @@ __all__ = ["KalmanEstimator", "make_estimator", "riccati_steady_state", "INFLATE
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
-# A refused axis's covariance is multiplied by this: the gate widens by sqrt(INFLATE)
-# per refused pose, so a platform that really moved is taken again after a few (a
-# 10 cm/s bump after about 6 at 500 Hz), and a stream refused for ever reaches
-# max_*_sd within some 20 poses (from the steady state to 5 cm).
+# A refused axis's covariance is multiplied so that its prediction's variance becomes
+# INFLATE times what the refused innovation needed to pass (nu^2 / g^2): the same
+# innovation would now pass with room, so a platform that really moved is taken
+# again at the next pose or the one after (a 0.5 m/s bump at a 100 Hz mocap
+# included), and a lone outlier costs one pose taken with a high gain. Never past
+# the bound that loses the estimate.
 INFLATE = 2.0
 # the axes, in the order of state()
 AXES = ("x", "y", "theta")
-# the velocity's variance at an anchor ((m/s)^2, (rad/s)^2): nothing is known of it
-P0_VEL = 1.0
+# The velocity's variance at the first pose of a run ((m/s)^2, (rad/s)^2): the
+# platform is at rest when a run starts, within a centimetre per second (a larger
+# prior lets the second pose's noise, or a bad first pose, through as a velocity:
+# 1 (m/s)^2 made a 1 cm error of the first pose 4.9 m/s). A platform that was moving
+# after all is followed as a bump is.
+P0_VEL = 1e-4
 
 (EST_POSE_GATED, EST_VAR_X, EST_VAR_Y, EST_VAR_THETA, EST_VAR_VX, EST_VAR_VY,
  EST_VAR_OMEGA, EST_NU_X, EST_NU_Y, EST_NU_THETA, EST_LOST) = offsets(
@@ -139,24 +150,29 @@ class KalmanEstimator(Estimator):
         self._init(0.0, 0.0, 0.0, 0.0)
 
     def _init(self, tm, x, y, th) -> None:
-        """The filters at an anchor: the pose at ``tm`` (s), velocity 0, variances
-        r and P0_VEL."""
+        """The filters at the first pose of a run: the pose at ``tm`` (s), velocity 0,
+        variances r and P0_VEL."""
+        self._kvx = 0.0         # velocity m/s
+        self._kx11 = P0_VEL     # covariance: m^2, m^2/s, m^2/s^2
+        self._kvy = 0.0
+        self._ky11 = P0_VEL
+        self._kvt = 0.0         # rate rad/s
+        self._kt11 = P0_VEL
+        self._restart(tm, x, y, th)
+
+    def _restart(self, tm, x, y, th) -> None:
+        """The position from the pose at ``tm`` (variance r), the velocity and its
+        variance as they are (a new stream: the platform has not stopped)."""
         self._tm = tm           # the time the state is at (the last pose's capture)
         self._kx = x            # position m
-        self._kvx = 0.0         # velocity m/s
-        self._kx00 = self._rp   # covariance: m^2, m^2/s, m^2/s^2
+        self._kx00 = self._rp
         self._kx01 = 0.0
-        self._kx11 = P0_VEL
         self._ky = y
-        self._kvy = 0.0
         self._ky00 = self._rp
         self._ky01 = 0.0
-        self._ky11 = P0_VEL
         self._kt = th           # attitude rad, unwrapped
-        self._kvt = 0.0         # rate rad/s
         self._kt00 = self._ra
         self._kt01 = 0.0
-        self._kt11 = P0_VEL
 
     def state(self, axis: str) -> tuple[float, float, float, float, float]:
         """One axis's filter ("x", "y" or "theta"): position, velocity, P00, P01, P11
@@ -166,8 +182,17 @@ class KalmanEstimator(Estimator):
         return (g[f"_k{k}"], g[f"_kv{k}"], g[f"_k{k}00"], g[f"_k{k}01"], g[f"_k{k}11"])
 
     def _anchored(self, t, tc, x, y, th):
-        # a new anchor: the filters start again from it (nothing carried across)
-        self._init(tc - self._latency, x, y, th)
+        # the first pose of a run: the filters start from it at rest; the first of a
+        # new stream (a relay restarted, a clock stepped: pose_fresh = 2): the
+        # position from it, the velocity held, as the differentiator holds it
+        if self._out[EST_POSE_ACCEPTED] > 1.0:
+            self._restart(tc - self._latency, x, y, th)
+        else:
+            self._init(tc - self._latency, x, y, th)
+        o = self._out
+        o[EST_NU_X] = 0.0
+        o[EST_NU_Y] = 0.0
+        o[EST_NU_THETA] = 0.0
         self._out_at(tc)
 
     def _take(self, t, tc, dt, x, y, dth):
@@ -237,21 +262,37 @@ class KalmanEstimator(Estimator):
             self._tm = tm
             return True
         # refused: an outlier, or the platform really moved (its model is then what is
-        # wrong): the refused axes' gates widen. The state stays at its own time. Not
-        # past the bound that loses the estimate (est_lost, SAFE): a stream refused
-        # for ever cannot grow the covariance to infinity (and the gain to NaN).
-        if not okx and self._kx00 < self._var_p_max:
-            self._kx00 = self._kx00 * INFLATE
-            self._kx01 = x01 * INFLATE
-            self._kx11 = x11 * INFLATE
-        if not oky and self._ky00 < self._var_p_max:
-            self._ky00 = self._ky00 * INFLATE
-            self._ky01 = y01 * INFLATE
-            self._ky11 = y11 * INFLATE
-        if not okt and self._kt00 < self._var_a_max:
-            self._kt00 = self._kt00 * INFLATE
-            self._kt01 = t01 * INFLATE
-            self._kt11 = t11 * INFLATE
+        # wrong): a refused axis's covariance grows until this innovation would pass
+        # with room (INFLATE), the state at its own time. Not past the bound that
+        # loses the estimate (est_lost, SAFE): a stream refused for ever cannot grow
+        # the covariance to infinity (and the gain to NaN).
+        if not okx:
+            f = INFLATE * nux * nux / (g2 * ax00)       # > INFLATE: it was refused
+            c = self._var_p_max / self._kx00
+            if f > c:
+                f = c
+            if f > 1.0:
+                self._kx00 = self._kx00 * f
+                self._kx01 = x01 * f
+                self._kx11 = x11 * f
+        if not oky:
+            f = INFLATE * nuy * nuy / (g2 * ay00)
+            c = self._var_p_max / self._ky00
+            if f > c:
+                f = c
+            if f > 1.0:
+                self._ky00 = self._ky00 * f
+                self._ky01 = y01 * f
+                self._ky11 = y11 * f
+        if not okt:
+            f = INFLATE * nut * nut / (g2 * at00)
+            c = self._var_a_max / self._kt00
+            if f > c:
+                f = c
+            if f > 1.0:
+                self._kt00 = self._kt00 * f
+                self._kt01 = t01 * f
+                self._kt11 = t11 * f
         o[EST_POSE_GATED] = o[EST_POSE_GATED] + 1.0
         return False
 

@@ -85,7 +85,7 @@ GROUPS: dict[str, tuple[Field, ...]] = {
         _f("est_var_omega", "rad^2/s^2", "variance of est_omega"),
         _f("est_nu_x", "m", "innovation of the last pose judged (taken or refused)"),
         _f("est_nu_y", "m", "innovation of the last pose judged"),
-        _f("est_nu_theta", "rad", "innovation of the last pose judged, in (-pi, pi]"),
+        _f("est_nu_theta", "rad", "innovation of the last pose judged, in [-pi, pi]"),
         _f("est_lost", "1",
            "1 once a standard deviation passed estimator.max_*_sd (SAFE: estimator)"),
     ),

@@ -214,7 +214,11 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
                 nx[k] += dx
                 ny[k] += dy
                 nth[k] += dth
-    kicks = {int(round(t_i / dt)): (dvx, dvy, dw) for t_i, dvx, dvy, dw in impulses}
+    kicks = {}          # tick -> velocity change (two on the same tick add up)
+    for t_i, dvx, dvy, dw in impulses:
+        k = int(round(t_i / dt))
+        a, b, c = kicks.get(k, (0.0, 0.0, 0.0))
+        kicks[k] = (a + dvx, b + dvy, c + dw)
     delay = int(round(latency_s / dt))
     if delay < 0:
         raise ValueError(f"run_scenario: latency_s: expected >= 0, got {latency_s!r}")

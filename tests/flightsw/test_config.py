@@ -916,8 +916,10 @@ BOUNDS = [
      1e-6, 0.1, False, None, {}, {"estimator.max_position_sd_m": 10.0}),
     ("estimator.attitude_noise_rad", "a number in [1e-06, 0.1] (rad, standard deviation)",
      1e-6, 0.1, False, None, {}, {"estimator.max_attitude_sd_rad": 10.0}),
-    ("estimator.position_process_noise", "a number in [1e-12, 100] (m^2/s^3)", 1e-12, 100.0),
-    ("estimator.attitude_process_noise", "a number in [1e-12, 100] (rad^2/s^3)", 1e-12, 100.0),
+    ("estimator.position_process_noise", "a number in [1e-12, 100] (m^2/s^3)", 1e-12, 100.0,
+     False, None, {}, {"estimator.max_position_sd_m": 1.0}),
+    ("estimator.attitude_process_noise", "a number in [1e-12, 100] (rad^2/s^3)", 1e-12, 100.0,
+     False, None, {}, {"estimator.max_attitude_sd_rad": 1.0}),
     ("estimator.gate_sigma", "a number in [0, 1000] (standard deviations, 0: no gate)",
      0.0, 1000.0),
     ("estimator.latency_s", "a number in [0, 0.5] (s)", 0.0, 0.5),
@@ -1079,6 +1081,13 @@ def test_the_estimators_values_that_must_agree():
     assert errors(text_with(**{"estimator.max_attitude_sd_rad": 0.001})) == [
         "platform.toml: estimator.max_attitude_sd_rad: expected more than twice "
         "estimator.attitude_noise_rad (0.001), got 0.001"]
+    # the prediction from the first pose over the latency (and 50 ms) inside the bound
+    assert errors(text_with(**{"estimator.latency_s": 0.5,
+                               "estimator.position_process_noise": 1.0})) == [
+        "platform.toml: estimator.max_position_sd_m: expected more than the estimate's "
+        "standard deviation 50 ms + estimator.latency_s after the first pose with "
+        "estimator.position_process_noise (0.236), got 0.05"]
+    assert load_with(**{"estimator.latency_s": 0.5}).estimator.latency_s == 0.5
     assert errors(text_with(**{"estimator.kind": "magic"})) == [
         "platform.toml: estimator.kind: expected one of 'kalman', 'difference', got 'magic'"]
 

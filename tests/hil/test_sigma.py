@@ -32,8 +32,11 @@ def test_integral_gains_bounded_with_sigma_and_growing_without(cfg):
     # bounded: after the transient, no window exceeds the second one by more than 20 %
     assert with_sigma[2:].max() <= 1.2 * with_sigma[1]
     assert with_sigma.max() < 0.05
-    # growing: every 100 s window higher than the one before, by a steady margin
-    assert np.all(np.diff(without) > 0.5 * without[0])
+    # growing: every 100 s window higher than the one before, by a steady margin (with
+    # the Kalman filter's estimate less noise reaches the adaptation than with the
+    # differentiator, and it grows by 0.003 a window, not 0.007: still without end)
+    step = np.diff(without)
+    assert np.all(step > 0.2 * without[0]) and step.min() > 0.8 * step.mean()
     assert without[-1] > 100 * with_sigma[2:].max()
     # the run itself stayed on the circle
     assert r.metrics.steady.max_mm < 10.0

@@ -100,15 +100,20 @@ def test_outputs_written(thesis):
 # are wide enough that halving a gain, dropping the slope or turning the perturbation
 # pass them; these do not. A change that moves one on purpose updates it here, and
 # says why in its commit.
+# (Issue 12: the Kalman filter became the default estimator. Steady max, RMS and
+# impulse moved by less than 2 % (tests/hil/test_estimation.py holds the noise-free
+# figures within 2 % of the differentiator's); the largest attitude error, in the
+# first seconds while the platform turns to face the target, is 4.5 % smaller:
+# 12.577 -> 12.016 and 14.715 -> 14.171 mrad.)
 GOLDEN = {
-    ("nominal", "pd"): (1.42, 0.923, 12.577, 8.6016),
-    ("nominal", "sac"): (4.416, 4.143, 12.577, 7.8233),
-    ("unknown-mass", "pd"): (2.218, 1.452, 14.715, 12.7726),
-    ("unknown-mass", "sac"): (4.409, 3.996, 14.715, 12.5719),
-    ("perturbation", "pd"): (9.546, 4.425, 12.577, 35.0838),
-    ("perturbation", "sac"): (6.687, 3.974, 12.577, 35.0051),
-    ("off-nominal", "pd"): (10.359, 4.83, 14.715, 38.9284),
-    ("off-nominal", "sac"): (6.747, 3.881, 14.715, 41.1857),
+    ("nominal", "pd"): (1.399, 0.906, 12.016, 8.6037),
+    ("nominal", "sac"): (4.423, 4.151, 12.016, 7.8231),
+    ("unknown-mass", "pd"): (2.198, 1.435, 14.171, 12.7745),
+    ("unknown-mass", "sac"): (4.416, 4.004, 14.171, 12.5723),
+    ("perturbation", "pd"): (9.521, 4.416, 12.016, 35.0837),
+    ("perturbation", "sac"): (6.691, 3.981, 12.016, 35.0056),
+    ("off-nominal", "pd"): (10.335, 4.82, 14.171, 38.9321),
+    ("off-nominal", "sac"): (6.751, 3.888, 14.171, 41.1954),
 }
 GOLDEN_KEYS = ("steady_max_mm", "steady_rms_mm", "attitude_max_mrad", "impulse_ns")
 

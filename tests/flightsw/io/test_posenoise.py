@@ -113,3 +113,14 @@ def test_a_log_without_poses_is_one_line(tmp_path, capsys):
     assert flightsw_main(["log", "noise", str(path)]) == 2
     err = capsys.readouterr().err
     assert "empty.fswlog: pose noise: expected at least 102 new poses in the log, got 0" in err
+
+
+def test_a_non_finite_pose_is_left_out():
+    fresh, seq, t, x, y, th = _stream(5000, 2e-4, 5e-4)
+    x[100] = np.nan
+    y[200] = np.inf
+    th[300] = 1e308
+    est = pose_noise(fresh, seq, t, x, y, th)
+    assert est.poses == 4997 and est.triples == 5000 - 2 - 9
+    assert est.x_m == pytest.approx(2e-4, rel=0.05) and math.isfinite(est.x_rms_m)
+    assert math.isfinite(est.theta_rms_rad)

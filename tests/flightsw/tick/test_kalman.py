@@ -22,8 +22,8 @@ from flightsw.tick.estimator import (EST_OMEGA, EST_POSE_ACCEPTED, EST_POSE_INVA
                                      EST_THETA, EST_VX, EST_VY, EST_X, EST_Y)
 from flightsw.tick.kalman import (EST_LOST, EST_NU_THETA, EST_NU_X, EST_POSE_GATED,
                                   EST_VAR_OMEGA, EST_VAR_THETA, EST_VAR_VX, EST_VAR_X,
-                                  EST_VAR_Y, INFLATE, KalmanEstimator, make_estimator,
-                                  riccati_steady_state)
+                                  EST_VAR_Y, INFLATE, P0_VEL, KalmanEstimator,
+                                  make_estimator, riccati_steady_state)
 from flightsw.tick.record import GROUPS
 
 QP, RP = 1e-3, (2e-4) ** 2        # m^2/s^3, m^2 (the position's)
@@ -55,7 +55,7 @@ def _put(pose, seq, t, x, y, th, fresh=1.0):
 class Twin:
     """One axis of the same model in numpy's matrix form: x (2,), P (2, 2)."""
 
-    def __init__(self, q, r, p0_vel=1.0):
+    def __init__(self, q, r, p0_vel=P0_VEL):
         self.q, self.r, self.p0_vel = q, r, p0_vel
         self.x = self.P = self.t = None
 
@@ -161,8 +161,9 @@ def test_latency_is_compensated_for_constant_velocity(latency_s):
 
 def test_the_attitude_innovation_is_on_the_circle():
     """KF-3: turning at 1 rad/s through +-pi, wrapped as a mocap sends it: every
-    innovation small, the state continuous."""
-    st, pose, est = _model()
+    innovation small, the state continuous (no gate: the platform turns from the
+    first pose, faster than the prior at rest allows)."""
+    st, pose, est = _model(gate_sigma=0.0)
     th0 = math.pi - 0.5
     for k in range(2000):
         t = k * DT
@@ -185,7 +186,9 @@ def _settle(st, pose, n=1000, x=1.0, v=0.0):
 def test_an_outlier_is_refused_counted_and_moves_no_state():
     """KF-4: 3 cm off (inside the jump bound, 5.4 cm at a 2 ms step: only the gate
     sees it): refused, counted pose_gated (not invalid), the state unmoved, its
-    covariance doubled; the next good pose taken."""
+    covariance grown by the factor that lets that innovation pass with room
+    (INFLATE nu^2 / (g^2 a00), a00 the prediction's variance); the next good pose
+    taken."""
     st, pose, est = _model(gate_sigma=6.0)
     k = _settle(st, pose)
     before = st.state("x")
@@ -194,10 +197,15 @@ def test_an_outlier_is_refused_counted_and_moves_no_state():
     st.update(k * DT)
     assert est[EST_POSE_GATED] == 1 and est[EST_POSE_INVALID] == 0
     assert est[EST_POSE_ACCEPTED] == k
-    assert est[EST_NU_X] == pytest.approx(0.03, abs=1e-6)
+    nu = est[EST_NU_X]
+    assert nu == pytest.approx(0.03, abs=1e-6)
     after = st.state("x")
     assert after[:2] == before[:2]
-    assert after[2:] == tuple(INFLATE * c for c in before[2:])
+    _, _, p00, p01, p11 = before
+    a00 = p00 + 2 * DT * p01 + DT * DT * p11 + QP * DT ** 3 / 3
+    f = INFLATE * nu * nu / (36.0 * a00)
+    assert f > 1000
+    assert after[2:] == pytest.approx(tuple(f * c for c in before[2:]), rel=1e-12)
     assert st.state("y") == y_before                # the axis that passed: untouched
     assert est[EST_X] == pytest.approx(1.0, abs=1e-9)
     _put(pose, k + 2, (k + 1) * DT, 1.0 + 1e-4, 1.0, 0.5)   # half a sigma: taken
@@ -264,14 +272,25 @@ def test_a_dropout_is_bridged_and_its_variance_grows_as_the_model_says():
     assert est[EST_LOST] == 1.0                       # 0.3 s: past 1 mm
 
 
-def test_an_anchor_restarts_the_filters():
+def test_an_anchor_restarts_the_position_and_holds_the_velocity():
+    """The first pose of a new stream (pose_fresh = 2: the relay restarted, a clock
+    stepped): the position from it, the velocity held (the platform has not stopped),
+    as the differentiator holds it; the first pose of a run starts at rest."""
     st, pose, est = _model()
+    assert st.state("x") == (0.0, 0.0, RP, 0.0, P0_VEL)        # reset
     k = _settle(st, pose, v=0.05)
+    _, v, _, _, p11 = st.state("x")
+    assert v == pytest.approx(0.05, abs=1e-6)
     _put(pose, k + 1, 500.0, 2.0, 1.5, -1.0, fresh=2.0)     # a new stream
     st.update(k * DT)
-    assert st.state("x") == (2.0, 0.0, RP, 0.0, 1.0)
-    assert est[EST_X] == 2.0 and est[EST_VX] == 0.0 and est[EST_THETA] == pytest.approx(
+    assert st.state("x") == (2.0, v, RP, 0.0, p11)
+    assert est[EST_X] == 2.0 and est[EST_VX] == v and est[EST_THETA] == pytest.approx(
         0.5 + math.remainder(-1.0 - 0.5, 2 * math.pi))
+    assert est[EST_NU_X] == 0.0
+    st.reset()
+    _put(pose, 1, 0.0, 1.0, 1.0, 0.0)
+    st.update(0.0)
+    assert st.state("x") == (1.0, 0.0, RP, 0.0, P0_VEL)
 
 
 def test_the_kind_picks_the_stage_and_bad_kinds_are_named():
@@ -326,10 +345,67 @@ def test_the_stage_tracks_constant_velocity_with_the_shipped_defaults():
     assert est[EST_VAR_Y] > 0 and est[EST_VAR_THETA] > 0 and est[EST_VAR_OMEGA] > 0
     # a 0.5 m jump: the base's speed bound refuses it first (invalid, not gated)
     accepted = est[EST_POSE_ACCEPTED]
+    gated = est[EST_POSE_GATED]      # (the first poses: moving faster than the prior)
     k += 1
     c = k * DT - 0.01
     _put(pose, k + 1, 100.0 + k * DT, 1.5 + 0.1 * c, 1.0, math.remainder(3.0 + 0.5 * c, 2 * math.pi))
     st.update(k * DT)
     assert est[EST_POSE_INVALID] == 1 and est[EST_POSE_ACCEPTED] == accepted
-    assert est[EST_POSE_GATED] == 0
+    assert est[EST_POSE_GATED] == gated
     assert est[EST_X] == pytest.approx(1.0 + 0.1 * k * DT, abs=1e-9)    # predicted on
+
+
+@pytest.mark.parametrize("rate_hz, speed", [(500.0, 0.1), (100.0, 0.5), (100.0, 1.0)])
+def test_a_bump_is_taken_again_within_two_poses(rate_hz, speed):
+    """KF-4, the shipped defaults: bumped from rest to ``speed`` along x, with a
+    ``rate_hz`` mocap. The gate opens to each refused innovation, so no more than two
+    poses in a row are refused (a 100 Hz mocap refusing ten in a row had ended the
+    run on a pose timeout), and the motion is followed."""
+    st, pose, est = _stage()
+    h = 1.0 / rate_hz
+    n = 0
+    for k in range(int(2.0 * rate_hz)):                   # 2 s at rest
+        n += 1
+        _put(pose, n, k * h, 1.0, 1.0, 0.5)
+        st.update(k * h)
+    k0, run, longest = k, 0, 0
+    for j in range(1, int(1.0 * rate_hz)):                # then 1 s at speed
+        k = k0 + j
+        n += 1
+        before = est[EST_POSE_GATED]
+        _put(pose, n, k * h, 1.0 + speed * j * h, 1.0, 0.5)
+        st.update(k * h)
+        run = run + 1 if est[EST_POSE_GATED] > before else 0
+        longest = max(longest, run)
+    assert 1 <= est[EST_POSE_GATED] and longest <= 2
+    assert est[EST_X] == pytest.approx(1.0 + speed * j * h, abs=2e-4)
+    assert est[EST_VX] == pytest.approx(speed, rel=0.01)
+    assert est[EST_LOST] == 0
+
+
+@pytest.mark.parametrize("offset_m", [0.01, 0.04])
+def test_a_bad_first_pose_gives_no_velocity_kick(offset_m):
+    """The platform at rest, its first pose off by ``offset_m``: the prior at rest
+    (P0_VEL) keeps the velocity's kick under 0.4 of the differentiator's on the same
+    poses (0.1 against 0.3 m/s for 1 cm; a prior of 1 (m/s)^2 had made 4.9 m/s), and
+    the estimate is back on the truth within 0.2 s."""
+    from flightsw.tick.estimator import Estimator
+
+    def peak_of(stage, pose, est, check=False):
+        peak = 0.0
+        for k in range(500):
+            _put(pose, k + 1, k * DT, 1.0 + (offset_m if k == 0 else 0.0), 1.0, 0.5)
+            stage.update(k * DT)
+            peak = max(peak, abs(est[EST_VX]))
+            if check and k * DT >= 0.2:
+                assert est[EST_X] == pytest.approx(1.0, abs=1e-4), k
+        return peak
+
+    st, pose, est = _stage()
+    peak = peak_of(st, pose, est, check=True)
+    assert abs(est[EST_VX]) < 1e-3 and est[EST_LOST] == 0
+    cfg = default_config()
+    dpose = array.array("d", bytes(8 * len(GROUPS["pose"])))
+    dest = array.array("d", bytes(8 * len(GROUPS["est"])))
+    diff = peak_of(Estimator(cfg.estimator, dpose, dest, cfg.pose_limits), dpose, dest)
+    assert peak < 0.4 * diff, (peak, diff)
