@@ -31,11 +31,12 @@ innovation; the state is the continuous (unwrapped) attitude the controllers use
 **Innovation gating.** A pose whose innovation nu has nu^2 > g^2 S (S = P00 + r, g
 ``gate_sigma``) is refused and moves no state: an outlier or a glitch, counted apart
 from faults (``pose_gated``). The three axes are judged before any moves: a pose is
-one measurement, refused whole. A refused axis's covariance then grows until that
-innovation would pass with room (:data:`INFLATE`): a lone outlier costs one pose
-taken with a high gain (nothing measurable in the tracking), and a platform that
-really moved (bumped by hand) is taken again at the next pose or the one after, so
-it is followed, not refused for ever. A dropout, or a stream refused on and on,
+one measurement, refused whole. A refused axis's covariance is then doubled, and
+from the second refusal in a row grown until that innovation would pass with room
+(:data:`INFLATE`): a lone outlier (or a noise sample past the gate) costs one pose
+taken with a gain a little larger, and a platform that really moved (bumped by
+hand) is taken again at the third pose at the latest, so it is followed, not
+refused for ever. A dropout, or a stream refused on and on,
 grows a standard deviation past ``estimator.max_position_sd_m`` /
 ``max_attitude_sd_rad``: ``est_lost``, and the safety monitor ends the run in SAFE
 (fault "estimator"), as after a pose timeout. Short dropouts are bridged by
@@ -74,12 +75,13 @@ __all__ = ["KalmanEstimator", "make_estimator", "riccati_steady_state", "INFLATE
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
-# A refused axis's covariance is multiplied so that its prediction's variance becomes
-# INFLATE times what the refused innovation needed to pass (nu^2 / g^2): the same
-# innovation would now pass with room, so a platform that really moved is taken
-# again at the next pose or the one after (a 0.5 m/s bump at a 100 Hz mocap
-# included), and a lone outlier costs one pose taken with a high gain. Never past
-# the bound that loses the estimate.
+# A refused axis's covariance is multiplied by INFLATE; from the second refusal in a
+# row on, so that its prediction's variance becomes INFLATE times what the refused
+# innovation needed to pass (nu^2 / g^2). So a lone outlier (or a noise sample past
+# the gate: a mocap noisier than configured) costs one pose taken with a gain a
+# little larger, and a platform that really moved is taken again at the third pose
+# at the latest (a 1 m/s bump at a 100 Hz mocap included). Never past the bound that
+# loses the estimate.
 INFLATE = 2.0
 # the axes, in the order of state()
 AXES = ("x", "y", "theta")
@@ -164,6 +166,7 @@ class KalmanEstimator(Estimator):
         """The position from the pose at ``tm`` (variance r), the velocity and its
         variance as they are (a new stream: the platform has not stopped)."""
         self._tm = tm           # the time the state is at (the last pose's capture)
+        self._refusals = 0.0    # poses refused in a row since the last taken
         self._kx = x            # position m
         self._kx00 = self._rp
         self._kx01 = 0.0
@@ -260,14 +263,17 @@ class KalmanEstimator(Estimator):
             self._kt01 = at01 - k0 * at01
             self._kt11 = t11 + qa * h - k1 * at01
             self._tm = tm
+            self._refusals = 0.0
             return True
         # refused: an outlier, or the platform really moved (its model is then what is
         # wrong): a refused axis's covariance grows until this innovation would pass
         # with room (INFLATE), the state at its own time. Not past the bound that
         # loses the estimate (est_lost, SAFE): a stream refused for ever cannot grow
         # the covariance to infinity (and the gain to NaN).
+        again = self._refusals > 0.0     # refused the pose before too: a step?
+        self._refusals = self._refusals + 1.0
         if not okx:
-            f = INFLATE * nux * nux / (g2 * ax00)       # > INFLATE: it was refused
+            f = INFLATE * nux * nux / (g2 * ax00) if again else INFLATE
             c = self._var_p_max / self._kx00
             if f > c:
                 f = c
@@ -276,7 +282,7 @@ class KalmanEstimator(Estimator):
                 self._kx01 = x01 * f
                 self._kx11 = x11 * f
         if not oky:
-            f = INFLATE * nuy * nuy / (g2 * ay00)
+            f = INFLATE * nuy * nuy / (g2 * ay00) if again else INFLATE
             c = self._var_p_max / self._ky00
             if f > c:
                 f = c
@@ -285,7 +291,7 @@ class KalmanEstimator(Estimator):
                 self._ky01 = y01 * f
                 self._ky11 = y11 * f
         if not okt:
-            f = INFLATE * nut * nut / (g2 * at00)
+            f = INFLATE * nut * nut / (g2 * at00) if again else INFLATE
             c = self._var_a_max / self._kt00
             if f > c:
                 f = c

@@ -103,17 +103,17 @@ def test_outputs_written(thesis):
 # (Issue 12: the Kalman filter became the default estimator. Steady max, RMS and
 # impulse moved by less than 2 % (tests/hil/test_estimation.py holds the noise-free
 # figures within 2 % of the differentiator's); the largest attitude error, in the
-# first seconds while the platform turns to face the target, is 4.5 % smaller:
-# 12.577 -> 12.016 and 14.715 -> 14.171 mrad.)
+# first second while the platform turns to face the target, is 4.7 % smaller:
+# 12.577 -> 11.992 and 14.715 -> 14.152 mrad.)
 GOLDEN = {
-    ("nominal", "pd"): (1.399, 0.906, 12.016, 8.6037),
-    ("nominal", "sac"): (4.423, 4.151, 12.016, 7.8231),
-    ("unknown-mass", "pd"): (2.198, 1.435, 14.171, 12.7745),
-    ("unknown-mass", "sac"): (4.416, 4.004, 14.171, 12.5723),
-    ("perturbation", "pd"): (9.521, 4.416, 12.016, 35.0837),
-    ("perturbation", "sac"): (6.691, 3.981, 12.016, 35.0056),
-    ("off-nominal", "pd"): (10.335, 4.82, 14.171, 38.9321),
-    ("off-nominal", "sac"): (6.751, 3.888, 14.171, 41.1954),
+    ("nominal", "pd"): (1.399, 0.906, 11.992, 8.6039),
+    ("nominal", "sac"): (4.423, 4.151, 11.992, 7.8228),
+    ("unknown-mass", "pd"): (2.198, 1.435, 14.152, 12.7746),
+    ("unknown-mass", "sac"): (4.416, 4.004, 14.152, 12.5722),
+    ("perturbation", "pd"): (9.521, 4.416, 11.992, 35.0838),
+    ("perturbation", "sac"): (6.691, 3.981, 11.992, 35.0053),
+    ("off-nominal", "pd"): (10.335, 4.82, 14.152, 38.9322),
+    ("off-nominal", "sac"): (6.751, 3.888, 14.152, 41.1943),
 }
 GOLDEN_KEYS = ("steady_max_mm", "steady_rms_mm", "attitude_max_mrad", "impulse_ns")
 

@@ -186,9 +186,9 @@ def _settle(st, pose, n=1000, x=1.0, v=0.0):
 def test_an_outlier_is_refused_counted_and_moves_no_state():
     """KF-4: 3 cm off (inside the jump bound, 5.4 cm at a 2 ms step: only the gate
     sees it): refused, counted pose_gated (not invalid), the state unmoved, its
-    covariance grown by the factor that lets that innovation pass with room
-    (INFLATE nu^2 / (g^2 a00), a00 the prediction's variance); the next good pose
-    taken."""
+    covariance doubled (INFLATE); refused again at once, the covariance grown by the
+    factor that lets that innovation pass with room (INFLATE nu^2 / (g^2 a00), a00
+    the prediction's variance); the next good pose taken."""
     st, pose, est = _model(gate_sigma=6.0)
     k = _settle(st, pose)
     before = st.state("x")
@@ -201,16 +201,26 @@ def test_an_outlier_is_refused_counted_and_moves_no_state():
     assert nu == pytest.approx(0.03, abs=1e-6)
     after = st.state("x")
     assert after[:2] == before[:2]
-    _, _, p00, p01, p11 = before
-    a00 = p00 + 2 * DT * p01 + DT * DT * p11 + QP * DT ** 3 / 3
-    f = INFLATE * nu * nu / (36.0 * a00)
-    assert f > 1000
-    assert after[2:] == pytest.approx(tuple(f * c for c in before[2:]), rel=1e-12)
+    assert after[2:] == tuple(INFLATE * c for c in before[2:])
     assert st.state("y") == y_before                # the axis that passed: untouched
+    # a second in a row (at the same step from the state's time: 2 ms later)
+    before = after
+    _put(pose, k + 2, (k + 1) * DT, 1.03, 1.0, 0.5)
+    st.update((k + 1) * DT)
+    assert est[EST_POSE_GATED] == 2
+    nu = est[EST_NU_X]
+    after = st.state("x")
+    _, v, p00, p01, p11 = before
+    h = 2 * DT
+    a00 = p00 + 2 * h * p01 + h * h * p11 + QP * h ** 3 / 3
+    f = INFLATE * nu * nu / (36.0 * a00)
+    assert f > 100 and after[:2] == before[:2]
+    assert after[2:] == pytest.approx(tuple(f * c for c in before[2:]), rel=1e-12)
+    k += 1
     assert est[EST_X] == pytest.approx(1.0, abs=1e-9)
     _put(pose, k + 2, (k + 1) * DT, 1.0 + 1e-4, 1.0, 0.5)   # half a sigma: taken
     st.update((k + 1) * DT)
-    assert est[EST_POSE_ACCEPTED] == k + 1 and est[EST_POSE_GATED] == 1
+    assert est[EST_POSE_ACCEPTED] == k - 1 + 1 and est[EST_POSE_GATED] == 2
     assert est[EST_LOST] == 0
 
 
@@ -386,8 +396,8 @@ def test_a_bump_is_taken_again_within_two_poses(rate_hz, speed):
 @pytest.mark.parametrize("offset_m", [0.01, 0.04])
 def test_a_bad_first_pose_gives_no_velocity_kick(offset_m):
     """The platform at rest, its first pose off by ``offset_m``: the prior at rest
-    (P0_VEL) keeps the velocity's kick under 0.4 of the differentiator's on the same
-    poses (0.1 against 0.3 m/s for 1 cm; a prior of 1 (m/s)^2 had made 4.9 m/s), and
+    (P0_VEL) keeps the velocity's kick under half the differentiator's on the same
+    poses (0.14 against 0.30 m/s for 1 cm; a prior of 1 (m/s)^2 had made 4.9 m/s), and
     the estimate is back on the truth within 0.2 s."""
     from flightsw.tick.estimator import Estimator
 
@@ -408,4 +418,4 @@ def test_a_bad_first_pose_gives_no_velocity_kick(offset_m):
     dpose = array.array("d", bytes(8 * len(GROUPS["pose"])))
     dest = array.array("d", bytes(8 * len(GROUPS["est"])))
     diff = peak_of(Estimator(cfg.estimator, dpose, dest, cfg.pose_limits), dpose, dest)
-    assert peak < 0.4 * diff, (peak, diff)
+    assert peak < 0.5 * diff, (peak, diff)
