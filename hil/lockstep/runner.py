@@ -222,8 +222,9 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     delay = int(round(latency_s / dt))
     if delay < 0:
         raise ValueError(f"run_scenario: latency_s: expected >= 0, got {latency_s!r}")
-    # the plant's poses of the last ``delay`` ticks (x, y, theta), oldest first
-    history = [(plant.state[0], plant.state[1], plant.state[2])] * (delay + 1)
+    # the plant's poses of the last ``delay`` ticks (x, y, theta), oldest first: each
+    # tick appends its own and takes the one ``delay`` ticks old
+    history = [(plant.state[0], plant.state[1], plant.state[2])] * delay
 
     width = pipe.layout.size
     record = np.empty((n, width))

@@ -72,15 +72,17 @@ def test_a_known_latency_costs_nothing_when_compensated(controller):
     assert comp == pytest.approx(base, rel=0.05)
     raw = steady("off-nominal", controller, 2e-4, latency=0.01)
     assert raw == pytest.approx(base, rel=0.05)     # the loop is slow: 10 ms costs little
-    # ... but the uncompensated estimate is 10 ms old (0.28 mm behind at the circle's
-    # 28 mm/s), the compensated one is not
+    # ... but the uncompensated estimate is 10 ms old (0.29 mm RMS from the truth, the
+    # circle's 28 mm/s), the compensated one as good as without latency (0.09 against
+    # 0.08 mm: the noise, filtered)
     def lag_mm(r):
         s = r.t >= 30.0
         d = np.hypot(r.column("est_x")[s] - r.true[s, 0], r.column("est_y")[s] - r.true[s, 1])
         return float(np.sqrt(np.mean(d * d))) * 1e3
     on = lag_mm(_run("off-nominal", controller, 2e-4, latency=0.01, compensate=0.01))
     off = lag_mm(_run("off-nominal", controller, 2e-4, latency=0.01))
-    assert off > 0.25 and on < 0.5 * off, (on, off)
+    none = lag_mm(_run("off-nominal", controller, 2e-4))
+    assert off > 0.25 and on < 1.25 * none and off > 3.0 * on, (on, off, none)
 
 
 def _error_gap_mm(a, b) -> float:

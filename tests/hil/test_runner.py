@@ -171,3 +171,33 @@ def test_a_nan_pose_storm_closes_the_valves_in_process(cfg, monkeypatch):
     assert r.last("pose_invalid") > 0 and r.column("pose_accepted")[999] == r.last("pose_accepted")
     k = int(round(r.info["t_safe"] / r.dt))
     _closed_from(r, got, k, len(cfg.thrusters.nozzle))
+
+
+@pytest.mark.parametrize("latency_s, ticks", [(0.0, 0), (0.002, 1), (0.01, 5)])
+def test_a_latency_delivers_the_plants_pose_of_that_long_ago(cfg, latency_s, ticks):
+    """The pose of tick k is the plant's at tick k - latency/dt (before the run: its
+    start), stamped at tick k."""
+    r = run_scenario(cfg, builtin_scenarios()["off-nominal"], "sac", duration_s=2.0,
+                     latency_s=latency_s)
+    px, pt = r.column("pose_x"), r.column("pose_time")
+    assert np.array_equal(pt, r.t)
+    assert np.array_equal(px[ticks:], r.true[:len(r.t) - ticks, 0])
+    assert np.all(px[:ticks] == r.true[0, 0])
+
+
+def test_pose_offsets_and_impulses_land_where_asked(cfg):
+    """An offset goes into the one pose delivered at its tick; an impulse into the
+    plant's velocity after its tick, each axis its own, two on one tick adding up."""
+    clean = run_scenario(cfg, builtin_scenarios()["nominal"], "pd", duration_s=1.0)
+    r = run_scenario(cfg, builtin_scenarios()["nominal"], "pd", duration_s=1.0,
+                     pose_offsets=((0.5, 0.01, -0.02, 0.03),),
+                     impulses=((0.7, 0.1, 0.0, 0.0), (0.7, 0.0, -0.05, 0.2)))
+    k = int(round(0.5 / r.dt))
+    d = r.column("pose_x") - clean.column("pose_x")
+    assert d[k] == pytest.approx(0.01, abs=1e-12) and np.all(d[:k] == 0.0)
+    assert (r.column("pose_y") - clean.column("pose_y"))[k] == pytest.approx(-0.02, abs=1e-12)
+    dth = math.remainder(r.column("pose_theta")[k] - clean.column("pose_theta")[k], 2 * math.pi)
+    assert dth == pytest.approx(0.03, abs=1e-12)
+    j = int(round(0.7 / r.dt))
+    jump = r.true[j + 1, 3:6] - r.true[j, 3:6]      # vx, vy, omega across the kick
+    assert jump == pytest.approx([0.1, -0.05, 0.2], abs=2e-3)

@@ -38,6 +38,7 @@ def test_the_noise_of_a_moving_platform_is_found():
     assert est.step_s == pytest.approx(0.002, rel=1e-4)     # (float steps at 1.7e9 s)
     assert est.x_m == pytest.approx(2e-4, rel=0.03) and est.y_m == pytest.approx(2e-4, rel=0.03)
     assert est.theta_rad == pytest.approx(5e-4, rel=0.03)     # through +-pi: no 2 pi steps
+    assert est.theta_rms_rad == pytest.approx(5e-4, rel=0.03)  # (the RMS would see them)
     assert est.x_rms_m == pytest.approx(2e-4, rel=0.03)
 
 
@@ -124,3 +125,21 @@ def test_a_non_finite_pose_is_left_out():
     assert est.poses == 4997 and est.triples == 5000 - 2 - 9
     assert est.x_m == pytest.approx(2e-4, rel=0.05) and math.isfinite(est.x_rms_m)
     assert math.isfinite(est.theta_rms_rad)
+
+
+
+def test_a_sequence_gap_and_a_time_gap_each_break_the_triples():
+    """Consecutive sequence numbers and even steps are each required: a gap of
+    sequence numbers at even times, or a step of 3 ms between consecutive ones."""
+    fresh, seq, t, x, y, th = _stream(3000, 1e-4, 3e-4)
+    seq_gap = seq.copy()
+    seq_gap[1500:] += 4                       # 4 poses missing, times even
+    est = pose_noise(fresh, seq_gap, t, x, y, th)
+    assert est.triples == 3000 - 2 - 2
+    t_gap = t.copy()
+    t_gap[1500:] += 0.001                     # one step of 3 ms, sequence consecutive
+    est = pose_noise(fresh, seq, t_gap, x, y, th)
+    assert est.triples == 3000 - 2 - 2
+    t_near = t.copy()
+    t_near[1500:] += 0.00009                  # 4.5 % off: within the 5 % tolerance
+    assert pose_noise(fresh, seq, t_near, x, y, th).triples == 3000 - 2

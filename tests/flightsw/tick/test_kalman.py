@@ -201,7 +201,8 @@ def test_an_outlier_is_refused_counted_and_moves_no_state():
     assert nu == pytest.approx(0.03, abs=1e-6)
     after = st.state("x")
     assert after[:2] == before[:2]
-    assert after[2:] == tuple(INFLATE * c for c in before[2:])
+    assert INFLATE == 2.0
+    assert after[2:] == tuple(2.0 * c for c in before[2:])
     assert st.state("y") == y_before                # the axis that passed: untouched
     # a second in a row (at the same step from the state's time: 2 ms later)
     before = after
@@ -240,6 +241,27 @@ def test_a_real_step_is_followed_after_a_few_refusals():
     assert est[EST_LOST] == 0
 
 
+@pytest.mark.parametrize("axis", ["y", "theta"])
+def test_an_axis_refused_for_ever_loses_the_estimate(axis):
+    """KF-4 on y and theta: their own gates refuse, their own bounds lose it."""
+    st, pose, est = _model(gate_sigma=6.0, max_position_sd_m=0.001,
+                           max_attitude_sd_rad=0.002)
+    k0 = _settle(st, pose)
+    for j in range(1, 60):
+        k = k0 + j
+        off = 0.04 if j % 2 else -0.04
+        _put(pose, k + 1, k * DT, 1.0, 1.0 + (off if axis == "y" else 0.0),
+             0.5 + (off if axis == "theta" else 0.0))
+        st.update(k * DT)
+        if est[EST_LOST]:
+            break
+    assert est[EST_LOST] == 1.0 and est[EST_POSE_GATED] == j
+    var = est[EST_VAR_Y] if axis == "y" else est[EST_VAR_THETA]
+    assert var > (0.001 if axis == "y" else 0.002) ** 2
+    assert est[EST_VAR_X] < 1e-6                       # x: still known
+    assert st.state(axis)[2] <= INFLATE * (0.001 if axis == "y" else 0.002) ** 2
+
+
 def test_a_stream_refused_for_ever_loses_the_estimate():
     """KF-4: a pose refused again and again grows the covariance past its bound:
     est_lost (the monitor's SAFE, tests/flightsw/tick/test_safety.py)."""
@@ -268,16 +290,27 @@ def test_a_stream_refused_for_ever_loses_the_estimate():
 
 
 def test_a_dropout_is_bridged_and_its_variance_grows_as_the_model_says():
-    st, pose, est = _model(max_position_sd_m=0.001)
+    from flightsw.tick.kalman import EST_VAR_VY
+
+    st, pose, est = _model(max_position_sd_m=0.001, latency_s=0.004)
     k = _settle(st, pose, v=0.05)
     t_last = (k - 1) * DT
-    _, _, p00, p01, p11 = st.state("x")
+    axes = {a: st.state(a) for a in ("x", "y", "theta")}
     pose[0] = 0.0
     for h in (0.01, 0.1, 0.3):
         st.update(t_last + h)
-        assert est[EST_X] == pytest.approx(1.0 + 0.05 * (t_last + h), abs=1e-6)
-        want = p00 + 2 * h * p01 + h * h * p11 + QP * h ** 3 / 3
-        assert est[EST_VAR_X] == pytest.approx(want, rel=1e-12)
+        hh = h + 0.004                    # from the state's time: the capture's
+        # (the poses were taken as captured 4 ms before their stamps: the estimate is
+        # 4 ms ahead of them)
+        assert est[EST_X] == pytest.approx(1.0 + 0.05 * (t_last + h + 0.004), abs=1e-6)
+        for name, q, var, var_v in (("x", QP, EST_VAR_X, EST_VAR_VX),
+                                    ("y", QP, EST_VAR_Y, EST_VAR_VY),
+                                    ("theta", QA, EST_VAR_THETA, EST_VAR_OMEGA)):
+            _, _, p00, p01, p11 = axes[name]
+            want = p00 + 2 * hh * p01 + hh * hh * p11 + q * hh ** 3 / 3
+            assert est[var] == pytest.approx(want, rel=1e-12), name
+            assert est[var_v] == pytest.approx(p11 + q * hh, rel=1e-12), name
+        want = est[EST_VAR_X]
         assert est[EST_LOST] == (1.0 if want > 1e-6 else 0.0)
     assert est[EST_LOST] == 1.0                       # 0.3 s: past 1 mm
 
@@ -301,6 +334,19 @@ def test_an_anchor_restarts_the_position_and_holds_the_velocity():
     _put(pose, 1, 0.0, 1.0, 1.0, 0.0)
     st.update(0.0)
     assert st.state("x") == (1.0, 0.0, RP, 0.0, P0_VEL)
+
+
+def test_the_first_pose_is_applied_at_its_capture_time():
+    """With a latency the first pose's state is at stamp - latency_s, and the first
+    estimate already predicted to the stamp: its variance r + P0_VEL L^2 + q L^3/3."""
+    L = 0.02
+    st, pose, est = _model(latency_s=L)
+    _put(pose, 1, 50.0, 1.0, 1.0, 0.0)
+    st.update(0.0)
+    assert st._tm == pytest.approx(50.0 - L, abs=1e-12)
+    assert est[EST_VAR_X] == pytest.approx(RP + P0_VEL * L * L + QP * L ** 3 / 3, rel=1e-12)
+    assert est[EST_VAR_THETA] == pytest.approx(RA + P0_VEL * L * L + QA * L ** 3 / 3,
+                                               rel=1e-12)
 
 
 def test_the_kind_picks_the_stage_and_bad_kinds_are_named():
@@ -365,32 +411,44 @@ def test_the_stage_tracks_constant_velocity_with_the_shipped_defaults():
     assert est[EST_X] == pytest.approx(1.0 + 0.1 * k * DT, abs=1e-9)    # predicted on
 
 
+@pytest.mark.parametrize("axis", [0, 1, 2])
 @pytest.mark.parametrize("rate_hz, speed", [(500.0, 0.1), (100.0, 0.5), (100.0, 1.0)])
-def test_a_bump_is_taken_again_within_two_poses(rate_hz, speed):
-    """KF-4, the shipped defaults: bumped from rest to ``speed`` along x, with a
-    ``rate_hz`` mocap. The gate opens to each refused innovation, so no more than two
-    poses in a row are refused (a 100 Hz mocap refusing ten in a row had ended the
-    run on a pose timeout), and the motion is followed."""
+def test_a_bump_is_taken_again_within_two_poses(rate_hz, speed, axis):
+    """KF-4, the shipped defaults: bumped from rest to ``speed`` (m/s; rad/s) along
+    x, y or theta, with a ``rate_hz`` mocap. The gate opens to each refused
+    innovation, so no more than two poses in a row are refused (a 100 Hz mocap
+    refusing ten in a row had ended the run on a pose timeout), and the motion is
+    followed; the other axes' filters are not disturbed."""
     st, pose, est = _stage()
     h = 1.0 / rate_hz
+    rest = (1.0, 1.0, 0.5)
     n = 0
     for k in range(int(2.0 * rate_hz)):                   # 2 s at rest
         n += 1
-        _put(pose, n, k * h, 1.0, 1.0, 0.5)
+        _put(pose, n, k * h, *rest)
         st.update(k * h)
+    others = [st.state(a) for a in ("x", "y", "theta")]
     k0, run, longest = k, 0, 0
     for j in range(1, int(1.0 * rate_hz)):                # then 1 s at speed
         k = k0 + j
         n += 1
         before = est[EST_POSE_GATED]
-        _put(pose, n, k * h, 1.0 + speed * j * h, 1.0, 0.5)
+        z = list(rest)
+        z[axis] = rest[axis] + speed * j * h
+        _put(pose, n, k * h, *z)
         st.update(k * h)
         run = run + 1 if est[EST_POSE_GATED] > before else 0
         longest = max(longest, run)
-    assert 1 <= est[EST_POSE_GATED] and longest <= 2
-    assert est[EST_X] == pytest.approx(1.0 + speed * j * h, abs=2e-4)
-    assert est[EST_VX] == pytest.approx(speed, rel=0.01)
+    # (0.1 rad/s is inside theta's gate at 500 Hz: followed without a refusal)
+    assert longest <= 2 and (est[EST_POSE_GATED] >= 1 or (axis == 2 and speed <= 0.1))
+    pos, vel = ((EST_X, EST_VX), (EST_Y, EST_VY), (EST_THETA, EST_OMEGA))[axis]
+    assert est[pos] == pytest.approx(rest[axis] + speed * j * h, abs=2e-4)
+    assert est[vel] == pytest.approx(speed, rel=0.01)
     assert est[EST_LOST] == 0
+    for a, name in enumerate(("x", "y", "theta")):
+        if a != axis:                                      # at rest, as before
+            assert st.state(name)[0] == pytest.approx(others[a][0], abs=1e-5)
+            assert abs(st.state(name)[1]) < 1e-4
 
 
 @pytest.mark.parametrize("offset_m", [0.01, 0.04])
@@ -419,3 +477,21 @@ def test_a_bad_first_pose_gives_no_velocity_kick(offset_m):
     dest = array.array("d", bytes(8 * len(GROUPS["est"])))
     diff = peak_of(Estimator(cfg.estimator, dpose, dest, cfg.pose_limits), dpose, dest)
     assert peak < 0.5 * diff, (peak, diff)
+
+
+
+@pytest.mark.parametrize("axis, offset", [("y", 0.03), ("theta", 0.02)])
+def test_a_y_or_theta_outlier_is_refused_by_its_own_gate(axis, offset):
+    st, pose, est = _model(gate_sigma=6.0)
+    k = _settle(st, pose)
+    before = {a: st.state(a) for a in ("x", "y", "theta")}
+    _put(pose, k + 1, k * DT, 1.0, 1.0 + (offset if axis == "y" else 0.0),
+         0.5 + (offset if axis == "theta" else 0.0))
+    st.update(k * DT)
+    assert est[EST_POSE_GATED] == 1 and est[EST_POSE_ACCEPTED] == k
+    for a in ("x", "y", "theta"):
+        got = st.state(a)
+        if a == axis:
+            assert got[:2] == before[a][:2] and got[2:] == tuple(2.0 * c for c in before[a][2:])
+        else:
+            assert got == before[a]

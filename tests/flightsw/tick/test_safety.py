@@ -96,6 +96,7 @@ def test_a_lost_estimate_ends_the_run_in_the_same_tick(cfg):
     while r.m.state == State.RUNNING:
         t = r.tick(pose=False)
     assert r.m.faults == Fault.ESTIMATOR and Fault.names(r.m.faults) == ["estimator"]
+    assert int(Fault.ESTIMATOR) == 1024 == r.p.values[r.i["faults"]]   # docs/interfaces.md
     assert np.all(r.valves() == 0.0)
     h = t - t_last
     var = p00 + 2 * h * p01 + h * h * p11 + q * h ** 3 / 3
