@@ -384,6 +384,11 @@ class Flight:
         return out
 
 
+# The share of the poses refused by the Kalman filter's gate past which the summary
+# warns that the configured pose noise is too low.
+GATED_WARN_FRACTION = 0.01
+
+
 def format_summary(s: dict) -> str:
     faults = ", ".join(s["faults"]) or "none"
     lines = [
@@ -405,6 +410,15 @@ def format_summary(s: dict) -> str:
     if e:
         lines.append(f"  estimator ({e['kind']}): {e['accepted']} taken, {e['invalid']} "
                      f"implausible, {e['repeated']} repeated, {e['gated']} refused by the gate")
+        judged = e["accepted"] + e["gated"]
+        if judged and e["gated"] > GATED_WARN_FRACTION * judged:
+            # a 6-sigma gate refuses 2e-9 of good poses: this many means the mocap is
+            # noisier than estimator.position_noise_m says, and the filter then lets
+            # its noise through (README, Estimator)
+            lines.append(f"  warning: the gate refused {100.0 * e['gated'] / judged:.1f} % of "
+                         f"the poses: the motion capture looks noisier than "
+                         f"estimator.position_noise_m / attitude_noise_rad; measure it with "
+                         f"flightsw log noise {s['log'] or 'LOG'}")
     if s["steady_max_mm"] is not None:
         lines.append(f"  tracking error (from {STEADY_START_S:g} s): max "
                      f"{mm_text(s['steady_max_mm'])}, RMS {mm_text(s['steady_rms_mm'])}")

@@ -139,3 +139,22 @@ def test_from_30_s_on_the_steady_figures_are_shown(cfg):
     assert (f"  tracking error (from 30 s): max {s['steady_max_mm']:.2f} mm, "
             f"RMS {s['steady_rms_mm']:.2f} mm") in lines
     assert not any("n/a" in x for x in lines)
+
+
+def test_the_estimators_counts_and_a_gate_that_refuses_too_much(cfg):
+    """The summary's estimator counts (a real short flight: every pose taken), and the
+    warning when the gate refuses more than 1 % of the poses (a mocap noisier than
+    configured)."""
+    _, _, s = fly(cfg, 0.5)
+    e = s["estimator"]
+    assert e["kind"] == "kalman" and e["accepted"] > 200 and e["gated"] == e["invalid"] == 0
+    line = [x for x in format_summary(s).splitlines() if x.startswith("  estimator (")]
+    assert line == [f"  estimator (kalman): {e['accepted']} taken, 0 implausible, 0 repeated, "
+                    f"0 refused by the gate"]
+    assert "warning: the gate" not in format_summary(s)
+    noisy = {**s, "estimator": {**e, "accepted": 990, "gated": 11}, "log": "/x/run.fswlog"}
+    assert ("  warning: the gate refused 1.1 % of the poses: the motion capture looks noisier "
+            "than estimator.position_noise_m / attitude_noise_rad; measure it with flightsw log "
+            "noise /x/run.fswlog") in format_summary(noisy).splitlines()
+    fine = {**s, "estimator": {**e, "accepted": 990, "gated": 9}}
+    assert "warning: the gate" not in format_summary(fine)
