@@ -102,8 +102,8 @@ def riccati_steady_state(q: float, r: float, dt: float, iterations: int = 100000
                          tol: float = 1e-20) -> tuple[float, float, float]:
     """The steady-state posterior covariance (P00, P01, P11) of one axis's model with
     a measurement every ``dt`` s, by iterating the discrete Riccati recursion to its
-    fixed point (off the hot path: tuning, the README's table of what a choice of q
-    and r gives). Raises ArithmeticError if it does not converge."""
+    fixed point (off the hot path: tests, and tuning: what a choice of q and r gives
+    in steady state). Raises ArithmeticError if it does not converge."""
     p00, p01, p11 = r, 0.0, 1.0
     dt2 = dt * dt
     for _ in range(iterations):
