@@ -65,7 +65,8 @@ def _parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="one scenario with one controller")
     r.add_argument("--scenario", required=True,
-                   help="nominal, unknown-mass, perturbation, off-nominal, or FILE[:NAME]")
+                   help="nominal, unknown-mass, perturbation, off-nominal, fan, "
+                        "fan-unknown-mass, or FILE[:NAME]")
     r.add_argument("--controller", choices=("pd", "sac"), help="default: control.position")
     r.add_argument("--config", type=Path, help="flight configuration (default: shipped Table 4.1)")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -96,7 +97,8 @@ def _parser() -> argparse.ArgumentParser:
 
     def wire_options(q, bench: bool):
         q.add_argument("--scenario", default="nominal" if not bench else None, required=bench,
-                       help="nominal, unknown-mass, perturbation, off-nominal, or FILE[:NAME]")
+                       help="nominal, unknown-mass, perturbation, off-nominal, fan, "
+                            "fan-unknown-mass, or FILE[:NAME]")
         q.add_argument("--config", type=Path, help="the flight configuration (default: shipped)")
         q.add_argument("--transport", choices=("serial", "udp"), default="udp",
                        help="how the valve frames come (default udp)")
@@ -573,8 +575,10 @@ def cmd_bench(args) -> int:
 
 
 def cmd_scenarios(args) -> int:
-    for name, s in builtin_scenarios().items():
-        print(f"{name:<14}{s.description}")
+    shipped = builtin_scenarios()
+    width = max(len(n) for n in shipped) + 2
+    for name, s in shipped.items():
+        print(f"{name:<{width}}{s.description}")
     return 0
 
 

@@ -44,6 +44,7 @@ from flightsw.tick import LockstepPoses
 from flightsw.host import gc_paused
 
 from hil.model.metrics import TrackingMetrics, tracking_error, tracking_metrics
+from hil.model.fan import Fan
 from hil.model.plant import Perturbation, Plant
 from hil.model.scenario import PoseNoise, Scenario
 from hil.model.valves import IdealValves
@@ -108,9 +109,15 @@ def make_plant(cfg: FlightConfig, scenario: Scenario, valves, substeps: int = 1)
         p = scenario.perturbation
         pert = Perturbation(p.amplitude_n, p.bias_n, p.period_s, p.direction_deg,
                             p.phase_deg, p.start_s)
+    fan = None
+    if scenario.fan is not None:
+        # C and D are counted from the chaser's start bearing about the circle's centre
+        (cx, cy), (x0, y0) = cfg.guidance.center_m, scenario.initial_position_m
+        fan = Fan(scenario.fan, cfg.guidance.center_m,
+                  math.degrees(math.atan2(y0 - cy, x0 - cx)))
     plant = Plant(scenario.mass(cfg), scenario.inertia(cfg), scenario.slope(cfg),
                   [n.direction for n in noz], [n.position_m for n in noz], valves,
-                  pert, substeps)
+                  pert, substeps, external=fan)
     vx, vy = scenario.initial_velocity_mps
     plant.set_state(*scenario.initial_position_m, scenario.initial_attitude_rad, vx, vy,
                     math.radians(scenario.initial_rate_dps))

@@ -7,7 +7,10 @@ rate omega rad/s. Forces:
   model gives, rotated from body to table frame with the true attitude;
 - the table slope, a constant acceleration (m/s^2);
 - a perturbation force (N) in a fixed table-frame direction, eq. (4.3):
-  ``P(t) = bias + amplitude sin(2 pi t / period + phase)``.
+  ``P(t) = bias + amplitude sin(2 pi t / period + phase)``;
+- an external force that depends on the state: chapter 5's fan
+  (:class:`hil.model.fan.Fan`, ``force(t, h, x, y, theta)`` -> (fx, fy) N, asked
+  every sub-step).
 
 Integration is explicit Euler at the tick (0.002 s), as in the thesis' simulations,
 optionally split into ``substeps`` equal sub-steps; the valve model is asked for the
@@ -67,11 +70,12 @@ class Plant:
             [t, t + h] in N)
         perturbation: a :class:`Perturbation` or None
         substeps: Euler sub-steps per tick
+        external: a state-dependent force (chapter 5's fan) or None
     """
 
     def __init__(self, mass_kg: float, inertia_kgm2: float, slope_mps2, directions,
                  positions, valves, perturbation: Perturbation | None = None,
-                 substeps: int = 1):
+                 substeps: int = 1, external=None):
         if substeps < 1:
             raise ValueError(f"Plant: substeps: expected an integer >= 1, got {substeps!r}")
         d = np.asarray(directions, dtype=float)
@@ -87,6 +91,7 @@ class Plant:
         self._ax, self._ay = (float(v) for v in slope_mps2)
         self.valves = valves
         self.perturbation = perturbation
+        self.external = external
         self.substeps = substeps
         self._thrust = [0.0] * self.n
         self.state = array.array("d", bytes(48))
@@ -118,6 +123,7 @@ class Plant:
         f = self._thrust
         thrust = self.valves.thrust
         pert = self.perturbation
+        ext = self.external
         inv_m = self._inv_m
         inv_j = self._inv_j
         h = dt / self.substeps
@@ -143,6 +149,10 @@ class Plant:
                 p = pert.magnitude(ts)
                 fx += p * pert.ux
                 fy += p * pert.uy
+            if ext is not None:
+                efx, efy = ext.force(ts, h, x, y, th)
+                fx += efx
+                fy += efy
             ax = fx * inv_m + self._ax
             ay = fy * inv_m + self._ay
             # Explicit Euler: positions move with the velocities at the step's start.

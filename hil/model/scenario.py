@@ -25,6 +25,8 @@ from pathlib import Path
 from flightsw.config import FlightConfig
 from flightsw.schema import ConfigError, build, integer, number, section, text, vector
 
+from hil.model.fan import FanSpec
+
 __all__ = ["Scenario", "PerturbationSpec", "PoseNoise", "builtin_scenarios", "load_scenarios",
            "get_scenario", "SCENARIO_NAMES"]
 
@@ -68,6 +70,9 @@ class Scenario:
     initial_velocity_mps: tuple[float, float] = vector(2, "m/s", default=(0.0, 0.0))
     initial_rate_dps: float = number("deg/s", default=0.0)
     perturbation: PerturbationSpec | None = section(default=None)
+    # chapter 5's fan (hil.model.fan): a [fan] table, its keys defaulting to the
+    # thesis' set-up and this project's calibration
+    fan: FanSpec | None = section(default=None)
     pose_noise: PoseNoise | None = section(default=None)
 
     # Resolved against a flight configuration.
@@ -159,7 +164,7 @@ def _builtin() -> tuple[dict[str, Scenario], dict[str, dict]]:
 
 
 def builtin_scenarios() -> dict[str, Scenario]:
-    """The four scenarios of chapter 4, by name."""
+    """The shipped scenarios by name: chapter 4's four, then chapter 5's fan ones."""
     return dict(_builtin()[0])
 
 

@@ -19,12 +19,12 @@ from hil.lockstep.runner import make_plant
 from hil.model.scenario import (SCENARIO_NAMES, PerturbationSpec, PoseNoise, Scenario,
                           builtin_scenarios, get_scenario, load_scenarios)
 
-NAMES = ["nominal", "unknown-mass", "perturbation", "off-nominal"]
-SHIPPED = "nominal, unknown-mass, perturbation, off-nominal"
+NAMES = ["nominal", "unknown-mass", "perturbation", "off-nominal", "fan", "fan-unknown-mass"]
+SHIPPED = "nominal, unknown-mass, perturbation, off-nominal, fan, fan-unknown-mass"
 SCENARIO_KEYS = ("name, description, base, duration_s, mass_kg, inertia_zz_kgm2, "
                  "slope_acceleration_mps2, thrust_scale, initial_position_m, "
                  "initial_attitude_deg, initial_velocity_mps, initial_rate_dps, "
-                 "perturbation, pose_noise")
+                 "perturbation, fan, pose_noise")
 
 
 def write(tmp_path: Path, name: str, text: str) -> Path:
@@ -45,7 +45,7 @@ def load_error(tmp_path: Path, name: str, text: str) -> str:
 
 def test_shipped_scenario_names():
     assert list(builtin_scenarios()) == NAMES
-    assert list(SCENARIO_NAMES) == NAMES
+    assert list(SCENARIO_NAMES) == NAMES[:4]          # chapter 4's: hil thesis flies them
     assert all(s.name == n for n, s in builtin_scenarios().items())
 
 
@@ -391,7 +391,7 @@ def test_scenario_file_invalid_toml(tmp_path):
 # The hil command line.
 
 
-def test_hil_scenarios_lists_the_four(capsys):
+def test_hil_scenarios_lists_them_all(capsys):
     assert hil_main(["scenarios"]) == 0
     out, err = capsys.readouterr()
     assert err == ""
