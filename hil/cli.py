@@ -15,6 +15,9 @@
     hil bench-ground [--wheel WHEEL] [--deploys N] [--rates 50,500] [--duration S]
                      [--keep DIR] [--json]
     hil bench relay [--duration S] [--rate HZ] [--keep DIR] [--json]
+    hil campaign --scenario NAME|FILE[:NAME] [--controller pd|sac|both] [--trials N]
+                 [--seed S] [--jobs N] [--duration S] [--noise-m SIGMA] [--noise-rad SIGMA]
+                 [--scatter-m SIGMA] [--scatter-deg SIGMA] [--out DIR] [--mat] [--json]
     hil scenarios
 
 Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr),
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -62,6 +66,32 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--format", action="append", metavar="png|pdf|svg",
                    help="figure format: repeatable or a comma list (default png)")
     t.add_argument("--config", type=Path, help="flight configuration (default: shipped Table 4.1)")
+
+    cp = sub.add_parser("campaign", help="N trials of a scenario (chapter 5): mean and "
+                        "+-3 sigma of the tracking error, seeded trial by trial")
+    cp.add_argument("--scenario", required=True,
+                    help="nominal, unknown-mass, perturbation, off-nominal, fan, "
+                         "fan-unknown-mass, or FILE[:NAME]")
+    cp.add_argument("--controller", choices=("pd", "sac", "both"), default="both")
+    cp.add_argument("--trials", type=int, default=5, help="trials per controller (default 5)")
+    cp.add_argument("--seed", type=int, default=0,
+                    help="trial i flies seed SEED + i (default 0)")
+    cp.add_argument("--config", type=Path, help="flight configuration (default: shipped)")
+    cp.add_argument("--jobs", type=int, default=None, help="parallel trials (default: CPU count)")
+    cp.add_argument("--duration", type=float, metavar="S", help="seconds (default: the scenario's)")
+    cp.add_argument("--noise-m", type=float, default=2e-4, metavar="SIGMA",
+                    help="pose noise per trial, m (default 0.0002)")
+    cp.add_argument("--noise-rad", type=float, default=5e-4, metavar="SIGMA",
+                    help="attitude noise per trial, rad (default 0.0005)")
+    cp.add_argument("--scatter-m", type=float, default=0.005, metavar="SIGMA",
+                    help="initial position scatter per axis, m (default 0.005)")
+    cp.add_argument("--scatter-deg", type=float, default=1.0, metavar="SIGMA",
+                    help="initial attitude scatter, deg (default 1)")
+    cp.add_argument("--out", type=Path, default=Path("hil-results/campaign"),
+                    help="output folder (default: hil-results/campaign)")
+    cp.add_argument("--mat", action="store_true",
+                    help="also write campaign.mat (needs pip install 'flightsw[export]')")
+    cp.add_argument("--json", action="store_true", help="print summary.json")
 
     r = sub.add_parser("run", help="one scenario with one controller")
     r.add_argument("--scenario", required=True,
@@ -258,6 +288,46 @@ def cmd_thesis(args) -> int:
     else:
         print(format_table(out.rows))
         print(f"\n8 runs in {out.wall_s:.1f} s; results in {out.out_dir}/")
+    return 0
+
+
+def cmd_campaign(args) -> int:
+    from hil.study.campaign import CampaignSpec, run_campaign, write_outputs
+
+    if args.trials is None or args.trials < 1:
+        raise ConfigError(f"--trials: expected an integer >= 1, got {args.trials!r}")
+    for name in ("noise_m", "noise_rad", "scatter_m", "scatter_deg"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"--{name.replace('_', '-')}: expected a number >= 0, got {v!r}")
+    _positive("duration", args.duration)
+    _positive("jobs", args.jobs)
+    if args.mat:
+        _need_mat(args.out)
+    cfg = load_config(args.config)
+    scen = get_scenario(args.scenario)
+    spec = CampaignSpec(noise_m=args.noise_m, noise_rad=args.noise_rad,
+                        scatter_m=args.scatter_m, scatter_deg=args.scatter_deg,
+                        duration_s=args.duration)
+    ctls = ("pd", "sac") if args.controller == "both" else (args.controller,)
+    camp = run_campaign(cfg, scen, ctls, trials=args.trials, seed=args.seed, spec=spec,
+                        jobs=args.jobs,
+                        progress=lambda line: print(line, file=sys.stderr, flush=True))
+    write_outputs(camp, args.out, mat=args.mat)
+    summ = camp.summary()
+    if args.json:
+        print(json.dumps(summ, indent=2))
+        return 0
+    print(f"{scen.name}: {args.trials} trials per controller, seeds {args.seed}.."
+          f"{args.seed + args.trials - 1}, {camp.wall_s:.1f} s on {camp.jobs} processes")
+    print(f"{'controller':<11}{'max of mean':>13}{'max of mean+3sd':>17}{'largest 3sd':>13}"
+          "   (steady state, mm)")
+    for name, c in summ["controllers"].items():
+        cell = lambda v: f"{v:.2f}" if v is not None else "n/a"
+        print(f"{name.upper():<11}{cell(c['steady_max_of_mean_mm']):>13}"
+              f"{cell(c['steady_max_of_mean_plus_3sd_mm']):>17}"
+              f"{cell(c['steady_max_3sd_mm']):>13}")
+    print(f"results in {args.out}/")
     return 0
 
 
@@ -590,6 +660,7 @@ def main(argv: list[str] | None = None) -> int:
         return usage_error(exc, argv)
     try:
         return {"thesis": cmd_thesis, "run": cmd_run, "scenarios": cmd_scenarios,
+                "campaign": cmd_campaign,
                 "bench-run": cmd_bench_run, "serve": cmd_serve,
                 "bench-ground": cmd_bench_ground, "bench": cmd_bench}[args.command](args)
     except ConfigError as exc:

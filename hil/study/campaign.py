@@ -1,0 +1,266 @@
+"""N-trial campaigns: chapter 5's statistics (thesis eqs. 5.1 and 5.2).
+
+A campaign flies one scenario N times for one or both controllers. Each trial draws,
+from its own seed, what varies between real experiments: the fan's operator and gusts
+(hil.model.fan, when the scenario has a fan), the pose noise and a small scatter of
+the initial pose. Trial i of a campaign seeded S has the seed S + i, and PD and SAC
+fly the same trial seeds: a paired comparison, and any trial re-run alone with its
+seed (:func:`run_trial`) gives its series to the bit.
+
+Statistics over the trials, at every sampled time (every ``every``-th tick): the mean
+(eq. 5.1) and the sample standard deviation with N - 1 (eq. 5.2) of the tracking error,
+of the position relative to the target, and of SAC's K_e entries; the bands are mean
++- 3 sigma. The figures of merit per controller: the steady-state (t >= 30 s) maximum
+of the mean, of mean + 3 sigma, and the largest 3 sigma width.
+
+Trials are independent: they go to a process pool (``jobs``; 1 runs them here). The
+parent holds only the decimated series.
+
+Requirements (tests/hil/test_campaign.py): CAMP-1 the statistics are numpy's (mean,
+std with ddof = 1) on the same trials; CAMP-2 a trial re-run alone with its seed
+reproduces its series exactly; CAMP-3 the outputs (JSON, CSV, .mat) hold the same
+numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from flightsw.config import FlightConfig
+
+from hil.lockstep.runner import run_scenario
+from hil.model.metrics import STEADY_START_S
+from hil.model.scenario import PoseNoise, Scenario
+
+__all__ = ["TrialDraws", "CampaignSpec", "Trial", "ControllerStats", "Campaign",
+           "trial_draws", "run_trial", "run_campaign", "trial_seed", "KE_FIELDS",
+           "SERIES"]
+
+KE_FIELDS = ("sac_ke_xx", "sac_ke_xy", "sac_ke_yx", "sac_ke_yy")
+# the sampled series of a trial, in this order
+SERIES = ("err_mm", "rel_x_m", "rel_y_m") + KE_FIELDS
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    """What every trial of a campaign shares: pose noise (m, rad, one standard
+    deviation), initial-pose scatter (m per axis, deg), the run's length (None: the
+    scenario's) and the sampling of the series (every ``every``-th tick)."""
+
+    noise_m: float = 2e-4
+    noise_rad: float = 5e-4
+    scatter_m: float = 0.005
+    scatter_deg: float = 1.0
+    duration_s: float | None = None
+    every: int = 25
+
+
+@dataclass(frozen=True)
+class TrialDraws:
+    """What one trial drew from its seed: the scenario as flown (initial pose
+    scattered, the fan's own seed) and its pose noise."""
+
+    seed: int
+    scenario: Scenario
+    pose_noise: PoseNoise | None
+
+
+def trial_seed(campaign_seed: int, i: int) -> int:
+    """Trial ``i`` (from 0) of a campaign seeded ``campaign_seed``."""
+    return int(campaign_seed) + int(i)
+
+
+def trial_draws(scenario: Scenario, seed: int, spec: CampaignSpec) -> TrialDraws:
+    """The trial of ``seed``: three independent streams (fan, pose noise, initial
+    scatter) spawned from it, so that changing one spread leaves the others' draws."""
+    fan_s, noise_s, scatter_s = (int(c.generate_state(1)[0])
+                                 for c in np.random.SeedSequence(seed).spawn(3))
+    rng = np.random.default_rng(scatter_s)
+    dx, dy = rng.normal(0.0, spec.scatter_m, 2) if spec.scatter_m > 0 else (0.0, 0.0)
+    dth = rng.normal(0.0, spec.scatter_deg) if spec.scatter_deg > 0 else 0.0
+    x0, y0 = scenario.initial_position_m
+    flown = dataclasses.replace(
+        scenario, initial_position_m=(x0 + float(dx), y0 + float(dy)),
+        initial_attitude_deg=scenario.initial_attitude_deg + float(dth),
+        fan=dataclasses.replace(scenario.fan, seed=fan_s) if scenario.fan else None,
+        pose_noise=None)
+    noise = (PoseNoise(position_m=(spec.noise_m, spec.noise_m), attitude_rad=spec.noise_rad,
+                       seed=noise_s) if spec.noise_m > 0 or spec.noise_rad > 0 else None)
+    return TrialDraws(seed, flown, noise)
+
+
+@dataclass
+class Trial:
+    """One trial's decimated series: ``t`` (T,) s, ``series`` (len(SERIES), T) in the
+    order of :data:`SERIES`, and its metrics (mm)."""
+
+    seed: int
+    controller: str
+    t: np.ndarray
+    series: np.ndarray
+    steady_max_mm: float | None
+    steady_rms_mm: float | None
+    transient_max_mm: float | None
+    faults: list
+    wall_s: float
+
+
+def run_trial(cfg: FlightConfig, scenario: Scenario, controller: str, seed: int,
+              spec: CampaignSpec = CampaignSpec()) -> Trial:
+    """Fly the trial of ``seed`` (module docstring); its series every ``spec.every``-th
+    tick."""
+    d = trial_draws(scenario, seed, spec)
+    r = run_scenario(cfg, d.scenario, controller, duration_s=spec.duration_s,
+                     pose_noise=d.pose_noise)
+    k = slice(None, None, spec.every)
+    cx, cy = cfg.guidance.center_m
+    rows = [r.error_m[k] * 1e3, r.true[k, 0] - cx, r.true[k, 1] - cy]
+    rows += [r.column(f)[k] for f in KE_FIELDS]
+    m = r.metrics
+    return Trial(seed, controller, r.t[k].copy(), np.vstack(rows), m.steady.max_mm,
+                 m.steady.rms_mm, m.transient.max_mm, list(r.info["faults"]), r.wall_s)
+
+
+@dataclass
+class ControllerStats:
+    """Over the trials of one controller: ``mean`` and ``sd`` (ddof = 1), each
+    (len(SERIES), T); the figures of merit (mm, steady state t >= 30 s)."""
+
+    controller: str
+    seeds: list[int]
+    mean: np.ndarray
+    sd: np.ndarray
+    steady_max_of_mean_mm: float
+    steady_max_of_upper_mm: float
+    steady_max_3sd_mm: float
+    trials: list[Trial]
+
+    @classmethod
+    def of(cls, controller: str, trials: list[Trial]) -> "ControllerStats":
+        stack = np.stack([tr.series for tr in trials])        # (N, S, T)
+        mean = stack.mean(axis=0)
+        sd = stack.std(axis=0, ddof=1) if len(trials) > 1 else np.zeros_like(mean)
+        t = trials[0].t
+        steady = t >= STEADY_START_S - 1e-9
+        err, err_sd = mean[0], sd[0]
+        if steady.any():
+            a = float(err[steady].max())
+            b = float((err + 3.0 * err_sd)[steady].max())
+            c = float((3.0 * err_sd)[steady].max())
+        else:
+            a = b = c = math.nan
+        return cls(controller, [tr.seed for tr in trials], mean, sd, a, b, c, trials)
+
+
+@dataclass
+class Campaign:
+    scenario: str
+    seed: int
+    spec: CampaignSpec
+    t: np.ndarray
+    stats: dict[str, ControllerStats]
+    wall_s: float
+    jobs: int
+
+    def summary(self) -> dict:
+        """The campaign as one JSON-able object (summary.json)."""
+        out = {"scenario": self.scenario, "seed": self.seed, "trials": len(
+            next(iter(self.stats.values())).trials), "spec": dataclasses.asdict(self.spec),
+            "wall_s": round(self.wall_s, 3), "jobs": self.jobs, "controllers": {}}
+        for name, st in self.stats.items():
+            out["controllers"][name] = {
+                "steady_max_of_mean_mm": _r(st.steady_max_of_mean_mm),
+                "steady_max_of_mean_plus_3sd_mm": _r(st.steady_max_of_upper_mm),
+                "steady_max_3sd_mm": _r(st.steady_max_3sd_mm),
+                "trials": [{"seed": tr.seed, "steady_max_mm": _r(tr.steady_max_mm),
+                            "steady_rms_mm": _r(tr.steady_rms_mm),
+                            "transient_max_mm": _r(tr.transient_max_mm),
+                            "faults": tr.faults} for tr in st.trials]}
+        return out
+
+
+def _r(x):
+    return None if x is None or not math.isfinite(x) else round(float(x), 4)
+
+
+def run_campaign(cfg: FlightConfig, scenario: Scenario, controllers=("pd", "sac"), *,
+                 trials: int = 5, seed: int = 0, spec: CampaignSpec = CampaignSpec(),
+                 jobs: int | None = None,
+                 progress: Callable[[str], None] | None = None) -> Campaign:
+    """``trials`` trials of ``scenario`` for each of ``controllers``, seeds
+    ``seed`` .. ``seed + trials - 1``, on ``jobs`` processes (default: the CPU count;
+    1: here). ``progress(line)``: one line per trial done."""
+    if trials < 1:
+        raise ValueError(f"run_campaign: trials: expected an integer >= 1, got {trials!r}")
+    t0 = time.perf_counter()
+    keys = [(c, trial_seed(seed, i)) for c in controllers for i in range(trials)]
+    jobs = max(1, min(jobs or os.cpu_count() or 1, len(keys)))
+    done: dict[tuple[str, int], Trial] = {}
+    say = progress or (lambda line: None)
+
+    def got(key, tr):
+        done[key] = tr
+        steady = "n/a" if tr.steady_max_mm is None else f"{tr.steady_max_mm:.2f} mm"
+        say(f"[{len(done)}/{len(keys)}] {scenario.name} {key[0]} seed {key[1]}: "
+            f"steady max {steady} ({tr.wall_s:.1f} s)")
+
+    if jobs == 1:
+        for key in keys:
+            got(key, run_trial(cfg, scenario, key[0], key[1], spec))
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futs = {pool.submit(run_trial, cfg, scenario, c, s, spec): (c, s) for c, s in keys}
+            for f in as_completed(futs):
+                got(futs[f], f.result())
+    stats = {c: ControllerStats.of(c, [done[(c, trial_seed(seed, i))] for i in range(trials)])
+             for c in controllers}
+    t = done[keys[0]].t
+    return Campaign(scenario.name, seed, spec, t, stats, time.perf_counter() - t0, jobs)
+
+
+def write_outputs(camp: Campaign, out_dir: Path, mat: bool = False) -> list[Path]:
+    """summary.json; per controller ``<c>-stats.csv`` (t, then the mean, sd and the
+    +-3 sigma band of each series) and ``<c>-trials.csv`` (one row per trial and
+    time); with ``mat``, campaign.mat (scipy: the export extra)."""
+    from hil.study.results import write_json
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = [write_json(camp.summary(), out_dir / "summary.json")]
+    for name, st in camp.stats.items():
+        cols = ["t_s"]
+        data = [camp.t]
+        for i, s in enumerate(SERIES):
+            cols += [f"{s}_mean", f"{s}_sd", f"{s}_lo3", f"{s}_hi3"]
+            data += [st.mean[i], st.sd[i], st.mean[i] - 3 * st.sd[i], st.mean[i] + 3 * st.sd[i]]
+        path = out_dir / f"{name}-stats.csv"
+        np.savetxt(path, np.column_stack(data), delimiter=",", fmt="%.17g",
+                   header=",".join(cols), comments="")
+        files.append(path)
+        rows = [np.column_stack([np.full(camp.t.size, tr.seed, float), camp.t, tr.series.T])
+                for tr in st.trials]
+        path = out_dir / f"{name}-trials.csv"
+        np.savetxt(path, np.vstack(rows), delimiter=",", fmt="%.17g",
+                   header=",".join(("seed", "t_s") + SERIES), comments="")
+        files.append(path)
+    if mat:
+        from scipy.io import savemat
+
+        d = {"t_s": camp.t, "series": np.array(SERIES, dtype=object)}
+        for name, st in camp.stats.items():
+            d[f"{name}_mean"] = st.mean
+            d[f"{name}_sd"] = st.sd
+            d[f"{name}_seeds"] = np.asarray(st.seeds, float)
+            d[f"{name}_trials"] = np.stack([tr.series for tr in st.trials])
+        path = out_dir / "campaign.mat"
+        savemat(path, d, do_compression=True)
+        files.append(path)
+    return files

@@ -1,0 +1,117 @@
+"""CAMP-1..3: N-trial campaigns (hil.study.campaign): numpy's statistics, trials
+reproduced alone by their seeds, outputs holding the same numbers."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from flightsw.config import default_config
+from hil.cli import main as hil_main
+from hil.study.campaign import (SERIES, CampaignSpec, run_campaign, run_trial, trial_draws,
+                                write_outputs)
+from hil.model.scenario import builtin_scenarios
+
+SPEC = CampaignSpec(duration_s=40.0)
+
+
+@pytest.fixture(scope="module")
+def campaign():
+    """3 trials of 40 s of the fan scenario, PD and SAC, on two processes."""
+    return run_campaign(default_config(), builtin_scenarios()["fan"], ("pd", "sac"), trials=3,
+                        seed=11, spec=SPEC, jobs=2)
+
+
+def test_the_statistics_are_numpys(campaign):
+    """CAMP-1: mean and sample standard deviation (ddof = 1) at every sampled time, and
+    the figures of merit from them."""
+    for name, st in campaign.stats.items():
+        stack = np.stack([tr.series for tr in st.trials])
+        assert stack.shape == (3, len(SERIES), campaign.t.size)
+        assert np.array_equal(st.mean, np.mean(stack, axis=0))
+        assert np.array_equal(st.sd, np.std(stack, axis=0, ddof=1))
+        steady = campaign.t >= 30.0
+        err, sd = st.mean[0], st.sd[0]
+        assert st.steady_max_of_mean_mm == err[steady].max()
+        assert st.steady_max_of_upper_mm == (err + 3 * sd)[steady].max()
+        assert st.steady_max_3sd_mm == (3 * sd)[steady].max()
+        assert st.seeds == [11, 12, 13]
+    # the trials differ (fan, noise, scatter), PD and SAC fly the same draws
+    pd, sac = campaign.stats["pd"], campaign.stats["sac"]
+    assert not np.array_equal(pd.trials[0].series, pd.trials[1].series)
+    assert np.any(sac.mean[3:] != 0.0, axis=1).all() and np.all(pd.mean[3:] == 0.0)  # K_e: SAC
+
+
+def test_a_trial_re_run_alone_gives_its_series_to_the_bit(campaign):
+    """CAMP-2: the second SAC trial, flown here on its own from its seed."""
+    tr = campaign.stats["sac"].trials[1]
+    again = run_trial(default_config(), builtin_scenarios()["fan"], "sac", tr.seed, SPEC)
+    assert again.seed == 12
+    assert np.array_equal(again.t, tr.t) and np.array_equal(again.series, tr.series)
+    assert again.steady_max_mm == tr.steady_max_mm
+
+
+def test_a_trials_draws_are_its_seeds():
+    scen = builtin_scenarios()["fan"]
+    a, b, c = (trial_draws(scen, s, CampaignSpec()) for s in (5, 5, 6))
+    assert a == b and a != c
+    assert a.scenario.fan.seed != c.scenario.fan.seed
+    assert a.pose_noise.seed != c.pose_noise.seed
+    dx = np.array([trial_draws(scen, s, CampaignSpec()).scenario.initial_position_m[0]
+                   for s in range(400)]) - scen.initial_position_m[0]
+    assert np.std(dx, ddof=1) == pytest.approx(0.005, rel=0.15)
+    # a scenario without a fan keeps none; no noise asked for, none drawn
+    quiet = trial_draws(builtin_scenarios()["nominal"], 5, CampaignSpec(noise_m=0, noise_rad=0))
+    assert quiet.scenario.fan is None and quiet.pose_noise is None
+
+
+def test_the_outputs_hold_the_same_numbers(campaign, tmp_path):
+    """CAMP-3: summary.json, the stats and trials CSVs and campaign.mat."""
+    pytest.importorskip("scipy")
+    from scipy.io import loadmat
+
+    files = write_outputs(campaign, tmp_path, mat=True)
+    assert {f.name for f in files} == {"summary.json", "pd-stats.csv", "pd-trials.csv",
+                                       "sac-stats.csv", "sac-trials.csv", "campaign.mat"}
+    summ = json.loads((tmp_path / "summary.json").read_text())
+    sac = campaign.stats["sac"]
+    assert summ["trials"] == 3 and summ["seed"] == 11
+    c = summ["controllers"]["sac"]
+    assert c["steady_max_of_mean_mm"] == round(sac.steady_max_of_mean_mm, 4)
+    assert [t["seed"] for t in c["trials"]] == [11, 12, 13]
+    with open(tmp_path / "sac-stats.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0][:5] == ["t_s", "err_mm_mean", "err_mm_sd", "err_mm_lo3", "err_mm_hi3"]
+    got = np.array(rows[1:], float)
+    assert np.array_equal(got[:, 0], campaign.t) and np.array_equal(got[:, 1], sac.mean[0])
+    assert np.array_equal(got[:, 4], sac.mean[0] + 3 * sac.sd[0])
+    trials = np.loadtxt(tmp_path / "sac-trials.csv", delimiter=",", skiprows=1)
+    assert trials.shape == (3 * campaign.t.size, 2 + len(SERIES))
+    assert np.array_equal(trials[campaign.t.size:2 * campaign.t.size, 2:].T,
+                          sac.trials[1].series)
+    m = loadmat(tmp_path / "campaign.mat")
+    assert np.array_equal(m["sac_mean"], sac.mean) and np.array_equal(m["sac_sd"], sac.sd)
+    assert m["sac_trials"].shape == (3, len(SERIES), campaign.t.size)
+
+
+def test_the_command_runs_a_small_campaign(tmp_path, capsys):
+    out = tmp_path / "c"
+    assert hil_main(["campaign", "--scenario", "fan-unknown-mass", "--controller", "sac",
+                     "--trials", "2", "--duration", "35", "--jobs", "1", "--seed", "3",
+                     "--out", str(out)]) == 0
+    stdout, err = capsys.readouterr()
+    assert "fan-unknown-mass: 2 trials per controller, seeds 3..4" in stdout
+    assert stdout.splitlines()[-2].startswith("SAC")
+    assert "[2/2] fan-unknown-mass sac seed 4" in err
+    summ = json.loads((out / "summary.json").read_text())
+    assert list(summ["controllers"]) == ["sac"]
+    assert summ["spec"]["duration_s"] == 35.0
+    # bad counts and spreads: one line, exit status 2
+    for bad, msg in ((["--trials", "0"], "--trials: expected an integer >= 1, got 0"),
+                     (["--noise-m", "nan"], "--noise-m: expected a number >= 0, got nan"),
+                     (["--scatter-deg", "-1"], "--scatter-deg: expected a number >= 0, got -1.0")):
+        assert hil_main(["campaign", "--scenario", "fan", *bad, "--out", str(out)]) == 2
+        assert msg in capsys.readouterr().err
