@@ -195,6 +195,12 @@ def _desired(ax, radius: float) -> None:
             ls=(0, (3.0, 3.0)), label="desired", zorder=DESIRED_ZORDER, gid="desired")
 
 
+def draw_desired(ax, radius: float) -> None:
+    """The desired circle (``radius`` m) about the target at the origin, in this
+    style: hil's campaign figures draw it too."""
+    _desired(ax, radius)
+
+
 def _trajectory_panel(ax, tracks, center, radius: float) -> None:
     cx, cy = center
     for i, tr in enumerate(tracks):

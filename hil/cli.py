@@ -92,6 +92,9 @@ def _parser() -> argparse.ArgumentParser:
     cp.add_argument("--mat", action="store_true",
                     help="also write campaign.mat (needs pip install 'flightsw[export]')")
     cp.add_argument("--json", action="store_true", help="print summary.json")
+    cp.add_argument("--no-figures", action="store_true", help="do not draw figures")
+    cp.add_argument("--format", action="append", metavar="png|pdf|svg",
+                    help="figure format: repeatable or a comma list (default png)")
 
     r = sub.add_parser("run", help="one scenario with one controller")
     r.add_argument("--scenario", required=True,
@@ -304,6 +307,7 @@ def cmd_campaign(args) -> int:
     _positive("jobs", args.jobs)
     if args.mat:
         _need_mat(args.out)
+    formats = figures.parse_formats(args.format)
     cfg = load_config(args.config)
     scen = get_scenario(args.scenario)
     spec = CampaignSpec(noise_m=args.noise_m, noise_rad=args.noise_rad,
@@ -313,7 +317,8 @@ def cmd_campaign(args) -> int:
     camp = run_campaign(cfg, scen, ctls, trials=args.trials, seed=args.seed, spec=spec,
                         jobs=args.jobs,
                         progress=lambda line: print(line, file=sys.stderr, flush=True))
-    write_outputs(camp, args.out, mat=args.mat)
+    write_outputs(camp, args.out, mat=args.mat, cfg=cfg, formats=formats,
+                  make_figures=not args.no_figures)
     summ = camp.summary()
     if args.json:
         print(json.dumps(summ, indent=2))

@@ -227,10 +227,14 @@ def run_campaign(cfg: FlightConfig, scenario: Scenario, controllers=("pd", "sac"
     return Campaign(scenario.name, seed, spec, t, stats, time.perf_counter() - t0, jobs)
 
 
-def write_outputs(camp: Campaign, out_dir: Path, mat: bool = False) -> list[Path]:
+def write_outputs(camp: Campaign, out_dir: Path, mat: bool = False, *, cfg=None,
+                  formats: tuple[str, ...] = ("png",), make_figures: bool = True) -> list[Path]:
     """summary.json; per controller ``<c>-stats.csv`` (t, then the mean, sd and the
     +-3 sigma band of each series) and ``<c>-trials.csv`` (one row per trial and
-    time); with ``mat``, campaign.mat (scipy: the export extra)."""
+    time); with ``mat``, campaign.mat (scipy: the export extra); with matplotlib, the
+    figures (trajectory.*, error.*, and gains.* when SAC flew; the circle of ``cfg``'s
+    guidance, none without it) in each of ``formats``."""
+    from hil.study import figures
     from hil.study.results import write_json
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -263,4 +267,17 @@ def write_outputs(camp: Campaign, out_dir: Path, mat: bool = False) -> list[Path
         path = out_dir / "campaign.mat"
         savemat(path, d, do_compression=True)
         files.append(path)
+    if make_figures and figures.available():
+        n = len(next(iter(camp.stats.values())).trials)
+        title = f"{camp.scenario}: {n} trials, mean and ±3σ"
+        r = cfg.guidance.radius_m if cfg is not None else 0.0
+        c = cfg.guidance.center_m if cfg is not None else (0.0, 0.0)
+        files += figures.save(figures.campaign_trajectory_figure(title, camp.t, camp.stats, c, r),
+                              out_dir / "trajectory", formats)
+        files += figures.save(figures.campaign_error_figure(title, camp.t, camp.stats),
+                              out_dir / "error", formats)
+        if "sac" in camp.stats:
+            files += figures.save(figures.campaign_gains_figure(title, camp.t, camp.stats,
+                                                                KE_FIELDS),
+                                  out_dir / "gains", formats)
     return files

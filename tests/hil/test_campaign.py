@@ -73,7 +73,7 @@ def test_the_outputs_hold_the_same_numbers(campaign, tmp_path):
     pytest.importorskip("scipy")
     from scipy.io import loadmat
 
-    files = write_outputs(campaign, tmp_path, mat=True)
+    files = write_outputs(campaign, tmp_path, mat=True, make_figures=False)
     assert {f.name for f in files} == {"summary.json", "pd-stats.csv", "pd-trials.csv",
                                        "sac-stats.csv", "sac-trials.csv", "campaign.mat"}
     summ = json.loads((tmp_path / "summary.json").read_text())
@@ -115,3 +115,45 @@ def test_the_command_runs_a_small_campaign(tmp_path, capsys):
                      (["--scatter-deg", "-1"], "--scatter-deg: expected a number >= 0, got -1.0")):
         assert hil_main(["campaign", "--scenario", "fan", *bad, "--out", str(out)]) == 2
         assert msg in capsys.readouterr().err
+
+
+
+def test_the_figures_draw_the_bands(campaign, tmp_path):
+    """Figs. 5.8-5.16 in kind: each band is mean -+ 3 sigma of its series, the files
+    are written (with matplotlib: the figures extra)."""
+    from hil.study import figures
+
+    if not figures.available():
+        pytest.skip("matplotlib not installed")
+    from matplotlib.collections import PolyCollection
+
+    fig = figures.campaign_error_figure("fan", campaign.t, campaign.stats)
+    a = fig.axes[0]
+    bands = [c for c in a.collections if isinstance(c, PolyCollection)]
+    assert len(bands) == 2                                  # PD and SAC
+    early = campaign.t < 30.0
+    for band, st in zip(bands, campaign.stats.values()):
+        ys = band.get_paths()[0].vertices[:, 1]
+        hi = (st.mean[0] + 3 * st.sd[0])[early]
+        lo = (st.mean[0] - 3 * st.sd[0])[early]
+        assert np.isclose(ys.max(), max(hi.max(), lo.max()))
+        assert np.isclose(ys.min(), min(hi.min(), lo.min()))
+    figures.save(fig, tmp_path / "e")
+    fig = figures.campaign_trajectory_figure("fan", campaign.t, campaign.stats,
+                                             (1.752, 1.206), 0.8)
+    from matplotlib.patches import Ellipse
+
+    ells = [e for e in fig.axes[1].patches if isinstance(e, Ellipse)]
+    assert len(fig.axes) == 2 and len(ells) == len(range(0, campaign.t.size, 10))  # every 0.5 s
+    sac = campaign.stats["sac"]
+    k = 40                                           # the fifth: t = 20 s
+    assert ells[4].center == pytest.approx((sac.mean[2][k], sac.mean[1][k]))
+    assert (ells[4].width, ells[4].height) == pytest.approx((6 * sac.sd[2][k], 6 * sac.sd[1][k]))
+    figures.save(fig, tmp_path / "t")
+    cfg = default_config()
+    files = write_outputs(campaign, tmp_path / "all", cfg=cfg, formats=("png", "svg"))
+    names = {f.name for f in files}
+    for stem in ("trajectory", "error", "gains"):
+        assert {f"{stem}.png", f"{stem}.svg"} <= names
+        png = (tmp_path / "all" / f"{stem}.png").read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
