@@ -18,6 +18,7 @@
     hil campaign --scenario NAME|FILE[:NAME] [--controller pd|sac|both] [--trials N]
                  [--seed S] [--jobs N] [--duration S] [--noise-m SIGMA] [--noise-rad SIGMA]
                  [--scatter-m SIGMA] [--scatter-deg SIGMA] [--out DIR] [--mat] [--json]
+    hil experiments [--trials N] [--seed S] [--jobs N] [--duration S] [--out DIR] [--json]
     hil scenarios
 
 Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr),
@@ -95,6 +96,21 @@ def _parser() -> argparse.ArgumentParser:
     cp.add_argument("--no-figures", action="store_true", help="do not draw figures")
     cp.add_argument("--format", action="append", metavar="png|pdf|svg",
                     help="figure format: repeatable or a comma list (default png)")
+
+    ex = sub.add_parser("experiments", help="chapter 5: its four scenarios x PD, SAC x N "
+                        "trials, and its three conclusions checked")
+    ex.add_argument("--trials", type=int, default=5, help="trials per scenario and "
+                    "controller (default 5, as the thesis flew)")
+    ex.add_argument("--seed", type=int, default=0, help="trial i flies seed SEED + i")
+    ex.add_argument("--config", type=Path, help="flight configuration (default: shipped)")
+    ex.add_argument("--jobs", type=int, default=None, help="parallel trials (default: CPU count)")
+    ex.add_argument("--duration", type=float, metavar="S", help="seconds (default: 180)")
+    ex.add_argument("--out", type=Path, default=Path("hil-results/experiments"),
+                    help="output folder: a campaign's outputs per scenario, experiments.json")
+    ex.add_argument("--no-figures", action="store_true", help="do not draw figures")
+    ex.add_argument("--format", action="append", metavar="png|pdf|svg",
+                    help="figure format: repeatable or a comma list (default png)")
+    ex.add_argument("--json", action="store_true", help="print experiments.json")
 
     r = sub.add_parser("run", help="one scenario with one controller")
     r.add_argument("--scenario", required=True,
@@ -334,6 +350,28 @@ def cmd_campaign(args) -> int:
               f"{cell(c['steady_max_3sd_mm']):>13}")
     print(f"results in {args.out}/")
     return 0
+
+
+def cmd_experiments(args) -> int:
+    """Exit status 0 when all three conclusions hold, 1 when one does not."""
+    from hil.study.campaign import CampaignSpec
+    from hil.study.experiments import checks, format_report, run_experiments
+
+    if args.trials is None or args.trials < 2:
+        raise ConfigError(f"--trials: expected an integer >= 2 (a standard deviation needs "
+                          f"two), got {args.trials!r}")
+    _positive("duration", args.duration)
+    _positive("jobs", args.jobs)
+    formats = figures.parse_formats(args.format)
+    cfg = load_config(args.config)
+    ex = run_experiments(cfg, trials=args.trials, seed=args.seed,
+                         spec=CampaignSpec(duration_s=args.duration), jobs=args.jobs,
+                         out_dir=args.out, formats=formats, make_figures=not args.no_figures,
+                         progress=lambda line: print(line, file=sys.stderr, flush=True))
+    summ = ex.summary()
+    write_json(summ, args.out / "experiments.json")
+    print(json.dumps(summ, indent=2) if args.json else format_report(ex))
+    return 0 if all(c.passed for c in checks(ex)) else 1
 
 
 def cmd_run(args) -> int:
@@ -665,7 +703,7 @@ def main(argv: list[str] | None = None) -> int:
         return usage_error(exc, argv)
     try:
         return {"thesis": cmd_thesis, "run": cmd_run, "scenarios": cmd_scenarios,
-                "campaign": cmd_campaign,
+                "campaign": cmd_campaign, "experiments": cmd_experiments,
                 "bench-run": cmd_bench_run, "serve": cmd_serve,
                 "bench-ground": cmd_bench_ground, "bench": cmd_bench}[args.command](args)
     except ConfigError as exc:

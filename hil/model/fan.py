@@ -83,6 +83,8 @@ class FanSpec:
     on_sd_s: float = number("s", ge=0, le=10, default=1.0)
     bearing_sd_deg: float = number("deg", ge=0, le=45, default=5.0)
     aim_sd_deg: float = number("deg", ge=0, le=45, default=2.0)
+    # the fan's motor: a new setting is reached with this time constant (s)
+    spinup_s: float = number("s", ge=0, le=30, default=2.0)
     seed: int = integer(ge=0, default=0)
 
 
@@ -111,6 +113,7 @@ class Fan:
         self.fx0, self.fy0 = float(spec.position_m[0]), float(spec.position_m[1])
         self.g = 0.0               # the gust process, started at its mean
         self._setting = OFF
+        self.level = 0.0           # N at d_ref face-on: follows the setting's (spin-up)
         self._cos_aim = math.cos(self.aim_rad)
         self._sin_aim = math.sin(self.aim_rad)
 
@@ -143,7 +146,12 @@ class Fan:
         g = self.step_gust(h)             # the air moves whether or not the fan is on
         setting = self.setting(t, x, y)
         self._setting = setting
-        if setting == OFF:
+        want = (0.0 if setting == OFF else s.medium_n if setting == MEDIUM else s.low_n)
+        if s.spinup_s > 0.0:              # the motor: first order, exact for the step h
+            self.level += (want - self.level) * (1.0 - math.exp(-h / s.spinup_s))
+        else:
+            self.level = want
+        if setting == OFF or self.level <= 0.0:
             return 0.0, 0.0
         dx = x - self.fx0
         dy = y - self.fy0
@@ -153,7 +161,6 @@ class Fan:
         ux, uy = dx / d, dy / d
         # the operator's aim error turns the flow
         ux, uy = self._cos_aim * ux - self._sin_aim * uy, self._sin_aim * ux + self._cos_aim * uy
-        level = s.medium_n if setting == MEDIUM else s.low_n
-        f = (level * self.level_scale * (s.reference_distance_m / d) ** s.falloff
+        f = (self.level * self.level_scale * (s.reference_distance_m / d) ** s.falloff
              * self.width(math.atan2(uy, ux) - th) * max(s.gust_floor, 1.0 + g))
         return f * ux, f * uy

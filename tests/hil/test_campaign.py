@@ -157,3 +157,30 @@ def test_the_figures_draw_the_bands(campaign, tmp_path):
         assert {f"{stem}.png", f"{stem}.svg"} <= names
         png = (tmp_path / "all" / f"{stem}.png").read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+def test_hil_experiments_reports_the_table_and_the_three_checks(tmp_path, capsys):
+    """The command's report and experiments.json hold the campaigns' figures (a short
+    run: 2 trials of 35 s; whether the conclusions hold is for the full runs)."""
+    from hil.study.experiments import SCENARIOS
+
+    out = tmp_path / "ex"
+    code = hil_main(["experiments", "--trials", "2", "--duration", "35", "--jobs", "2",
+                     "--out", str(out), "--no-figures"])
+    assert code in (0, 1)
+    stdout = capsys.readouterr().out
+    summ = json.loads((out / "experiments.json").read_text())
+    assert list(summ["scenarios"]) == list(SCENARIOS) and summ["trials"] == 2
+    assert [c["conclusion"] for c in summ["checks"]] == [1, 2, 3]
+    assert code == (0 if all(c["passed"] for c in summ["checks"]) else 1)
+    for s in SCENARIOS:
+        assert (out / s / "summary.json").exists()
+        for c in ("pd", "sac"):
+            want = summ["scenarios"][s]["controllers"][c]["steady_max_of_mean_mm"]
+            row = [line for line in stdout.splitlines()
+                   if line.startswith(f"{s:<18}{c.upper():<5}")]
+            assert len(row) == 1 and float(row[0].split()[2]) == pytest.approx(want, abs=0.006)
+    for n, c in enumerate(summ["checks"], 1):
+        assert f"({n}) {'PASS' if c['passed'] else 'FAIL'}  {c['text']}" in stdout
+    assert hil_main(["experiments", "--trials", "1", "--out", str(out)]) == 2
+    assert "--trials: expected an integer >= 2" in capsys.readouterr().err

@@ -18,7 +18,8 @@ from hil.model.scenario import builtin_scenarios, load_scenarios
 CENTER = (1.752, 1.206)
 R = 0.8
 START_DEG = -90.0              # the thesis' runs start below the centre (initial bearing)
-STILL = dict(gust_sd=0.0, level_sd=0.0, on_sd_s=0.0, bearing_sd_deg=0.0, aim_sd_deg=0.0)
+STILL = dict(gust_sd=0.0, level_sd=0.0, on_sd_s=0.0, bearing_sd_deg=0.0, aim_sd_deg=0.0,
+             spinup_s=0.0)
 
 
 def _fan(**kw):
@@ -160,3 +161,18 @@ def test_a_scenario_file_sets_the_fans_keys_and_names_a_bad_one(tmp_path):
     with pytest.raises(ConfigError, match=r"fan.gust_sd: expected a number in \[0, 2\], "
                                           r"got -1"):
         load_scenarios(path)
+
+
+
+def test_the_motor_reaches_a_new_setting_with_its_time_constant():
+    """spinup_s: the level follows the setting as a first-order lag, exactly per step:
+    63 % of a step after one time constant."""
+    fan = _fan(spinup_s=2.0)
+    x, y = _on_circle(0)
+    h = 0.002
+    for k in range(int(round(2.0 / h))):             # 2 s after B (LOW)
+        fan.force(15.0 + k * h, h, x, y, 0.0)
+    assert fan.level == pytest.approx(FanSpec().low_n * (1 - math.exp(-1.0)), rel=1e-9)
+    for k in range(int(round(20.0 / h))):
+        fan.force(17.0 + k * h, h, x, y, 0.0)
+    assert fan.level == pytest.approx(FanSpec().low_n, rel=1e-4)
