@@ -1235,9 +1235,12 @@ def test_rejecting_a_long_datagram_allocates_nothing(make, senders, mode):
 
 def test_a_pipeline_fed_over_udp(senders):
     port = senders["a"].getsockname()[1]
+    # (the differentiator: its estimate is the pose itself, which this test follows
+    # through the source; the Kalman filter's on the same poses: test_kalman.py)
     cfg = with_overrides(default_config(), **{"pose.bind": "127.0.0.1",
                                               "pose.allow": [f"127.0.0.1:{port}"],
-                                              "pose.max_age_s": 1.0})
+                                              "pose.max_age_s": 1.0,
+                                              "estimator.kind": "difference"})
     clock = Clock(50.0)
     src = UdpPoseSource(dataclasses.replace(cfg.pose, port=0), capture_time=clock)
     try:
@@ -1280,10 +1283,7 @@ def test_a_pipeline_fed_over_udp(senders):
         a.sendto(P(seq=5, time=50.1, x=1.51, y=1.02, theta=0.3), src.address)
         tick_until(0.2, 5)
         assert v[i["pose_fresh"]] == 1.0 and v[i["pose_seq"]] == 5.0
-        # (the Kalman filter's estimate: after 0.1 s without a pose its gain is
-        # nearly 1, and the estimate the pose within a micrometre)
-        assert (v[i["est_x"]], v[i["est_y"]]) == (pytest.approx(1.51, abs=1e-6),
-                                                  pytest.approx(1.02, abs=1e-6))
+        assert (v[i["est_x"]], v[i["est_y"]]) == (1.51, 1.02)
         assert v[i["pose_accepted"]] == 2.0 and v[i["rx_accepted"]] == 2.0
         assert v[i["rx_datagrams"]] == 5.0
 
