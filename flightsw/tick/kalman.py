@@ -98,6 +98,18 @@ P0_VEL = 1e-4
     "est_var_vy", "est_var_omega", "est_nu_x", "est_nu_y", "est_nu_theta", "est_lost")
 
 
+def _growth(nu: float, g2: float, a00: float, p00: float, var_max: float,
+            again: bool) -> float:
+    """The factor a refused axis's covariance grows by (see INFLATE): doubled, or from
+    the second refusal in a row enough that the innovation ``nu`` would pass the gate
+    ``g2`` (sigma^2) with room over the prediction's variance ``a00``; never past
+    ``var_max`` for the posterior ``p00`` (a factor <= 1: leave it). Off the common
+    path: only a refused pose calls it."""
+    f = INFLATE * nu * nu / (g2 * a00) if again else INFLATE
+    c = var_max / p00
+    return c if f > c else f
+
+
 def riccati_steady_state(q: float, r: float, dt: float, iterations: int = 1000000,
                          tol: float = 1e-20) -> tuple[float, float, float]:
     """The steady-state posterior covariance (P00, P01, P11) of one axis's model with
@@ -273,28 +285,19 @@ class KalmanEstimator(Estimator):
         again = self._refusals > 0.0     # refused the pose before too: a step?
         self._refusals = self._refusals + 1.0
         if not okx:
-            f = INFLATE * nux * nux / (g2 * ax00) if again else INFLATE
-            c = self._var_p_max / self._kx00
-            if f > c:
-                f = c
+            f = _growth(nux, g2, ax00, self._kx00, self._var_p_max, again)
             if f > 1.0:
                 self._kx00 = self._kx00 * f
                 self._kx01 = x01 * f
                 self._kx11 = x11 * f
         if not oky:
-            f = INFLATE * nuy * nuy / (g2 * ay00) if again else INFLATE
-            c = self._var_p_max / self._ky00
-            if f > c:
-                f = c
+            f = _growth(nuy, g2, ay00, self._ky00, self._var_p_max, again)
             if f > 1.0:
                 self._ky00 = self._ky00 * f
                 self._ky01 = y01 * f
                 self._ky11 = y11 * f
         if not okt:
-            f = INFLATE * nut * nut / (g2 * at00) if again else INFLATE
-            c = self._var_a_max / self._kt00
-            if f > c:
-                f = c
+            f = _growth(nut, g2, at00, self._kt00, self._var_a_max, again)
             if f > 1.0:
                 self._kt00 = self._kt00 * f
                 self._kt01 = t01 * f
