@@ -216,7 +216,9 @@ class EstimatorConfig:
 
 @dataclass(frozen=True)
 class GuidanceConfig:
-    kind: str = choice("circle")
+    # "circle": the thesis' inspection circle; "hold": a smooth straight move to the
+    # hold_* pose and station-keeping there (a campaign's return to the start).
+    kind: str = choice("circle", "hold")
     # On the table (origin at its corner, at most 50 m); the circle inside the
     # geofence is checked across values.
     center_m: tuple[float, float] = vector(2, "m, table frame", ge=0, le=50)
@@ -232,6 +234,18 @@ class GuidanceConfig:
     start: str = choice("initial-bearing", "fixed")
     # One turn either way is every phase.
     start_phase_deg: float = number("deg, from table +x", ge=-360, le=360, default=0.0)
+    # The hold (kind = "hold"): the target (inside the geofence, checked across values),
+    # the move's largest speed and rate (a gentle move: 5 cm/s, 5 deg/s, well inside
+    # what 0.25 N nozzles stop on 17 kg), and when it has arrived: within both
+    # tolerances for hold_settle_s on end (the run then ends normally).
+    hold_position_m: tuple[float, float] = vector(2, "m, table frame", ge=0, le=50,
+                                                  default=(0.0, 0.0))
+    hold_attitude_deg: float = number("deg, from table +x", ge=-360, le=360, default=0.0)
+    hold_speed_mps: float = number("m/s", ge=0.001, le=1, default=0.05)
+    hold_rate_degps: float = number("deg/s", ge=0.1, le=90, default=5.0)
+    hold_tolerance_m: float = number("m", ge=0.001, le=1, default=0.01)
+    hold_tolerance_deg: float = number("deg", ge=0.01, le=90, default=1.0)
+    hold_settle_s: float = number("s", ge=0, le=600, default=2.0)
 
 
 @dataclass(frozen=True)
@@ -728,6 +742,10 @@ def _check_io(cfg: FlightConfig, source: str, errs: _Errors | None = None,
             bad("safety.geofence_margin_m", f"expected less than half the table "
                 f"({min(sx, sy) / 2:g} m), got {m:g}")
         else:
+            hx, hy = cfg.guidance.hold_position_m
+            if cfg.guidance.kind == "hold" and not (m <= hx <= sx - m and m <= hy <= sy - m):
+                bad("guidance.hold_position_m", f"expected a point inside the geofence "
+                    f"(table {sx:g} x {sy:g} m less {m:g} m), got ({hx:g}, {hy:g})")
             (cx, cy), r = cfg.guidance.center_m, cfg.guidance.radius_m
             if cx - r < m or cy - r < m or cx + r > sx - m or cy + r > sy - m:
                 bad("guidance.radius_m", f"expected a circle inside the geofence (table "

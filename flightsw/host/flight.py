@@ -344,6 +344,9 @@ class Flight:
             "controller": self.controller,
             "state": State(m.state).name.lower(),
             "ended": m.ended,
+            "guidance": self.cfg.guidance.kind,
+            # the hold: ended on arrival within its tolerances (False: on duration)
+            "settled": m.settled if self.cfg.guidance.kind == "hold" else None,
             "faults": Fault.names(m.faults),
             "error": repr(self.error) if self.error is not None else None,
             "running_s": (round(m.t_safe - m.t_running, 3)

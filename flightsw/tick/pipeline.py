@@ -5,7 +5,7 @@ One tick, at tick time ``t`` (s since the run started):
     clock     the tick time into the record
     pose      newest pose from the PoseSource into the record
     estimate  the state from successive poses (flightsw.tick.kalman, or .estimator)
-    guidance  desired pose and rate on the circle (flightsw.tick.guidance)
+    guidance  desired pose and rate: on the circle, or the hold (flightsw.tick.guidance)
     position  PD or SAC force, table frame (flightsw.tick.control)
     attitude  attitude PD torque (flightsw.tick.control.attitude)
     frame     table-frame force into the body frame, with the estimated attitude
@@ -46,7 +46,7 @@ from flightsw.tick.control.attitude import AttitudePD
 from flightsw.tick.control.pd import PositionPD
 from flightsw.tick.control.sac import SAC
 from flightsw.tick.kalman import make_estimator
-from flightsw.tick.guidance import CircleGuidance
+from flightsw.tick.guidance import make_guidance
 from flightsw.tick.ports import (Actuator, NullActuator, NullTelemetry, PoseSource, TelemetrySink,
                                  require)
 from flightsw.tick.record import RecordLayout, offsets
@@ -147,7 +147,7 @@ class Pipeline:
         unit = cfg.control.gain_length_unit_m
         which = controller or cfg.control.position
         self.estimator = make_estimator(cfg.estimator, self._pose, est_group, cfg.pose_limits)
-        self.guidance = CircleGuidance(cfg.guidance, des_group, est)
+        self.guidance = make_guidance(cfg.guidance, des_group, est)
         if which == "pd":
             self.position = PositionPD(cfg.control.pd, unit, est, des, cmd[CMD_FX:CMD_FY + 1])
         elif which == "sac":

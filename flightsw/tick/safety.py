@@ -8,7 +8,9 @@ Every way out of RUNNING goes through SAFE, and SAFE closes the valves in the sa
 tick it is entered: the monitor runs in the tick after allocation and before the
 valves stage, so the command of that very tick is already zero. Ways out:
 
-- normal end (``run.duration_s`` reached): no fault;
+- normal end (``run.duration_s`` reached, or with the hold guidance the estimate
+  within its tolerances of the target for ``guidance.hold_settle_s``: ``settled``): no
+  fault;
 - pose timeout: no accepted pose for ``pose.timeout_s`` (``Fault.POSE_TIMEOUT``);
 - the estimate lost: the Kalman filter's standard deviation past
   ``estimator.max_position_sd_m`` / ``max_attitude_sd_rad``, in a dropout or a run of
@@ -37,6 +39,7 @@ hot-path rules.
 
 from __future__ import annotations
 
+import array
 import enum
 import math
 
@@ -80,6 +83,18 @@ class Fault(enum.IntFlag):
         return [f.name.lower() for f in cls if f and bits & f]
 
 
+# The states as plain ints for the per-tick comparisons: reading a member off an enum
+# class (``State.SAFE``) makes a 1-tuple in CPython 3.11's enum machinery, every time
+# (the zero-slack probe found it); a module global int makes nothing.
+_ARMED_I, _SAFE_I = 1, 3
+
+# The monitor's own numbers that change per tick, in one buffer made once: a float
+# attribute set from a computed value would be a new float object every tick (the
+# zero-slack probe sees it, tests/flightsw/tick/test_hot_path.py).
+(_ACCEPTED, _ERR_MAX, _ERR_STEADY_MAX, _ERR_STEADY_SQ, _ERR_STEADY_N, _T_ARRIVED,
+ _ARRIVED) = range(7)
+
+
 class SafetyMonitor:
     """Reads the record (estimate, pose counts, loop statistics), writes its "loop"
     group's state and faults, and opens or closes the pipeline's valves.
@@ -105,6 +120,10 @@ class SafetyMonitor:
         self._start_timeout = cfg.pose.start_timeout_s
         self._max_slips = float(cfg.safety.max_consecutive_slips)
         self.duration = duration_s
+        # the hold's end: arrived (flightsw.tick.guidance.HoldGuidance) for settle_s
+        self._arrived = (pipeline.guidance.arrived if cfg.guidance.kind == "hold"
+                         else None)
+        self._settle = cfg.guidance.hold_settle_s
         self.consecutive_slips = 0.0      # set by the loop every tick
         self.requested = 0                # fault bits asked for from outside the tick
         self._reset()
@@ -116,17 +135,42 @@ class SafetyMonitor:
         self.t_running = None
         self.t_safe = None
         self.t_last_pose = 0.0
-        self._accepted = 0.0
         self.ended = False            # reached the end of the run normally
-        # tracking error of the estimate while running, and from 30 s in (steady)
-        self.err_max = 0.0
-        self.err_steady_max = 0.0
-        self.err_steady_sq = 0.0
-        self.err_steady_n = 0.0
+        self.settled = False          # (the hold) ended on arrival, not on duration
+        # the pose count last seen; the tracking error of the estimate while running
+        # (max), and from 30 s in (steady: max, sum of squares, count); (the hold)
+        # within the tolerances since t_arrived
+        self._n = array.array("d", bytes(8 * 7))
         self._valves.enabled = False
         self._valves.air_bearing = True
         self._loop[LOOP_STATE] = float(State.ARMED)
         self._loop[LOOP_FAULTS] = 0.0
+
+    @property
+    def err_max(self) -> float:
+        """The largest tracking error while running (m)."""
+        return self._n[_ERR_MAX]
+
+    @property
+    def err_steady_max(self) -> float:
+        """The largest tracking error from 30 s into the run (m)."""
+        return self._n[_ERR_STEADY_MAX]
+
+    @property
+    def err_steady_sq(self) -> float:
+        """The sum of the squared tracking errors from 30 s in (m^2)."""
+        return self._n[_ERR_STEADY_SQ]
+
+    @property
+    def err_steady_n(self) -> float:
+        """How many ticks the steady-state statistics have."""
+        return self._n[_ERR_STEADY_N]
+
+    @property
+    def t_arrived(self) -> float | None:
+        """(The hold) the tick time since which the estimate has been within the
+        tolerances, or None."""
+        return self._n[_T_ARRIVED] if self._n[_ARRIVED] else None
 
     def rearm(self) -> None:
         """Leave SAFE explicitly: ARMED again, faults cleared, waiting for a pose."""
@@ -139,7 +183,7 @@ class SafetyMonitor:
 
     @property
     def done(self) -> bool:
-        return self.state == State.SAFE
+        return self.state == _SAFE_I
 
     def _safe(self, t: float, fault: int) -> None:
         self._valves.enabled = False
@@ -153,19 +197,20 @@ class SafetyMonitor:
 
     def update(self, t: float) -> None:
         """One tick at tick time ``t``: after allocation, before the valves stage."""
-        if self.state == State.SAFE:
+        if self.state == _SAFE_I:
             return
         est = self._est
+        n = self._n
         if self.t_armed is None:
             self.t_armed = t
         acc = est[EST_POSE_ACCEPTED]
-        if acc != self._accepted:
-            self._accepted = acc
+        if acc != n[_ACCEPTED]:
+            n[_ACCEPTED] = acc
             self.t_last_pose = t
         if self.requested:
             self._safe(t, self.requested)
             return
-        if self.state == State.ARMED:
+        if self.state == _ARMED_I:
             if est[EST_VALID] != 0.0:
                 self.state = State.RUNNING
                 self.t_running = t
@@ -198,13 +243,26 @@ class SafetyMonitor:
             return
         run_t = t - self.t_running
         e = self._des[DES_TRACK_ERR]
-        if e > self.err_max:
-            self.err_max = e
+        if e > n[_ERR_MAX]:
+            n[_ERR_MAX] = e
         if run_t >= 30.0:
-            if e > self.err_steady_max:
-                self.err_steady_max = e
-            self.err_steady_sq += e * e
-            self.err_steady_n += 1.0
+            if e > n[_ERR_STEADY_MAX]:
+                n[_ERR_STEADY_MAX] = e
+            n[_ERR_STEADY_SQ] += e * e
+            n[_ERR_STEADY_N] += 1.0
+        arrived = self._arrived
+        if arrived is not None:
+            if arrived():
+                if n[_ARRIVED] == 0.0:
+                    n[_ARRIVED] = 1.0
+                    n[_T_ARRIVED] = t
+                if t - n[_T_ARRIVED] >= self._settle - 1e-9:
+                    self.ended = True
+                    self.settled = True
+                    self._safe(t, 0)
+                    return
+            else:
+                n[_ARRIVED] = 0.0
         if self.duration is not None and run_t >= self.duration:
             self.ended = True
             self._safe(t, 0)

@@ -354,7 +354,7 @@ CFG1_CASES = [
         id="choice-lqr"),
     pytest.param(
         'kind = "circle"', 'kind = "square"',
-        "platform.toml: guidance.kind: expected one of 'circle', got 'square'",
+        "platform.toml: guidance.kind: expected one of 'circle', 'hold', got 'square'",
         id="choice-square"),
     pytest.param(
         "schema = 1", "schema = 2",
@@ -1350,3 +1350,14 @@ def test_cli_run_duration_is_held_to_the_run_bound(tmp_path, capsys, arg):
     assert out == ""
     assert err == (f"flightsw: --duration: expected a number in (0, 86400] (s), "
                    f"got {float(arg)!r}\n")
+
+
+def test_a_hold_target_outside_the_geofence_is_refused_naming_the_key(cfg):
+    from flightsw.config import ConfigError, with_overrides
+
+    with pytest.raises(ConfigError) as e:
+        with_overrides(cfg, **{"guidance.kind": "hold"})       # (0, 0): the table's corner
+    assert "guidance.hold_position_m: expected a point inside the geofence" in str(e.value)
+    assert "got (0, 0)" in str(e.value)
+    ok = with_overrides(cfg, **{"guidance.kind": "hold", "guidance.hold_position_m": [1.0, 1.0]})
+    assert ok.guidance.hold_position_m == (1.0, 1.0)

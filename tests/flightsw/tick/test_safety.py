@@ -230,3 +230,42 @@ def test_a_nan_torque_from_its_stage_ends_the_run_in_the_same_tick(cfg):
     assert np.all(r.valves() == 0.0)
     i0 = r.i["thrust_0"]
     assert r.p.values[i0:i0 + 8].tolist() == [0.0] * 8
+
+
+def test_the_hold_ends_normally_once_arrived_for_its_settle_time(cfg):
+    """The hold's end: within the tolerances for hold_settle_s ends the run with no
+    fault and ``settled``; leaving the tolerance restarts the count."""
+    r = Rig(cfg, 60.0, **{"guidance.kind": "hold", "guidance.hold_position_m": [1.752, 0.376],
+                          "guidance.hold_attitude_deg": 90.0, "guidance.hold_settle_s": 0.2})
+    x_est = r.i["est_x"]
+    for _ in range(20):
+        r.tick()                                      # at the target: arrived, counting
+    assert r.m.state == State.RUNNING and r.m.t_arrived is not None and r.m.t_arrived <= DT
+    x = 1.752
+    while r.p.values[x_est] < 1.752 + 0.0101:         # out, 0.5 mm a tick (0.25 m/s)
+        x += 0.0005
+        r.tick(x=x)
+    assert r.m.t_arrived is None and r.m.state == State.RUNNING
+    t_out = r.k * DT
+    while r.m.state == State.RUNNING and x > 1.752:   # back
+        x -= 0.0005
+        t = r.tick(x=x)
+    while r.m.state == State.RUNNING and r.k < 1000:
+        t = r.tick(x=x)
+    assert r.m.state == State.SAFE and r.m.ended and r.m.settled and r.m.faults == 0
+    assert r.m.t_arrived > t_out and t - r.m.t_arrived == pytest.approx(0.2, abs=DT / 2)
+    assert np.all(r.valves() == 0.0)
+
+
+def test_a_hold_not_arrived_ends_on_its_duration_unsettled(cfg):
+    r = Rig(cfg, 0.2, **{"guidance.kind": "hold", "guidance.hold_position_m": [1.752, 0.376],
+                         "guidance.hold_attitude_deg": 90.0})
+    for _ in range(200):
+        r.tick(x=1.9)
+    assert r.m.state == State.SAFE and r.m.ended and not r.m.settled and r.m.faults == 0
+
+
+def test_the_monitor_s_int_states_are_the_enum_s():
+    from flightsw.tick import safety
+
+    assert safety._ARMED_I == int(State.ARMED) and safety._SAFE_I == int(State.SAFE)
