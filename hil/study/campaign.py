@@ -7,11 +7,11 @@ the initial pose. Trial i of a campaign seeded S has the seed S + i, and PD and 
 fly the same trial seeds: a paired comparison, and any trial re-run alone with its
 seed (:func:`run_trial`) gives its series to the bit.
 
-Statistics over the trials, at every sampled time (every ``every``-th tick): the mean
-(eq. 5.1) and the sample standard deviation with N - 1 (eq. 5.2) of the tracking error,
-of the position relative to the target, and of SAC's K_e entries; the bands are mean
-+- 3 sigma. The figures of merit per controller: the steady-state (t >= 30 s) maximum
-of the mean, of mean + 3 sigma, and the largest 3 sigma width.
+Statistics over the trials, at every sampled time (every ``every``-th tick), and the
+outputs: :mod:`ground.campaign.stats`, the code ``ground campaign`` builds its report
+from the platform's logs with (the mean, eq. 5.1, and the sample standard deviation
+with N - 1, eq. 5.2, of the tracking error, of the position relative to the target
+and of SAC's K_e entries; the figures of merit).
 
 Trials are independent: they go to a process pool (``jobs``; 1 runs them here). The
 parent holds only the decimated series.
@@ -25,29 +25,24 @@ numbers.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from flightsw.config import FlightConfig
 
+from ground.campaign.stats import KE_FIELDS, SERIES, Campaign, ControllerStats, Trial, write_outputs
 from hil.lockstep.runner import run_scenario
-from hil.model.metrics import STEADY_START_S
 from hil.model.scenario import PoseNoise, Scenario
 
 __all__ = ["TrialDraws", "CampaignSpec", "Trial", "ControllerStats", "Campaign",
            "trial_draws", "run_trial", "run_campaign", "trial_seed", "KE_FIELDS",
-           "SERIES"]
+           "SERIES", "write_outputs"]
 
-KE_FIELDS = ("sac_ke_xx", "sac_ke_xy", "sac_ke_yx", "sac_ke_yy")
-# the sampled series of a trial, in this order
-SERIES = ("err_mm", "rel_x_m", "rel_y_m") + KE_FIELDS
 
 
 @dataclass(frozen=True)
@@ -98,22 +93,6 @@ def trial_draws(scenario: Scenario, seed: int, spec: CampaignSpec) -> TrialDraws
     return TrialDraws(seed, flown, noise)
 
 
-@dataclass
-class Trial:
-    """One trial's decimated series: ``t`` (T,) s, ``series`` (len(SERIES), T) in the
-    order of :data:`SERIES`, and its metrics (mm)."""
-
-    seed: int
-    controller: str
-    t: np.ndarray
-    series: np.ndarray
-    steady_max_mm: float | None
-    steady_rms_mm: float | None
-    transient_max_mm: float | None
-    faults: list
-    wall_s: float
-
-
 def run_trial(cfg: FlightConfig, scenario: Scenario, controller: str, seed: int,
               spec: CampaignSpec = CampaignSpec()) -> Trial:
     """Fly the trial of ``seed`` (module docstring); its series every ``spec.every``-th
@@ -128,68 +107,6 @@ def run_trial(cfg: FlightConfig, scenario: Scenario, controller: str, seed: int,
     m = r.metrics
     return Trial(seed, controller, r.t[k].copy(), np.vstack(rows), m.steady.max_mm,
                  m.steady.rms_mm, m.transient.max_mm, list(r.info["faults"]), r.wall_s)
-
-
-@dataclass
-class ControllerStats:
-    """Over the trials of one controller: ``mean`` and ``sd`` (ddof = 1), each
-    (len(SERIES), T); the figures of merit (mm, steady state t >= 30 s)."""
-
-    controller: str
-    seeds: list[int]
-    mean: np.ndarray
-    sd: np.ndarray
-    steady_max_of_mean_mm: float
-    steady_max_of_upper_mm: float
-    steady_max_3sd_mm: float
-    trials: list[Trial]
-
-    @classmethod
-    def of(cls, controller: str, trials: list[Trial]) -> "ControllerStats":
-        stack = np.stack([tr.series for tr in trials])        # (N, S, T)
-        mean = stack.mean(axis=0)
-        sd = stack.std(axis=0, ddof=1) if len(trials) > 1 else np.zeros_like(mean)
-        t = trials[0].t
-        steady = t >= STEADY_START_S - 1e-9
-        err, err_sd = mean[0], sd[0]
-        if steady.any():
-            a = float(err[steady].max())
-            b = float((err + 3.0 * err_sd)[steady].max())
-            c = float((3.0 * err_sd)[steady].max())
-        else:
-            a = b = c = math.nan
-        return cls(controller, [tr.seed for tr in trials], mean, sd, a, b, c, trials)
-
-
-@dataclass
-class Campaign:
-    scenario: str
-    seed: int
-    spec: CampaignSpec
-    t: np.ndarray
-    stats: dict[str, ControllerStats]
-    wall_s: float
-    jobs: int
-
-    def summary(self) -> dict:
-        """The campaign as one JSON-able object (summary.json)."""
-        out = {"scenario": self.scenario, "seed": self.seed, "trials": len(
-            next(iter(self.stats.values())).trials), "spec": dataclasses.asdict(self.spec),
-            "wall_s": round(self.wall_s, 3), "jobs": self.jobs, "controllers": {}}
-        for name, st in self.stats.items():
-            out["controllers"][name] = {
-                "steady_max_of_mean_mm": _r(st.steady_max_of_mean_mm),
-                "steady_max_of_mean_plus_3sd_mm": _r(st.steady_max_of_upper_mm),
-                "steady_max_3sd_mm": _r(st.steady_max_3sd_mm),
-                "trials": [{"seed": tr.seed, "steady_max_mm": _r(tr.steady_max_mm),
-                            "steady_rms_mm": _r(tr.steady_rms_mm),
-                            "transient_max_mm": _r(tr.transient_max_mm),
-                            "faults": tr.faults} for tr in st.trials]}
-        return out
-
-
-def _r(x):
-    return None if x is None or not math.isfinite(x) else round(float(x), 4)
 
 
 def run_campaign(cfg: FlightConfig, scenario: Scenario, controllers=("pd", "sac"), *,
@@ -227,57 +144,3 @@ def run_campaign(cfg: FlightConfig, scenario: Scenario, controllers=("pd", "sac"
     return Campaign(scenario.name, seed, spec, t, stats, time.perf_counter() - t0, jobs)
 
 
-def write_outputs(camp: Campaign, out_dir: Path, mat: bool = False, *, cfg=None,
-                  formats: tuple[str, ...] = ("png",), make_figures: bool = True) -> list[Path]:
-    """summary.json; per controller ``<c>-stats.csv`` (t, then the mean, sd and the
-    +-3 sigma band of each series) and ``<c>-trials.csv`` (one row per trial and
-    time); with ``mat``, campaign.mat (scipy: the export extra); with matplotlib, the
-    figures (trajectory.*, error.*, and gains.* when SAC flew; the circle of ``cfg``'s
-    guidance, none without it) in each of ``formats``."""
-    from hil.study import figures
-    from hil.study.results import write_json
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    files = [write_json(camp.summary(), out_dir / "summary.json")]
-    for name, st in camp.stats.items():
-        cols = ["t_s"]
-        data = [camp.t]
-        for i, s in enumerate(SERIES):
-            cols += [f"{s}_mean", f"{s}_sd", f"{s}_lo3", f"{s}_hi3"]
-            data += [st.mean[i], st.sd[i], st.mean[i] - 3 * st.sd[i], st.mean[i] + 3 * st.sd[i]]
-        path = out_dir / f"{name}-stats.csv"
-        np.savetxt(path, np.column_stack(data), delimiter=",", fmt="%.17g",
-                   header=",".join(cols), comments="")
-        files.append(path)
-        rows = [np.column_stack([np.full(camp.t.size, tr.seed, float), camp.t, tr.series.T])
-                for tr in st.trials]
-        path = out_dir / f"{name}-trials.csv"
-        np.savetxt(path, np.vstack(rows), delimiter=",", fmt="%.17g",
-                   header=",".join(("seed", "t_s") + SERIES), comments="")
-        files.append(path)
-    if mat:
-        from scipy.io import savemat
-
-        d = {"t_s": camp.t, "series": np.array(SERIES, dtype=object)}
-        for name, st in camp.stats.items():
-            d[f"{name}_mean"] = st.mean
-            d[f"{name}_sd"] = st.sd
-            d[f"{name}_seeds"] = np.asarray(st.seeds, float)
-            d[f"{name}_trials"] = np.stack([tr.series for tr in st.trials])
-        path = out_dir / "campaign.mat"
-        savemat(path, d, do_compression=True)
-        files.append(path)
-    if make_figures and figures.available():
-        n = len(next(iter(camp.stats.values())).trials)
-        title = f"{camp.scenario}: {n} trials, mean and ±3σ"
-        r = cfg.guidance.radius_m if cfg is not None else 0.0
-        c = cfg.guidance.center_m if cfg is not None else (0.0, 0.0)
-        files += figures.save(figures.campaign_trajectory_figure(title, camp.t, camp.stats, c, r),
-                              out_dir / "trajectory", formats)
-        files += figures.save(figures.campaign_error_figure(title, camp.t, camp.stats),
-                              out_dir / "error", formats)
-        if "sac" in camp.stats:
-            files += figures.save(figures.campaign_gains_figure(title, camp.t, camp.stats,
-                                                                KE_FIELDS),
-                                  out_dir / "gains", formats)
-    return files
