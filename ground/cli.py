@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import socket
@@ -114,6 +115,29 @@ def _parser() -> argparse.ArgumentParser:
     le.add_argument("-o", "--out", type=Path,
                     help="output file (default: RUN with the format's suffix, here)")
     le.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
+    cp = sub.add_parser("campaign", parents=[common],
+                        help="N trials of a scenario back to back, the return to the start "
+                             "between them, and chapter 5's report from their logs")
+    cp.add_argument("platform")
+    cp.add_argument("--scenario", required=True, help="what is set up (the fan, the mass)")
+    cp.add_argument("--controller", choices=("pd", "sac", "both"), default="both")
+    cp.add_argument("--trials", type=int, default=5, help="per controller (default 5)")
+    cp.add_argument("--duration", type=float, metavar="S", help="each trial's (default: "
+                    "the flight configuration's run.duration_s)")
+    cp.add_argument("--start", metavar="X,Y,THETA_DEG",
+                    help="the start pose (m, m, deg): flown to before every trial; default: "
+                         "where the first trial starts")
+    cp.add_argument("--yes", action="store_true", help="no confirmation before each trial")
+    cp.add_argument("--return-timeout", type=float, default=120.0, metavar="S",
+                    help="the longest a return to the start may take (default 120)")
+    cp.add_argument("--flight-config", type=Path, metavar="FILE",
+                    help="the flight configuration (default: the platform's)")
+    cp.add_argument("--out", type=Path, help="the report's folder (default: "
+                    "RUNS_DIR/campaigns/<platform>-<scenario>-<time>)")
+    cp.add_argument("--mat", action="store_true", help="also campaign.mat (the export extra)")
+    cp.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    cp.add_argument("--format", action="append", metavar="png|pdf|svg",
+                    help="figure format: repeatable or a comma list (default png)")
     rp = sub.add_parser("report", parents=[common], help="the metrics of a collected run")
     rp.add_argument("run")
     rp.add_argument("--figures", action="store_true", help="also draw them (matplotlib)")
@@ -580,6 +604,113 @@ def cmd_report(args) -> int:
     return 0
 
 
+def _parse_start(text: str | None):
+    if text is None:
+        return None
+    try:
+        x, y, th = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--start: expected X,Y,THETA_DEG (m, m, deg), got {text!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, th)):
+        raise ConfigError(f"--start: expected finite numbers, got {text!r}")
+    return (x, y, math.radians(th))
+
+
+def _ask(question: str) -> bool:
+    print(f"{question} [y/N] ", end="", file=sys.stderr, flush=True)
+    answer = sys.stdin.readline()
+    return answer.strip().lower() in ("y", "yes")
+
+
+def cmd_campaign(args) -> int:
+    """``ground campaign``: ground.campaign.runner flies it, ground.campaign.fromlogs
+    reports it (the same statistics and figures as hil campaign)."""
+    from ground.campaign.fromlogs import campaign_from_logs
+    from ground.campaign.runner import CampaignError, CampaignPlan, fly_campaign
+    from ground.campaign.stats import write_outputs
+    from ground.figstyle import parse_formats
+
+    if args.trials < 1 or args.trials > 1000:
+        raise ConfigError(f"--trials: expected an integer in [1, 1000], got {args.trials}")
+    for name in ("duration", "return_timeout"):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"--{name.replace('_', '-')}: expected a number > 0, got {v!r}")
+    formats = parse_formats(args.format)
+    text = None
+    if args.flight_config is not None:
+        try:
+            text = args.flight_config.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"{args.flight_config}: expected a readable file, got: "
+                              f"{exc.strerror}") from None
+    controllers = ("pd", "sac") if args.controller == "both" else (args.controller,)
+    plan = CampaignPlan(args.platform, args.scenario, controllers, args.trials,
+                        duration_s=args.duration, start=_parse_start(args.start),
+                        return_timeout_s=args.return_timeout, flight_config=text)
+    runs_dir = Path(_ground_config(args).ground.runs_dir)
+    out = args.out or runs_dir / "campaigns" / (
+        f"{args.platform}-{args.scenario or 'campaign'}-{time.strftime('%Y%m%dT%H%M%S')}")
+    say = (lambda line: None) if args.json else (
+        lambda line: print(f"campaign: {line}", file=sys.stderr, flush=True))
+    stopped = None
+    try:
+        flown = fly_campaign(plan, lambda op, **kw: call(args, op, **kw), runs_dir,
+                             confirm=None if args.yes else _ask, say=say)
+    except CampaignError as exc:
+        stopped = str(exc)
+        flown = exc.flown
+    if flown is None or not any(flown.trials.values()):
+        raise Failed(f"campaign: {stopped or 'no trial flown'}")
+    done = {c: [runs_dir / r for r in rs] for c, rs in flown.trials.items()}
+    # a trial that ended badly is on record but not in the statistics
+    ok = {c: [f for f in fs if _trial_ok(f)] for c, fs in done.items()}
+    camp = campaign_from_logs(args.scenario, ok, spec={
+        "platform": args.platform, "start": list(flown.start) if flown.start else None,
+        "returns": flown.returns, "stopped": stopped})
+    files = write_outputs(camp, out, mat=args.mat, cfg=_run_config(ok),
+                          formats=formats, make_figures=not args.no_figures)
+    summary = camp.summary()
+    summary["out"] = str(out)
+    summary["files"] = [str(f) for f in files]
+    lines = [f"campaign {args.scenario} on {args.platform}: "
+             + ", ".join(f"{c.upper()} {len(fs)} trials" for c, fs in ok.items())]
+    for c, st in camp.stats.items():
+        lines.append(f"  {c.upper()}: steady max of the mean {st.steady_max_of_mean_mm:.2f} mm, "
+                     f"of mean + 3σ {st.steady_max_of_upper_mm:.2f} mm, largest 3σ "
+                     f"{st.steady_max_3sd_mm:.2f} mm")
+    for r in flown.returns:
+        lines.append(f"  return {r['run']}: {r['error_m'] * 1000:.1f} mm, {r['error_deg']:.2f} deg")
+    lines.append(f"  report: {out}")
+    if stopped:
+        lines.append(f"  stopped early: {stopped}")
+    _out(args, summary, "\n".join(lines))
+    if stopped:
+        raise Failed(f"campaign: {stopped}")
+    return 0
+
+
+def _trial_ok(folder: Path) -> bool:
+    try:
+        meta = json.loads((folder / "run.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return meta.get("state") == "collected" and meta.get("exit") in (0, None)
+
+
+def _run_config(done: dict):
+    """The flight configuration of the campaign's first trial (the circle drawn)."""
+    from flightsw.config import load_config_text
+
+    for fs in done.values():
+        for f in fs:
+            try:
+                return load_config_text((f / "config.toml").read_text())
+            except (OSError, ConfigError):
+                continue
+    return None
+
+
 def cmd_daemon(args) -> int:
     from ground.daemon import main as daemon_main
 
@@ -614,6 +745,7 @@ def main(argv: list[str] | None = None) -> int:
                 "status": cmd_status, "releases": cmd_releases, "rollback": cmd_rollback,
                 "abort": cmd_abort, "deploy": cmd_deploy, "run": cmd_run, "watch": cmd_watch,
                 "runs": cmd_runs, "logs": cmd_logs, "report": cmd_report,
+                "campaign": cmd_campaign,
                 "install-service": cmd_install_service, "relay": cmd_relay}
     try:
         return handlers[args.command](args)

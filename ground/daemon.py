@@ -158,12 +158,20 @@ class GroundDaemon:
     # -- runs -------------------------------------------------------------------------
 
     async def start_run(self, platform: str, controller: str, scenario: str,
-                        duration: float | None, config_text: str | None) -> dict:
-        """``config_text``: a flight configuration to use instead of the platform's."""
+                        duration: float | None, config_text: str | None,
+                        overrides: dict | None = None) -> dict:
+        """``config_text``: a flight configuration to use instead of the platform's;
+        ``overrides``: {"section.key": value} on top of it, checked as the file is (a
+        campaign's return to the start: the hold guidance)."""
         link = self.links[platform]
         entry = link.entry
         cfg = (load_config_text(config_text, source="--flight-config") if config_text
                else load_config(entry.config))
+        if overrides:
+            if not isinstance(overrides, dict) or not all(isinstance(k, str) for k in overrides):
+                raise Refused(f"overrides: expected a table of dotted keys, got "
+                              f"{overrides!r:.80}", "bad_request")
+            cfg = with_overrides(cfg, **overrides)
         if link.link is None:
             try:
                 await asyncio.wait_for(link.connected.wait(), 5.0)
@@ -313,9 +321,10 @@ class GroundDaemon:
 
     async def op_run(self, say, platform: str, controller: str, scenario: str = "",
                      duration: float | None = None, config_text: str | None = None,
-                     wait: bool = False) -> dict:
+                     wait: bool = False, overrides: dict | None = None) -> dict:
         self._link(platform)
-        r = await self.start_run(platform, controller, scenario, duration, config_text)
+        r = await self.start_run(platform, controller, scenario, duration, config_text,
+                                 overrides)
         if not r.get("ok") or not wait:
             return r
         rec = self.runs[r["run"]]

@@ -190,6 +190,9 @@ def _parser() -> argparse.ArgumentParser:
     sv.add_argument("--start-timeout", type=float, default=None, metavar="S",
                     help="how long to wait for the flight process's first valve frame "
                          "(default: until interrupted); none by then: exit status 1")
+    sv.add_argument("--flights", type=int, default=1, metavar="N",
+                    help="lockstep: serve N flights back to back on one world (a "
+                         "campaign's trials and returns); --duration caps each")
     sv.add_argument("--mocap", choices=("pose", "natnet", "spot"), default="pose",
                     help="what the motion capture speaks: pose packets to --platform "
                          "(default), NatNet as OptiTrack Motive (for a ground relay), "
@@ -623,6 +626,9 @@ def cmd_serve(args) -> int:
 
     cfg, scen, noise, dropouts = _wire_common(args)
     _positive("start-timeout", args.start_timeout)
+    if args.flights < 1 or (args.flights > 1 and args.timing != "lockstep"):
+        raise ConfigError(f"--flights: expected 1, or more with --timing lockstep, got "
+                          f"{args.flights} ({args.timing})")
     mocap, (host, port), poses = _serve_mocap(args, cfg)
     board = Board(len(cfg.thrusters.nozzle), args.transport, args.framing, device=args.device,
                   udp_port=args.udp_port, garbage=args.garbage, seed=args.seed)
@@ -639,7 +645,7 @@ def cmd_serve(args) -> int:
                 duration_s=args.duration, latency_s=args.latency, noise=noise, drop=args.drop,
                 dropouts=dropouts, dropout_silent=args.dropout_silent, seed=args.seed,
                 log=args.log, start_timeout_s=args.start_timeout, start_on_frame=True,
-                until_flight_ends=True, mocap=mocap)
+                until_flight_ends=True, mocap=mocap, flights=args.flights)
     signal.signal(signal.SIGTERM, lambda *a: shim.stop())
     signal.signal(signal.SIGINT, lambda *a: shim.stop())
     try:
@@ -659,7 +665,7 @@ def cmd_serve(args) -> int:
            "steady_max_mm": res.metrics.steady.max_mm, "steady_rms_mm": res.metrics.steady.rms_mm,
            "frames": res.frames, "bad_frames": res.bad_frames,
            "watchdog_trips": res.watchdog_trips, "wall_s": round(res.wall_s, 3),
-           "log": str(res.log) if res.log else None}
+           "log": str(res.log) if res.log else None, "flights": res.flights}
     if row["steady_max_mm"] != row["steady_max_mm"]:    # NaN: null in the JSON
         row["steady_max_mm"] = row["steady_rms_mm"] = None
     print(json.dumps(row, indent=2) if args.json else

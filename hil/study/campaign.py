@@ -16,10 +16,9 @@ and of SAC's K_e entries; the figures of merit).
 Trials are independent: they go to a process pool (``jobs``; 1 runs them here). The
 parent holds only the decimated series.
 
-Requirements (tests/hil/test_campaign.py): CAMP-1 the statistics are numpy's (mean,
-std with ddof = 1) on the same trials; CAMP-2 a trial re-run alone with its seed
-reproduces its series exactly; CAMP-3 the outputs (JSON, CSV, .mat) hold the same
-numbers.
+Requirements (tests/hil/test_campaign.py): CAMP-2 a trial re-run alone with its seed
+reproduces its series exactly (the statistics' and the outputs' requirements are
+ground.campaign.stats').
 """
 
 from __future__ import annotations

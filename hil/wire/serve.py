@@ -21,6 +21,20 @@ Two timings:
   there is no step. For lockstep the valve frames must go out every tick
   (``actuator.*.rate_hz`` = ``loop.rate_hz``).
 
+**Flights back to back** (lockstep, ``flights`` > 1: ``hil serve --flights N``): the
+world stays between them, the plant where the last flight left it, frozen (no flight,
+no tick), as a campaign on a real table needs (the return to the start, then the
+next trial): a flight has ended with its frame of SAFE (the air bearing off), or when
+it stops answering (``answer_timeout_s``); the next starts when a frame with the air bearing on answers
+its first pose, repeated until then for up to ``start_timeout_s`` (frames with it off
+are a flight going or one starting; ``safety.air_bearing_in_safe`` true is not for
+this mode). ``duration_s`` caps each flight. Each flight's clock starts at
+0 (a lockstep flight ticks on its poses' stamps, from its first), and so does the
+scenario's: a scheduled perturbation (eq. 4.3's, the fan) starts again in every
+flight, the returns too, where a lab's operator would stop the fan. A campaign's
+statistics come from ``hil campaign``; this is for the ground's machinery, best with
+the scenarios without a schedule (nominal, unknown mass).
+
 In lockstep a pose dropout is sent as packets flagged untracked (the flight code's
 time moves on, its pose does not); in real time it may also be silence.
 
@@ -129,6 +143,8 @@ class ShimResult:
     untracked_sent: int
     log: Path | None
     valves: np.ndarray = field(default=None)   # (N, n+1) command in force per tick
+    # flights back to back: how each ended and its ticks ([] for one flight)
+    flights: list = field(default_factory=list)
 
 
 class Shim:
@@ -172,9 +188,15 @@ class Shim:
                  log: str | Path | None = None, answer_timeout_s: float = 10.0,
                  alive: Callable[[], bool] | None = None, substeps: int | None = None,
                  start_timeout_s: float | None = 60.0, start_on_frame: bool = False,
-                 until_flight_ends: bool = False, mocap: Callable | None = None):
+                 until_flight_ends: bool = False, mocap: Callable | None = None,
+                 flights: int = 1):
         if timing not in ("lockstep", "realtime"):
             raise ValueError(f"Shim: timing: expected 'lockstep' or 'realtime', got {timing!r}")
+        if flights < 1 or (flights > 1 and timing != "lockstep"):
+            raise ValueError(f"Shim: flights: expected 1, or more in lockstep, got {flights!r} "
+                             f"({timing})")
+        self.flights = int(flights)
+        self.flight_ends: list = []
         self.cfg = cfg
         self.scenario = scenario
         self.board = board
@@ -182,7 +204,9 @@ class Shim:
         self.dt = cfg.period_s
         self.until_flight_ends = until_flight_ends and timing == "realtime"
         self.start_on_frame = start_on_frame and timing == "realtime"
-        if self.until_flight_ends:
+        if self.flights > 1:
+            self.duration = math.inf if duration_s is None else duration_s
+        elif self.until_flight_ends:
             self.duration = (None if duration_s is None
                              else duration_s + FLIGHT_START_MARGIN_S)
         else:
@@ -245,7 +269,8 @@ class Shim:
 
     def run(self) -> ShimResult:
         # n_ticks None: no cap (until the flight ends); the rows then grow as needed
-        n_ticks = None if self.duration is None else int(round(self.duration / self.dt)) + 1
+        n_ticks = (None if self.duration is None or self.flights > 1
+                   else int(round(self.duration / self.dt)) + 1)
         self.ticks_total = n_ticks
         values = np.zeros((n_ticks or 90_000, self.layout.size))
         rec = self.layout.new_buffer()
@@ -259,7 +284,9 @@ class Shim:
             log = LogWriter(self.log_path, self.layout, header, block_records=250)
         t0 = time.perf_counter()
         try:
-            if self.timing == "lockstep":
+            if self.timing == "lockstep" and self.flights > 1:
+                k, values, ended = self._lockstep_flights(values, rec, log)
+            elif self.timing == "lockstep":
                 k, ended = self._lockstep(n_ticks, values, rec, log)
             elif self.start_on_frame and not self._wait_flight():
                 k, ended = 0, "stopped" if self._stop else "no frame from the flight code"
@@ -282,7 +309,7 @@ class Shim:
                           bad_frames=b.bad_frames, skipped_bytes=b.skipped_bytes,
                           watchdog_trips=b.watchdog_trips, poses_sent=self.relay.sent,
                           untracked_sent=self.relay.untracked, log=self.log_path,
-                          valves=values[:, 16:])
+                          valves=values[:, 16:], flights=list(self.flight_ends))
 
     def _wait_flight(self) -> bool:
         """Real time, by hand: wait for a frame with the air bearing on (a flight loop
@@ -364,6 +391,88 @@ class Shim:
             k += 1
             self.ticks = k
         return k, "duration"
+
+    def _lockstep_flights(self, values, rec, log):
+        """Lockstep, ``self.flights`` flights one after the other on one world (module
+        docstring); each ends when it stops answering, or at ``duration_s``."""
+        board = self.board
+        plant = self.plant
+        dt = self.dt
+        n = board.n
+        cap = self.duration
+        k = 0
+        ended = "duration"
+        for flight in range(self.flights):
+            k_start = k
+            why = "duration"
+            while (k - k_start) * dt < cap:
+                # each flight's clock (its pose stamps, the scenario's time) from 0: a
+                # lockstep flight's ticks are its poses' stamps, from its first
+                t = (k - k_start) * dt
+                s = plant.state
+                before = board.frames
+                sent = self.relay.send(t, s[0], s[1], s[2])
+                tracked = sent and not self.relay.in_dropout(t)
+                if k == k_start:
+                    answered = self._flight_start(t)
+                    if not answered:
+                        why = "stopped" if self._stop else "no frame from the flight code"
+                        break
+                elif not self._wait_answer(before, t, resend=False):
+                    why = "stopped" if self._stop else "flight ended"
+                    break
+                self._apply_board()
+                plant.step(t, dt)
+                self._record(rec, values, k, k * dt, sent, tracked)   # (the world's time)
+                if log is not None:
+                    log.append(rec)
+                k += 1
+                self.ticks = k
+                if k == values.shape[0]:
+                    values = np.concatenate([values, np.zeros_like(values)])
+                if board.latest[n] < 0.5:
+                    # SAFE's frame (the air bearing off): the flight is over. No pose
+                    # more: one stamped late in this flight could reach the next (the
+                    # pose sockets share the port, SO_REUSEPORT, and the two processes
+                    # overlap for a moment), and be its next tick's time
+                    why = "flight ended"
+                    break
+            if k == k_start:                     # no flight came
+                if flight == 0:
+                    return 0, values, why
+                ended = why
+                break
+            self.flight_ends.append({"ended": why, "ticks": k - k_start})
+            ended = why
+            if self._stop:
+                ended = "stopped"
+                break
+        return k, values, ended
+
+    def _flight_start(self, t: float) -> bool:
+        """Flights back to back: the first pose of a flight (sent) repeated every 50 ms
+        until a frame with the air bearing on answers it (the new flight's ARMED
+        tick; the frames with it off are the last flight's going and the new one's
+        actuator being made), for up to ``start_timeout_s``."""
+        board = self.board
+        n = board.n
+        deadline = time.monotonic() + self.start_timeout
+        next_resend = time.monotonic() + 0.05
+        seen = board.frames
+        while not self._stop:
+            board.wait(0.05)
+            board.poll(t)
+            if board.frames > seen:
+                seen = board.frames
+                if board.latest[n] >= 0.5:
+                    return True
+            now = time.monotonic()
+            if now > deadline:
+                return False
+            if now > next_resend:
+                self.relay.resend_last()
+                next_resend = now + 0.05
+        return False
 
     def _realtime(self, n_ticks, values, rec, log):
         from flightsw.io import MonotonicClock

@@ -1,0 +1,141 @@
+"""``ground campaign``: a scenario's trials flown back to back on one platform.
+
+For every trial, for every controller asked (PD then SAC, so the two fly the same
+conditions as nearly as a lab can):
+
+1. **the return to the start** (all but the very first flight, and that one too when
+   the start pose is given): a run of the hold guidance (flightsw.tick.guidance:
+   a smooth straight move at 5 cm/s and 5 deg/s, station-keeping, the run ending once
+   within 1 cm and 1 deg for 2 s) flown by the flight software with the PD; its log
+   collected, and its last estimated pose checked within ``tolerance_m`` (2 cm) and
+   ``tolerance_deg`` (2 deg) of the start: if not, the campaign stops there;
+2. **the operator's confirmation** (``confirm``; none with ``--yes``): the fan set, the
+   mass on, people clear;
+3. **the trial**: a run of the scenario, waited for and its log collected. A trial
+   that ends with a fault stops the campaign (the valves are closed: the flight
+   software ends every run so); what was collected is reported.
+
+The start pose is given (``start``), or else the pose the first trial started from
+(its first RUNNING estimate). At the end, the report of :mod:`ground.campaign.fromlogs`
+from every trial's log, with the statistics, files and figures of ``hil campaign``.
+
+Every call to the ground daemon goes through ``call(op, **params)`` (the CLI's).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from ground.campaign.fromlogs import final_pose, first_pose
+
+__all__ = ["CampaignPlan", "CampaignError", "fly_campaign", "return_overrides",
+           "pose_error"]
+
+RETURN_SCENARIO = "return-to-start"
+
+
+class CampaignError(RuntimeError):
+    """The campaign stopped: a return, a trial or the operator said so; ``flown``: what
+    it flew until then (its trials are reported)."""
+
+    def __init__(self, message: str, flown=None):
+        super().__init__(message)
+        self.flown = flown
+
+
+@dataclass
+class CampaignPlan:
+    platform: str
+    scenario: str
+    controllers: tuple[str, ...]
+    trials: int
+    duration_s: float | None = None
+    start: tuple[float, float, float] | None = None      # m, m, rad
+    tolerance_m: float = 0.02
+    tolerance_deg: float = 2.0
+    return_timeout_s: float = 120.0
+    flight_config: str | None = None
+
+
+@dataclass
+class Flown:
+    """What a campaign flew: trial runs per controller, the returns with their end
+    errors, and why it stopped early (None: it did not)."""
+
+    start: tuple[float, float, float] | None = None
+    trials: dict = field(default_factory=dict)     # controller -> [run name]
+    returns: list = field(default_factory=list)    # {run, error_m, error_deg}
+    stopped: str | None = None
+
+
+def return_overrides(start) -> dict:
+    x, y, th = start
+    return {"guidance.kind": "hold", "guidance.hold_position_m": [float(x), float(y)],
+            "guidance.hold_attitude_deg": math.degrees(math.remainder(th, 2 * math.pi))}
+
+
+def pose_error(pose, start) -> tuple[float, float]:
+    """(m, deg): the distance between two (x, y, theta) poses, and their attitude
+    difference wrapped to [-180, 180]."""
+    d = math.hypot(pose[0] - start[0], pose[1] - start[1])
+    a = math.degrees(math.remainder(pose[2] - start[2], 2 * math.pi))
+    return d, abs(a)
+
+
+def fly_campaign(plan: CampaignPlan, call: Callable[..., dict], runs_dir: Path,
+                 confirm: Callable[[str], bool] | None = None,
+                 say: Callable[[str], None] = lambda line: None) -> Flown:
+    """Fly ``plan`` (module docstring); ``confirm(question)`` None: no questions."""
+    runs_dir = Path(runs_dir)
+    flown = Flown(start=plan.start, trials={c: [] for c in plan.controllers})
+    total = plan.trials * len(plan.controllers)
+    n = 0
+    for i in range(plan.trials):
+        for c in plan.controllers:
+            if flown.start is not None:
+                _return(plan, call, runs_dir, flown, say)
+            n += 1
+            what = (f"trial {i + 1}/{plan.trials} ({n}/{total}) of {plan.scenario} with "
+                    f"{c.upper()} on {plan.platform}")
+            if confirm is not None and not confirm(f"{what}: start it?"):
+                flown.stopped = f"the operator stopped before {what}"
+                raise CampaignError(flown.stopped, flown)
+            say(f"{what}: flying")
+            r = call("run", platform=plan.platform, controller=c, scenario=plan.scenario,
+                     duration=plan.duration_s, config_text=plan.flight_config, wait=True)
+            run = r["run"]
+            flown.trials[c].append(run)
+            if r.get("exit") not in (0, None) or r.get("state") != "collected":
+                flown.stopped = (f"{what}: run {run} ended {r.get('state')}, exit "
+                                 f"{r.get('exit')}: the campaign stops (valves closed)")
+                raise CampaignError(flown.stopped, flown)
+            if flown.start is None:
+                flown.start = first_pose(runs_dir / run)
+                say(f"start pose (trial 1's): x {flown.start[0]:.4f} m, y "
+                    f"{flown.start[1]:.4f} m, theta {math.degrees(flown.start[2]):.2f} deg")
+            say(f"{what}: done, run {run}")
+    return flown
+
+
+def _return(plan, call, runs_dir, flown, say) -> None:
+    say(f"return to the start (x {flown.start[0]:.3f} m, y {flown.start[1]:.3f} m, "
+        f"theta {math.degrees(flown.start[2]):.1f} deg)")
+    r = call("run", platform=plan.platform, controller="pd", scenario=RETURN_SCENARIO,
+             duration=plan.return_timeout_s, config_text=plan.flight_config,
+             overrides=return_overrides(flown.start), wait=True)
+    run = r["run"]
+    if r.get("exit") not in (0, None) or r.get("state") != "collected":
+        flown.stopped = (f"the return to the start, run {run}, ended {r.get('state')}, exit "
+                         f"{r.get('exit')}: the campaign stops (valves closed)")
+        raise CampaignError(flown.stopped, flown)
+    d, a = pose_error(final_pose(runs_dir / run), flown.start)
+    flown.returns.append({"run": run, "error_m": round(d, 5), "error_deg": round(a, 4)})
+    if d > plan.tolerance_m or a > plan.tolerance_deg:
+        flown.stopped = (f"the return to the start, run {run}, ended {d * 100:.1f} cm and "
+                         f"{a:.1f} deg from it: expected within {plan.tolerance_m * 100:g} cm "
+                         f"and {plan.tolerance_deg:g} deg; the campaign stops")
+        raise CampaignError(flown.stopped, flown)
+    say(f"back at the start: {d * 1000:.1f} mm, {a:.2f} deg off (run {run})")
