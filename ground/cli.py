@@ -456,16 +456,21 @@ def cmd_deploy(args) -> int:
     return 0
 
 
+def _flight_config_text(args) -> str | None:
+    """``--flight-config FILE``'s text (None without it); ConfigError naming the file."""
+    if args.flight_config is None:
+        return None
+    try:
+        return args.flight_config.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{args.flight_config}: expected a readable file, got: "
+                          f"{exc.strerror}") from None
+
+
 def cmd_run(args) -> int:
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration: expected a number > 0, got {args.duration!r}")
-    text = None
-    if args.flight_config is not None:
-        try:
-            text = args.flight_config.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"{args.flight_config}: expected a readable file, got: "
-                              f"{exc.strerror}") from None
+    text = _flight_config_text(args)
     r = call(args, "run", platform=args.platform, controller=args.controller,
              scenario=args.scenario, duration=args.duration, config_text=text, wait=args.wait)
     if args.wait:
@@ -637,13 +642,7 @@ def cmd_campaign(args) -> int:
         if v is not None and not (math.isfinite(v) and v > 0):
             raise ConfigError(f"--{name.replace('_', '-')}: expected a number > 0, got {v!r}")
     formats = parse_formats(args.format)
-    text = None
-    if args.flight_config is not None:
-        try:
-            text = args.flight_config.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"{args.flight_config}: expected a readable file, got: "
-                              f"{exc.strerror}") from None
+    text = _flight_config_text(args)
     controllers = ("pd", "sac") if args.controller == "both" else (args.controller,)
     plan = CampaignPlan(args.platform, args.scenario, controllers, args.trials,
                         duration_s=args.duration, start=_parse_start(args.start),
