@@ -3,14 +3,14 @@
 For every trial, for every controller asked (PD then SAC, so the two fly the same
 conditions as nearly as a lab can):
 
-1. **the return to the start** (all but the very first flight, and that one too when
+1. **the operator's confirmation** (``confirm``; none with ``--yes``), before anything
+   moves: the fan set, the mass on, people clear;
+2. **the return to the start** (all but the very first flight, and that one too when
    the start pose is given): a run of the hold guidance (flightsw.tick.guidance:
    a smooth straight move at 5 cm/s and 5 deg/s, station-keeping, the run ending once
    within 1 cm and 1 deg for 2 s) flown by the flight software with the PD; its log
    collected, and its last estimated pose checked within ``tolerance_m`` (2 cm) and
    ``tolerance_deg`` (2 deg) of the start: if not, the campaign stops there;
-2. **the operator's confirmation** (``confirm``; none with ``--yes``): the fan set, the
-   mass on, people clear;
 3. **the trial**: a run of the scenario, waited for and its log collected. A trial
    that ends with a fault stops the campaign (the valves are closed: the flight
    software ends every run so); what was collected is reported.
@@ -95,14 +95,16 @@ def fly_campaign(plan: CampaignPlan, call: Callable[..., dict], runs_dir: Path,
     n = 0
     for i in range(plan.trials):
         for c in plan.controllers:
-            if flown.start is not None:
-                _return(plan, call, runs_dir, flown, say)
             n += 1
             what = (f"trial {i + 1}/{plan.trials} ({n}/{total}) of {plan.scenario} with "
                     f"{c.upper()} on {plan.platform}")
-            if confirm is not None and not confirm(f"{what}: start it?"):
+            # asked before anything moves: the return is a flight too
+            back = "the return to the start, then " if flown.start is not None else ""
+            if confirm is not None and not confirm(f"{what}: fly {back}the trial?"):
                 flown.stopped = f"the operator stopped before {what}"
                 raise CampaignError(flown.stopped, flown)
+            if flown.start is not None:
+                _return(plan, call, runs_dir, flown, say)
             say(f"{what}: flying")
             r = call("run", platform=plan.platform, controller=c, scenario=plan.scenario,
                      duration=plan.duration_s, config_text=plan.flight_config, wait=True)

@@ -170,10 +170,12 @@ class Station:
                 return False
         return True
 
-    def ground(self, *args, check=True, timeout=300):
-        """The `ground` CLI; returns (exit code, stdout, stderr)."""
+    def ground(self, *args, check=True, timeout=300, input=None):
+        """The `ground` CLI, ``input`` its stdin (text; None: none); returns (exit
+        code, stdout, stderr)."""
         p = subprocess.run([sys.executable, "-m", "ground", "--config", str(self.config), *args],
-                           capture_output=True, text=True, timeout=timeout)
+                           capture_output=True, text=True, timeout=timeout,
+                           input="" if input is None else input)
         if check and p.returncode != 0:
             raise AssertionError(f"ground {' '.join(args)}: exit {p.returncode}: {p.stderr}")
         return p.returncode, p.stdout, p.stderr

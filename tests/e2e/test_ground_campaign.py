@@ -87,3 +87,40 @@ def test_three_trials_with_returns_to_the_start(tmp_path, wheel):
     assert np.allclose(stats[:, i], stack[:, 0].mean(axis=0), rtol=0, atol=1e-9)
     assert np.allclose(stats[:, i + 1], stack[:, 0].std(axis=0, ddof=1), rtol=0, atol=1e-9)
     assert (out_dir / "summary.json").is_file()
+
+
+def test_both_controllers_and_the_operator_stopping_it(tmp_path, wheel):
+    """PD then SAC in a trial, a return before each flight but the first, and the
+    operator answering "n" before trial 2: the campaign stops there (exit 1, nothing
+    more flown), and the report is built from the two trials that flew."""
+    station = Station(tmp_path).start()
+    try:
+        station.ground("deploy", "red", str(wheel))
+        serve = station.platforms["red"].serve("nominal", 60.0, "--flights", "3")
+        out_dir = tmp_path / "report"
+        code, out, err = station.ground("--json", "campaign", "red", "--scenario", "nominal",
+                                        "--controller", "both", "--trials", "2", "--duration",
+                                        "12", "--out", str(out_dir), input="y\nyes\nn\n",
+                                        timeout=600, check=False)
+        shim = json.loads(serve.communicate(timeout=60)[0])
+    finally:
+        station.stop()
+    assert code == 1, (out, err[-3000:])
+    # the questions: one per flight, asked before it moves; the third answered "n"
+    assert err.count("[y/N]") == 3
+    assert ("trial 2/2 (3/4) of nominal with PD on red: fly the return to the start, "
+            "then the trial? [y/N]") in err
+    # three flights: PD, the return, SAC; trial 2's return was asked for first, and not flown
+    assert [f["ended"] for f in shim["flights"]] == ["flight ended"] * 3, shim["flights"]
+    metas = sorted((json.loads((p / "run.json").read_text()) for p in station.runs.iterdir()
+                    if (p / "run.json").is_file()), key=lambda m: m["requested_utc"])
+    assert [(m["controller"], m["scenario"]) for m in metas] == [
+        ("pd", "nominal"), ("pd", "return-to-start"), ("sac", "nominal")]
+    assert all(m["state"] == "collected" and m["exit"] == 0 for m in metas)
+    # the report, from the two trials, with the stop on record
+    summary = json.loads((out_dir / "summary.json").read_text())
+    assert "operator stopped before trial 2/2" in summary["spec"]["stopped"]
+    assert set(summary["controllers"]) == {"pd", "sac"}
+    for c in ("pd", "sac"):
+        assert len(summary["controllers"][c]["trials"]) == 1
+    assert (out_dir / "pd-stats.csv").is_file() and (out_dir / "sac-stats.csv").is_file()

@@ -1,0 +1,147 @@
+"""ground.campaign.runner's sequencing, against a stand-in for the ground daemon's
+``call``: the order of trials and returns, the operator's answers, and every way the
+campaign stops (a trial's fault, a failed return, a return ended too far). The logs'
+poses are stand-ins here (``first_pose``/``final_pose`` replaced); the real logs, the
+real daemons and the real flight software fly it in tests/e2e/test_ground_campaign.py.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+import ground.campaign.runner as runner
+from ground.campaign.runner import (CampaignError, CampaignPlan, fly_campaign,
+                                    pose_error, return_overrides)
+
+START = (1.5, 0.3, math.radians(179.0))
+
+
+class Daemon:
+    """Answers ``run`` as the ground daemon does (wait=True): a run name, its state and
+    exit; ``exits`` and ``ends`` say how the n-th run and the n-th return end."""
+
+    def __init__(self, exits=None, return_end=None, return_exit=0):
+        self.calls = []
+        self.exits = exits or {}
+        self.return_end = return_end or (START[0] + 0.004, START[1] - 0.003,
+                                          math.radians(-179.5))
+        self.return_exit = return_exit
+        self.ends = {}
+
+    def __call__(self, op, **kw):
+        assert op == "run"
+        n = len(self.calls)
+        name = f"run{n:02d}"
+        self.calls.append((name, kw))
+        if kw["scenario"] == runner.RETURN_SCENARIO:
+            self.ends[name] = self.return_end
+            return {"run": name, "state": "collected", "exit": self.return_exit}
+        return {"run": name, "state": "collected", "exit": self.exits.get(n, 0)}
+
+    def order(self):
+        return [("return" if kw["scenario"] == runner.RETURN_SCENARIO else kw["controller"])
+                for _, kw in self.calls]
+
+
+@pytest.fixture
+def daemon(monkeypatch, tmp_path):
+    d = Daemon()
+    monkeypatch.setattr(runner, "first_pose", lambda folder: START)
+    monkeypatch.setattr(runner, "final_pose", lambda folder: d.ends[folder.name])
+    return d
+
+
+def plan(**kw):
+    base = dict(platform="red", scenario="fan", controllers=("pd", "sac"), trials=2,
+                duration_s=30.0)
+    base.update(kw)
+    return CampaignPlan(**base)
+
+
+def test_both_controllers_fly_each_trial_with_a_return_before_every_flight_but_the_first(daemon, tmp_path):
+    flown = fly_campaign(plan(), daemon, tmp_path)
+    assert daemon.order() == ["pd", "return", "sac", "return", "pd", "return", "sac"]
+    assert flown.trials == {"pd": ["run00", "run04"], "sac": ["run02", "run06"]}
+    assert flown.start == START and flown.stopped is None
+    assert [r["run"] for r in flown.returns] == ["run01", "run03", "run05"]
+    # every return is the hold to the start, flown with PD, to the return timeout
+    for name, kw in daemon.calls:
+        if kw["scenario"] == runner.RETURN_SCENARIO:
+            assert kw["controller"] == "pd" and kw["duration"] == 120.0
+            assert kw["overrides"] == return_overrides(START)
+        else:
+            assert kw["scenario"] == "fan" and kw["duration"] == 30.0 and "overrides" not in kw
+    # the end error across the +-180 deg seam: 179 deg against -179.5 deg is 1.5 deg
+    assert flown.returns[0]["error_m"] == pytest.approx(0.005, abs=1e-5)
+    assert flown.returns[0]["error_deg"] == pytest.approx(1.5, abs=1e-4)
+
+
+def test_a_given_start_is_returned_to_before_the_first_trial(daemon, tmp_path):
+    fly_campaign(plan(controllers=("sac",), trials=1, start=START), daemon, tmp_path)
+    assert daemon.order() == ["return", "sac"]
+
+
+def test_return_overrides_are_the_hold_at_the_start_with_the_attitude_wrapped():
+    o = return_overrides((1.0, -2.0, math.radians(370.0)))
+    assert o == {"guidance.kind": "hold", "guidance.hold_position_m": [1.0, -2.0],
+                 "guidance.hold_attitude_deg": pytest.approx(10.0, abs=1e-9)}
+    assert pose_error((0.0, 0.0, math.radians(-179.0)), (0.03, 0.04, math.radians(179.0))) \
+        == pytest.approx((0.05, 2.0), abs=1e-9)
+
+
+def test_the_operator_answering_no_stops_before_the_flight_and_keeps_what_flew(daemon, tmp_path):
+    answers = iter([True, True, False])
+    questions = []
+
+    def confirm(q):
+        questions.append(q)
+        return next(answers)
+
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), daemon, tmp_path, confirm=confirm)
+    # the third flight (trial 2's PD) is asked before its return: neither flies
+    assert daemon.order() == ["pd", "return", "sac"]
+    assert questions[0] == "trial 1/2 (1/4) of fan with PD on red: fly the trial?"
+    assert questions[2] == ("trial 2/2 (3/4) of fan with PD on red: fly the return to "
+                            "the start, then the trial?")
+    assert exc.value.flown.trials == {"pd": ["run00"], "sac": ["run02"]}
+    assert "operator stopped before trial 2/2" in str(exc.value)
+
+
+def test_a_trial_that_faults_stops_the_campaign_and_is_kept_on_record(daemon, tmp_path):
+    daemon.exits = {2: 3}                          # SAC's first trial: exit 3 (a fault)
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), daemon, tmp_path)
+    assert daemon.order() == ["pd", "return", "sac"]
+    assert exc.value.flown.trials["sac"] == ["run02"]
+    assert "run run02 ended collected, exit 3" in str(exc.value)
+
+
+def test_a_return_that_faults_stops_before_the_next_trial(daemon, tmp_path):
+    daemon.return_exit = 4
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), daemon, tmp_path)
+    assert daemon.order() == ["pd", "return"]
+    assert "the return to the start, run run01, ended collected, exit 4" in str(exc.value)
+
+
+@pytest.mark.parametrize("end, what", [
+    ((START[0] + 0.021, START[1], START[2]), "2.1 cm and 0.0 deg"),
+    ((START[0], START[1], START[2] + math.radians(2.1)), "0.0 cm and 2.1 deg"),
+])
+def test_a_return_ended_beyond_2_cm_or_2_deg_stops_the_campaign(daemon, tmp_path, end, what):
+    daemon.return_end = end
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), daemon, tmp_path)
+    assert daemon.order() == ["pd", "return"]
+    assert f"ended {what} from it: expected within 2 cm and 2 deg" in str(exc.value)
+    assert exc.value.flown.returns[0]["run"] == "run01"
+
+
+def test_a_return_just_inside_the_tolerances_goes_on(daemon, tmp_path):
+    daemon.return_end = (START[0] + 0.0199, START[1], START[2] - math.radians(1.99))
+    flown = fly_campaign(plan(trials=1), daemon, tmp_path)
+    assert daemon.order() == ["pd", "return", "sac"]
+    assert flown.stopped is None
