@@ -235,9 +235,10 @@ class GuidanceConfig:
     # One turn either way is every phase.
     start_phase_deg: float = number("deg, from table +x", ge=-360, le=360, default=0.0)
     # The hold (kind = "hold"): the target (inside the geofence, checked across values),
-    # the move's largest speed and rate (a gentle move: 5 cm/s, 5 deg/s, well inside
-    # what 0.25 N nozzles stop on 17 kg), and when it has arrived: within both
-    # tolerances for hold_settle_s on end (the run then ends normally).
+    # the move's largest speed and rate (a gentle move: 5 cm/s, 5 deg/s; the speed is
+    # checked across values to stop within the geofence margin on half the nozzles'
+    # force), and when it has arrived: within both tolerances for hold_settle_s on end
+    # (the run then ends normally; at least 0.1 s, 50 ticks: not a pass through).
     hold_position_m: tuple[float, float] = vector(2, "m, table frame", ge=0, le=50,
                                                   default=(0.0, 0.0))
     hold_attitude_deg: float = number("deg, from table +x", ge=-360, le=360, default=0.0)
@@ -245,7 +246,7 @@ class GuidanceConfig:
     hold_rate_degps: float = number("deg/s", ge=0.1, le=90, default=5.0)
     hold_tolerance_m: float = number("m", ge=0.001, le=1, default=0.01)
     hold_tolerance_deg: float = number("deg", ge=0.01, le=90, default=1.0)
-    hold_settle_s: float = number("s", ge=0, le=600, default=2.0)
+    hold_settle_s: float = number("s", ge=0.1, le=600, default=2.0)
 
 
 @dataclass(frozen=True)
@@ -746,6 +747,13 @@ def _check_io(cfg: FlightConfig, source: str, errs: _Errors | None = None,
             if cfg.guidance.kind == "hold" and not (m <= hx <= sx - m and m <= hy <= sy - m):
                 bad("guidance.hold_position_m", f"expected a point inside the geofence "
                     f"(table {sx:g} x {sy:g} m less {m:g} m), got ({hx:g}, {hy:g})")
+            if cfg.guidance.kind == "hold":
+                v, a = cfg.guidance.hold_speed_mps, _braking_mps2(cfg)
+                if a <= 0 or v * v / (2.0 * a) > m:
+                    vmax = math.sqrt(2.0 * a * m) if a > 0 else 0.0
+                    bad("guidance.hold_speed_mps", f"expected at most {vmax:.3g} m/s (a "
+                        f"stop within safety.geofence_margin_m, {m:g} m, on half the "
+                        f"nozzles' force in the weakest direction, {a:.3g} m/s^2), got {v:g}")
             (cx, cy), r = cfg.guidance.center_m, cfg.guidance.radius_m
             if cx - r < m or cy - r < m or cx + r > sx - m or cy + r > sy - m:
                 bad("guidance.radius_m", f"expected a circle inside the geofence (table "
@@ -753,6 +761,20 @@ def _check_io(cfg: FlightConfig, source: str, errs: _Errors | None = None,
                     f"({cx:g}, {cy:g})")
     if own:
         errs.raise_if_any()
+
+
+def _braking_mps2(cfg) -> float:
+    """The deceleration (m/s^2) the hold's speed is checked against: half the nozzles'
+    force (duty-limited) in the weakest of 72 directions, over the mass. Half: the
+    nozzles also hold the attitude, and the controller does not brake flat out."""
+    duty = cfg.thrusters.duty_max_percent / 100.0
+    worst = math.inf
+    for k in range(72):
+        ux, uy = math.cos(k * math.pi / 36.0), math.sin(k * math.pi / 36.0)
+        f = sum(n.max_thrust_n * duty * max(0.0, n.direction[0] * ux + n.direction[1] * uy)
+                for n in cfg.thrusters.nozzle)
+        worst = min(worst, f)
+    return 0.5 * worst / cfg.platform.mass_kg
 
 
 def _from_data(data: dict, source: str) -> FlightConfig:
@@ -809,21 +831,32 @@ def default_config() -> FlightConfig:
 def with_overrides(cfg: FlightConfig, **dotted: Any) -> FlightConfig:
     """A copy of ``cfg`` with values replaced by dotted key, checked like the file.
 
-    ``with_overrides(cfg, **{"control.position": "pd", "run.duration_s": 20.0})``
+    ``with_overrides(cfg, **{"control.position": "pd", "run.duration_s": 20.0})``;
+    a list of tables by index: ``thrusters.nozzle.0.max_thrust_n``.
     """
     data = as_dict(cfg)
     for key, value in dotted.items():
         node = data
         parts = key.split(".")
         for depth, p in enumerate(parts[:-1]):
-            if not isinstance(node.get(p), dict):
+            if isinstance(node, list):     # a list of tables (thrusters.nozzle.3.x)
+                where = ".".join(parts[:depth])
+                if not (p.isdigit() and int(p) < len(node)):
+                    raise ConfigError(f"override: {key}: unknown key (expected an index "
+                                      f"0..{len(node) - 1} of {where}), got {p!r}")
+                node = node[int(p)]
+                continue
+            sub = node.get(p)
+            if not (isinstance(sub, dict) or (isinstance(sub, list) and sub
+                                              and isinstance(sub[0], dict))):
                 where = ".".join(parts[:depth]) or "the top level"
-                tables = [k for k, v in node.items() if isinstance(v, dict)]
+                tables = [k for k, v in node.items() if isinstance(v, dict)
+                          or (isinstance(v, list) and v and isinstance(v[0], dict))]
                 expected = (f"one of the tables of {where}: {', '.join(tables)}" if tables
                             else f"a table, but {where} holds none")
                 raise ConfigError(f"override: {key}: unknown key (expected {expected}), "
                                   f"got {p!r}")
-            node = node[p]
+            node = sub
         node[parts[-1]] = as_dict(value)   # tuples, as the config holds them, become lists
     return _from_data(data, "override")
 

@@ -652,18 +652,22 @@ def cmd_campaign(args) -> int:
         f"{args.platform}-{args.scenario or 'campaign'}-{time.strftime('%Y%m%dT%H%M%S')}")
     say = (lambda line: None) if args.json else (
         lambda line: print(f"campaign: {line}", file=sys.stderr, flush=True))
-    stopped = None
+    stopped, interrupted = None, False
     try:
         flown = fly_campaign(plan, lambda op, **kw: call(args, op, **kw), runs_dir,
                              confirm=None if args.yes else _ask, say=say)
     except CampaignError as exc:
-        stopped = str(exc)
+        stopped, interrupted = str(exc), exc.interrupted
         flown = exc.flown
-    if flown is None or not any(flown.trials.values()):
-        raise Failed(f"campaign: {stopped or 'no trial flown'}")
     done = {c: [runs_dir / r for r in rs] for c, rs in flown.trials.items()}
     # a trial that ended badly is on record but not in the statistics
     ok = {c: [f for f in fs if _trial_ok(f)] for c, fs in done.items()}
+    ok = {c: fs for c, fs in ok.items() if fs}
+    if not ok:
+        if interrupted:
+            print(f"campaign: {stopped}", file=sys.stderr)
+            return 130
+        raise Failed(f"campaign: {stopped or 'no trial flown'}; no trial to report")
     camp = campaign_from_logs(args.scenario, ok, spec={
         "platform": args.platform, "start": list(flown.start) if flown.start else None,
         "returns": flown.returns, "stopped": stopped})
@@ -684,17 +688,22 @@ def cmd_campaign(args) -> int:
     if stopped:
         lines.append(f"  stopped early: {stopped}")
     _out(args, summary, "\n".join(lines))
+    if interrupted:
+        print(f"campaign: {stopped}", file=sys.stderr)
+        return 130
     if stopped:
         raise Failed(f"campaign: {stopped}")
     return 0
 
 
 def _trial_ok(folder: Path) -> bool:
+    """A trial for the statistics: collected, exit 0, no fault (the runner's test)."""
     try:
         meta = json.loads((folder / "run.json").read_text())
     except (OSError, ValueError):
         return False
-    return meta.get("state") == "collected" and meta.get("exit") in (0, None)
+    return (meta.get("state") == "collected" and meta.get("exit") == 0
+            and not (meta.get("summary") or {}).get("faults"))
 
 
 def _run_config(done: dict):

@@ -332,7 +332,8 @@ class GroundDaemon:
         await self.collector.done(rec)
         return {"ok": True, "run": rec.name, "state": rec.meta["state"],
                 "exit": rec.meta.get("exit"), "log": rec.meta.get("log"),
-                "live": rec.meta.get("live")}
+                "live": rec.meta.get("live"), "valves_off": rec.meta.get("valves_off"),
+                "summary": rec.meta.get("summary")}
 
     async def op_abort(self, say, platform: str) -> dict:
         return await self._link(platform).call({"cmd": "abort"})

@@ -629,6 +629,10 @@ def cmd_serve(args) -> int:
     if args.flights < 1 or (args.flights > 1 and args.timing != "lockstep"):
         raise ConfigError(f"--flights: expected 1, or more with --timing lockstep, got "
                           f"{args.flights} ({args.timing})")
+    if args.flights > 1 and cfg.safety.air_bearing_in_safe:
+        raise ConfigError(f"--flights: expected 1 with safety.air_bearing_in_safe true in "
+                          f"the flight configuration (a flight's end is its frame with the "
+                          f"air bearing off), got {args.flights}")
     mocap, (host, port), poses = _serve_mocap(args, cfg)
     board = Board(len(cfg.thrusters.nozzle), args.transport, args.framing, device=args.device,
                   udp_port=args.udp_port, garbage=args.garbage, seed=args.seed)

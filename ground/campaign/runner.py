@@ -11,9 +11,11 @@ conditions as nearly as a lab can):
    within 1 cm and 1 deg for 2 s) flown by the flight software with the PD; its log
    collected, and its last estimated pose checked within ``tolerance_m`` (2 cm) and
    ``tolerance_deg`` (2 deg) of the start: if not, the campaign stops there;
-3. **the trial**: a run of the scenario, waited for and its log collected. A trial
-   that ends with a fault stops the campaign (the valves are closed: the flight
-   software ends every run so); what was collected is reported.
+3. **the trial**: a run of the scenario, waited for and its log collected. A flight
+   that does not end clean (collected, exit 0, no fault, the valves confirmed closed;
+   a return also settled) stops the campaign, and so do a failed call to the daemon
+   and Ctrl-C, both after telling the platform to abort; what was collected is
+   reported.
 
 The start pose is given (``start``), or else the pose the first trial started from
 (its first RUNNING estimate). At the end, the report of :mod:`ground.campaign.fromlogs`
@@ -39,11 +41,12 @@ RETURN_SCENARIO = "return-to-start"
 
 class CampaignError(RuntimeError):
     """The campaign stopped: a return, a trial or the operator said so; ``flown``: what
-    it flew until then (its trials are reported)."""
+    it flew until then (its trials are reported); ``interrupted``: by Ctrl-C."""
 
     def __init__(self, message: str, flown=None):
         super().__init__(message)
         self.flown = flown
+        self.interrupted = False
 
 
 @dataclass
@@ -71,10 +74,15 @@ class Flown:
     stopped: str | None = None
 
 
-def return_overrides(start) -> dict:
+def return_overrides(start, tolerance_m: float = 0.02, tolerance_deg: float = 2.0) -> dict:
+    """The return's configuration: the hold at ``start`` (x m, y m, theta rad), settled
+    within half the campaign's tolerances, so that a settled return always passes its
+    check whatever the platform's own hold tolerances are."""
     x, y, th = start
     return {"guidance.kind": "hold", "guidance.hold_position_m": [float(x), float(y)],
-            "guidance.hold_attitude_deg": math.degrees(math.remainder(th, 2 * math.pi))}
+            "guidance.hold_attitude_deg": math.degrees(math.remainder(th, 2 * math.pi)),
+            "guidance.hold_tolerance_m": tolerance_m / 2.0,
+            "guidance.hold_tolerance_deg": tolerance_deg / 2.0}
 
 
 def pose_error(pose, start) -> tuple[float, float]:
@@ -88,9 +96,68 @@ def pose_error(pose, start) -> tuple[float, float]:
 def fly_campaign(plan: CampaignPlan, call: Callable[..., dict], runs_dir: Path,
                  confirm: Callable[[str], bool] | None = None,
                  say: Callable[[str], None] = lambda line: None) -> Flown:
-    """Fly ``plan`` (module docstring); ``confirm(question)`` None: no questions."""
+    """Fly ``plan`` (module docstring); ``confirm(question)`` None: no questions.
+
+    Every stop is a :class:`CampaignError` carrying what flew: an operator's no, a
+    flight not ended clean (:func:`_accept`), a call to the daemon that failed (the
+    platform is then told to abort, as far as it can be reached), and Ctrl-C
+    (KeyboardInterrupt: the platform is told to abort, ``interrupted`` set)."""
     runs_dir = Path(runs_dir)
     flown = Flown(start=plan.start, trials={c: [] for c in plan.controllers})
+    try:
+        _fly(plan, call, runs_dir, confirm, say, flown)
+    except KeyboardInterrupt:
+        told = _abort(plan, call)
+        flown.stopped = (f"interrupted (Ctrl-C): {told}")
+        exc = CampaignError(flown.stopped, flown)
+        exc.interrupted = True
+        raise exc from None
+    return flown
+
+
+def _abort(plan, call) -> str:
+    """Tell the platform to abort whatever it flies (best effort: say what came of it)."""
+    try:
+        call("abort", platform=plan.platform)
+        return f"{plan.platform} was told to abort its run"
+    except BaseException as exc:  # noqa: BLE001 - a second Ctrl-C, the daemon gone
+        return (f"{plan.platform} could NOT be told to abort ({type(exc).__name__}: "
+                f"{exc}): check it with `ground status {plan.platform}`")
+
+
+def _run(plan, call, what, flown, **kw) -> dict:
+    """One flight through the daemon; a failed call stops the campaign, the platform
+    told to abort (a run may have started before the call failed)."""
+    try:
+        return call("run", platform=plan.platform, wait=True, **kw)
+    except Exception as exc:  # noqa: BLE001 - the daemon's refusal, a lost connection
+        flown.stopped = f"{what}: {exc}; {_abort(plan, call)}"
+        raise CampaignError(flown.stopped, flown) from exc
+
+
+def _accept(r: dict, what: str, flown, *, hold: bool = False) -> None:
+    """A flight counts only when it ended clean: collected, exit 0 (None is no exit
+    record: orphaned by a daemon restart), valves confirmed closed, no fault, and a
+    return settled at its target (not ended by its time-out)."""
+    summary = r.get("summary") or {}
+    faults = summary.get("faults") or []
+    problems = []
+    if r.get("state") != "collected":
+        problems.append(f"ended {r.get('state')} (log not collected)")
+    if r.get("exit") != 0:
+        problems.append(f"exit {r.get('exit')}")
+    if faults:
+        problems.append(f"faults {', '.join(map(str, faults))}")
+    if hold and summary.get("settled") is not True:
+        problems.append("not settled at the start within its time-out")
+    if r.get("valves_off") is not True:
+        problems.append("valves NOT CONFIRMED CLOSED: check the platform now")
+    if problems:
+        flown.stopped = f"{what}, run {r.get('run')}: {'; '.join(problems)}: the campaign stops"
+        raise CampaignError(flown.stopped, flown)
+
+
+def _fly(plan, call, runs_dir, confirm, say, flown) -> None:
     total = plan.trials * len(plan.controllers)
     n = 0
     for i in range(plan.trials):
@@ -106,36 +173,31 @@ def fly_campaign(plan: CampaignPlan, call: Callable[..., dict], runs_dir: Path,
             if flown.start is not None:
                 _return(plan, call, runs_dir, flown, say)
             say(f"{what}: flying")
-            r = call("run", platform=plan.platform, controller=c, scenario=plan.scenario,
-                     duration=plan.duration_s, config_text=plan.flight_config, wait=True)
+            r = _run(plan, call, what, flown, controller=c, scenario=plan.scenario,
+                     duration=plan.duration_s, config_text=plan.flight_config)
             run = r["run"]
             flown.trials[c].append(run)
-            if r.get("exit") not in (0, None) or r.get("state") != "collected":
-                flown.stopped = (f"{what}: run {run} ended {r.get('state')}, exit "
-                                 f"{r.get('exit')}: the campaign stops (valves closed)")
-                raise CampaignError(flown.stopped, flown)
+            _accept(r, what, flown)
             if flown.start is None:
                 flown.start = first_pose(runs_dir / run)
                 say(f"start pose (trial 1's): x {flown.start[0]:.4f} m, y "
                     f"{flown.start[1]:.4f} m, theta {math.degrees(flown.start[2]):.2f} deg")
             say(f"{what}: done, run {run}")
-    return flown
 
 
 def _return(plan, call, runs_dir, flown, say) -> None:
     say(f"return to the start (x {flown.start[0]:.3f} m, y {flown.start[1]:.3f} m, "
         f"theta {math.degrees(flown.start[2]):.1f} deg)")
-    r = call("run", platform=plan.platform, controller="pd", scenario=RETURN_SCENARIO,
+    what = "the return to the start"
+    r = _run(plan, call, what, flown, controller="pd", scenario=RETURN_SCENARIO,
              duration=plan.return_timeout_s, config_text=plan.flight_config,
-             overrides=return_overrides(flown.start), wait=True)
+             overrides=return_overrides(flown.start, plan.tolerance_m, plan.tolerance_deg))
     run = r["run"]
-    if r.get("exit") not in (0, None) or r.get("state") != "collected":
-        flown.stopped = (f"the return to the start, run {run}, ended {r.get('state')}, exit "
-                         f"{r.get('exit')}: the campaign stops (valves closed)")
-        raise CampaignError(flown.stopped, flown)
+    _accept(r, what, flown, hold=True)
     d, a = pose_error(final_pose(runs_dir / run), flown.start)
     flown.returns.append({"run": run, "error_m": round(d, 5), "error_deg": round(a, 4)})
-    if d > plan.tolerance_m or a > plan.tolerance_deg:
+    # "not within" rather than "beyond": a NaN pose is not within anything
+    if not (d <= plan.tolerance_m and a <= plan.tolerance_deg):
         flown.stopped = (f"the return to the start, run {run}, ended {d * 100:.1f} cm and "
                          f"{a:.1f} deg from it: expected within {plan.tolerance_m * 100:g} cm "
                          f"and {plan.tolerance_deg:g} deg; the campaign stops")

@@ -58,8 +58,9 @@ class Trial:
 
 @dataclass
 class ControllerStats:
-    """Over the trials of one controller: ``mean`` and ``sd`` (ddof = 1), each
-    (len(SERIES), T); the figures of merit (mm, steady state t >= 30 s)."""
+    """Over the trials of one controller: ``mean`` and ``sd`` (ddof = 1; NaN for one
+    trial), each (len(SERIES), T); the figures of merit (mm, steady state t >= 30 s;
+    NaN where undefined)."""
 
     controller: str
     seeds: list[int]
@@ -74,14 +75,16 @@ class ControllerStats:
     def of(cls, controller: str, trials: list[Trial]) -> "ControllerStats":
         stack = np.stack([tr.series for tr in trials])        # (N, S, T)
         mean = stack.mean(axis=0)
-        sd = stack.std(axis=0, ddof=1) if len(trials) > 1 else np.zeros_like(mean)
+        # one trial has no spread to speak of: NaN (null in summary.json), not 0
+        sd = (stack.std(axis=0, ddof=1) if len(trials) > 1
+              else np.full_like(mean, np.nan))
         t = trials[0].t
         steady = t >= STEADY_START_S - 1e-9
         err, err_sd = mean[0], sd[0]
         if steady.any():
             a = float(err[steady].max())
-            b = float((err + 3.0 * err_sd)[steady].max())
-            c = float((3.0 * err_sd)[steady].max())
+            b = float(np.max((err + 3.0 * err_sd)[steady]))     # NaN for one trial
+            c = float(np.max((3.0 * err_sd)[steady]))
         else:
             a = b = c = math.nan
         return cls(controller, [tr.seed for tr in trials], mean, sd, a, b, c, trials)

@@ -27,7 +27,7 @@ no tick), as a campaign on a real table needs (the return to the start, then the
 next trial): a flight has ended with its frame of SAFE (the air bearing off), or when
 it stops answering (``answer_timeout_s``); the next starts when a frame with the air bearing on answers
 its first pose, repeated until then for up to ``start_timeout_s`` (frames with it off
-are a flight going or one starting; ``safety.air_bearing_in_safe`` true is not for
+are a flight going or one starting; ``safety.air_bearing_in_safe`` true is refused in
 this mode). ``duration_s`` caps each flight. Each flight's clock starts at
 0 (a lockstep flight ticks on its poses' stamps, from its first), and so does the
 scenario's: a scheduled perturbation (eq. 4.3's, the fan) starts again in every
@@ -195,6 +195,13 @@ class Shim:
         if flights < 1 or (flights > 1 and timing != "lockstep"):
             raise ValueError(f"Shim: flights: expected 1, or more in lockstep, got {flights!r} "
                              f"({timing})")
+        if flights > 1 and cfg.safety.air_bearing_in_safe:
+            # a flight's end is its frame with the air bearing off: with it kept on in
+            # SAFE, one would end only on the answer time-out, and a next flight's
+            # frames could be taken for the last one's answers
+            raise ValueError("Shim: flights: expected 1 with safety.air_bearing_in_safe "
+                             f"true (a flight's end is its frame with the air bearing "
+                             f"off), got {flights!r}")
         self.flights = int(flights)
         self.flight_ends: list = []
         self.cfg = cfg

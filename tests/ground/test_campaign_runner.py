@@ -22,23 +22,32 @@ class Daemon:
     """Answers ``run`` as the ground daemon does (wait=True): a run name, its state and
     exit; ``exits`` and ``ends`` say how the n-th run and the n-th return end."""
 
-    def __init__(self, exits=None, return_end=None, return_exit=0):
+    def __init__(self):
         self.calls = []
-        self.exits = exits or {}
-        self.return_end = return_end or (START[0] + 0.004, START[1] - 0.003,
-                                          math.radians(-179.5))
-        self.return_exit = return_exit
+        self.aborts = 0
+        self.answers = {}          # the n-th run's answer, changed
+        self.return_end = (START[0] + 0.004, START[1] - 0.003, math.radians(-179.5))
+        self.raise_at = {}         # the n-th run's call raises this
         self.ends = {}
 
     def __call__(self, op, **kw):
-        assert op == "run"
+        if op == "abort":
+            assert kw == {"platform": "red"}
+            self.aborts += 1
+            return {"ok": True}
+        assert op == "run" and kw.pop("wait") is True and kw.pop("platform") == "red"
         n = len(self.calls)
         name = f"run{n:02d}"
         self.calls.append((name, kw))
-        if kw["scenario"] == runner.RETURN_SCENARIO:
+        if n in self.raise_at:
+            raise self.raise_at[n]
+        hold = kw["scenario"] == runner.RETURN_SCENARIO
+        if hold:
             self.ends[name] = self.return_end
-            return {"run": name, "state": "collected", "exit": self.return_exit}
-        return {"run": name, "state": "collected", "exit": self.exits.get(n, 0)}
+        r = {"run": name, "state": "collected", "exit": 0, "valves_off": True,
+             "summary": {"faults": [], "settled": True if hold else None}}
+        r.update(self.answers.get(n, {}))
+        return r
 
     def order(self):
         return [("return" if kw["scenario"] == runner.RETURN_SCENARIO else kw["controller"])
@@ -70,7 +79,10 @@ def test_both_controllers_fly_each_trial_with_a_return_before_every_flight_but_t
     for name, kw in daemon.calls:
         if kw["scenario"] == runner.RETURN_SCENARIO:
             assert kw["controller"] == "pd" and kw["duration"] == 120.0
-            assert kw["overrides"] == return_overrides(START)
+            assert kw["overrides"] == return_overrides(START, 0.02, 2.0)
+            # settled within half the check's tolerances, whatever the platform's own
+            assert kw["overrides"]["guidance.hold_tolerance_m"] == 0.01
+            assert kw["overrides"]["guidance.hold_tolerance_deg"] == 1.0
         else:
             assert kw["scenario"] == "fan" and kw["duration"] == 30.0 and "overrides" not in kw
     # the end error across the +-180 deg seam: 179 deg against -179.5 deg is 1.5 deg
@@ -84,9 +96,10 @@ def test_a_given_start_is_returned_to_before_the_first_trial(daemon, tmp_path):
 
 
 def test_return_overrides_are_the_hold_at_the_start_with_the_attitude_wrapped():
-    o = return_overrides((1.0, -2.0, math.radians(370.0)))
+    o = return_overrides((1.0, -2.0, math.radians(370.0)), 0.03, 4.0)
     assert o == {"guidance.kind": "hold", "guidance.hold_position_m": [1.0, -2.0],
-                 "guidance.hold_attitude_deg": pytest.approx(10.0, abs=1e-9)}
+                 "guidance.hold_attitude_deg": pytest.approx(10.0, abs=1e-9),
+                 "guidance.hold_tolerance_m": 0.015, "guidance.hold_tolerance_deg": 2.0}
     assert pose_error((0.0, 0.0, math.radians(-179.0)), (0.03, 0.04, math.radians(179.0))) \
         == pytest.approx((0.05, 2.0), abs=1e-9)
 
@@ -110,21 +123,76 @@ def test_the_operator_answering_no_stops_before_the_flight_and_keeps_what_flew(d
     assert "operator stopped before trial 2/2" in str(exc.value)
 
 
-def test_a_trial_that_faults_stops_the_campaign_and_is_kept_on_record(daemon, tmp_path):
-    daemon.exits = {2: 3}                          # SAC's first trial: exit 3 (a fault)
+@pytest.mark.parametrize("answer, says", [
+    ({"exit": 3, "summary": {"faults": ["geofence"]}}, "exit 3; faults geofence"),
+    ({"exit": None}, "exit None"),                 # orphaned: no exit record
+    ({"state": "failed"}, "ended failed (log not collected)"),
+    ({"valves_off": False}, "valves NOT CONFIRMED CLOSED"),
+    ({"valves_off": None}, "valves NOT CONFIRMED CLOSED"),
+    ({"summary": {"faults": ["stale_pose"]}}, "faults stale_pose"),
+])
+def test_a_trial_not_ended_clean_stops_the_campaign_and_is_kept_on_record(daemon, tmp_path,
+                                                                          answer, says):
+    daemon.answers = {2: answer}                   # SAC's first trial
     with pytest.raises(CampaignError) as exc:
         fly_campaign(plan(), daemon, tmp_path)
     assert daemon.order() == ["pd", "return", "sac"]
     assert exc.value.flown.trials["sac"] == ["run02"]
-    assert "run run02 ended collected, exit 3" in str(exc.value)
+    assert f"trial 1/2 (2/4) of fan with SAC on red, run run02: {says}" in str(exc.value)
+    assert str(exc.value).endswith("the campaign stops") and not exc.value.interrupted
 
 
-def test_a_return_that_faults_stops_before_the_next_trial(daemon, tmp_path):
-    daemon.return_exit = 4
+@pytest.mark.parametrize("answer, says", [
+    ({"exit": 4}, "exit 4"),
+    ({"summary": {"faults": [], "settled": False}}, "not settled at the start"),
+    ({"valves_off": False}, "valves NOT CONFIRMED CLOSED"),
+])
+def test_a_return_not_ended_clean_stops_before_the_next_trial(daemon, tmp_path, answer, says):
+    daemon.answers = {1: answer}
     with pytest.raises(CampaignError) as exc:
         fly_campaign(plan(), daemon, tmp_path)
     assert daemon.order() == ["pd", "return"]
-    assert "the return to the start, run run01, ended collected, exit 4" in str(exc.value)
+    assert f"the return to the start, run run01: {says}" in str(exc.value)
+
+
+def test_a_failed_call_stops_the_campaign_and_tells_the_platform_to_abort(daemon, tmp_path):
+    daemon.raise_at = {2: ConnectionResetError("the ground daemon went away")}
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), daemon, tmp_path)
+    assert daemon.aborts == 1
+    assert exc.value.flown.trials == {"pd": ["run00"], "sac": []}
+    assert ("trial 1/2 (2/4) of fan with SAC on red: the ground daemon went away; red was "
+            "told to abort its run") == str(exc.value)
+
+
+def test_ctrl_c_tells_the_platform_to_abort_and_keeps_what_flew(daemon, tmp_path):
+    daemon.raise_at = {1: KeyboardInterrupt()}     # during the return
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), daemon, tmp_path)
+    assert exc.value.interrupted and daemon.aborts == 1
+    assert exc.value.flown.trials == {"pd": ["run00"], "sac": []}
+    assert str(exc.value) == "interrupted (Ctrl-C): red was told to abort its run"
+
+
+def test_an_abort_that_cannot_be_sent_says_so(daemon, tmp_path):
+    def gone(op, **kw):
+        if op == "abort":
+            raise ConnectionRefusedError("connection refused")
+        return daemon(op, **kw)
+
+    daemon.raise_at = {0: KeyboardInterrupt()}
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), gone, tmp_path)
+    assert "red could NOT be told to abort (ConnectionRefusedError: connection refused)" \
+        in str(exc.value)
+
+
+def test_a_return_whose_last_pose_is_not_a_number_does_not_pass(daemon, tmp_path):
+    daemon.return_end = (START[0], START[1], math.nan)
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), daemon, tmp_path)
+    assert daemon.order() == ["pd", "return"]
+    assert "nan deg from it" in str(exc.value)
 
 
 @pytest.mark.parametrize("end, what", [
