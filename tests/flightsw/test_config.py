@@ -758,6 +758,15 @@ def test_configuration_is_frozen():
     ({"control.pd.kp.x": 1},
      "override: control.pd.kp.x: unknown key (expected a table, but control.pd holds "
      "none), got 'kp'"),
+    ({"thrusters.nozzle.8.max_thrust_n": 0.3},
+     "override: thrusters.nozzle.8.max_thrust_n: unknown key (expected an index 0..7 of "
+     "thrusters.nozzle), got '8'"),
+    ({"thrusters.nozzel.0.max_thrust_n": 0.3},
+     "override: thrusters.nozzel.0.max_thrust_n: unknown key (expected one of the tables "
+     "of thrusters: nozzle), got 'nozzel'"),
+    ({"thrusters.nozzle.0.max_thrust_n": 0.0},
+     "override: thrusters.nozzle[0].max_thrust_n: expected a number in [0.001, 100] (N), "
+     "got 0.0"),
 ])
 def test_with_overrides_rejects_bad_values(override, expected):
     cfg = default_config()
@@ -776,6 +785,13 @@ def test_with_overrides_checks_the_layout_too():
         "override: thrusters.nozzle: expected at least 4 nozzles (one more than the 3 "
         "degrees of freedom: nozzles only push), got 2",
         "override: actuator.gpio.pins: expected 2 pins (one per nozzle), got 8"]
+
+
+def test_with_overrides_reaches_a_list_of_tables_by_index():
+    cfg = default_config()
+    new = with_overrides(cfg, **{"thrusters.nozzle.3.max_thrust_n": 0.3})
+    assert [n.max_thrust_n for n in new.thrusters.nozzle] == [0.25] * 3 + [0.3] + [0.25] * 4
+    assert cfg == default_config()
 
 
 def test_with_overrides_accepts_the_configs_own_vector_values():
@@ -1361,3 +1377,32 @@ def test_a_hold_target_outside_the_geofence_is_refused_naming_the_key(cfg):
     assert "got (0, 0)" in str(e.value)
     ok = with_overrides(cfg, **{"guidance.kind": "hold", "guidance.hold_position_m": [1.0, 1.0]})
     assert ok.guidance.hold_position_m == (1.0, 1.0)
+
+
+def test_a_hold_too_fast_to_stop_inside_the_geofence_margin_is_refused(cfg):
+    """Half of two 0.25 N nozzles on 17.24 kg: 0.0145 m/s^2; 0.2 m of margin stops
+    0.0762 m/s (v^2 / 2a), so 0.08 m/s is refused, 0.075 m/s is not; with heavier
+    nozzles the limit moves with them."""
+    from flightsw.config import ConfigError, with_overrides
+
+    hold = {"guidance.kind": "hold", "guidance.hold_position_m": [1.0, 1.0]}
+    with pytest.raises(ConfigError) as e:
+        with_overrides(cfg, **hold, **{"guidance.hold_speed_mps": 0.08})
+    assert str(e.value) == (
+        "override: guidance.hold_speed_mps: expected at most 0.0762 m/s (a stop within "
+        "safety.geofence_margin_m, 0.2 m, on half the nozzles' force in the weakest "
+        "direction, 0.0145 m/s^2), got 0.08")
+    assert with_overrides(cfg, **hold, **{"guidance.hold_speed_mps": 0.075})
+    strong = {f"thrusters.nozzle.{i}.max_thrust_n": 1.0 for i in range(8)}
+    assert with_overrides(cfg, **hold, **strong, **{"guidance.hold_speed_mps": 0.15})
+    # the circle's runs do not use the hold's speed: not checked there
+    assert with_overrides(cfg, **{"guidance.hold_speed_mps": 1.0})
+
+
+def test_a_hold_settle_time_of_zero_is_refused(cfg):
+    from flightsw.config import ConfigError, with_overrides
+
+    with pytest.raises(ConfigError) as e:
+        with_overrides(cfg, **{"guidance.hold_settle_s": 0.0})
+    assert str(e.value) == ("override: guidance.hold_settle_s: expected a number in "
+                            "[0.1, 600] (s), got 0.0")
