@@ -111,7 +111,8 @@ def make_plant(cfg: FlightConfig, scenario: Scenario, valves, substeps: int = 1)
                             p.phase_deg, p.start_s)
     fan = None
     if scenario.fan is not None:
-        # C and D are counted from the chaser's start bearing about the circle's centre
+        # C and D are bearings about the circle's centre; the chaser's start bearing
+        # orients the arc between them (which of the two it meets first)
         (cx, cy), (x0, y0) = cfg.guidance.center_m, scenario.initial_position_m
         fan = Fan(scenario.fan, cfg.guidance.center_m,
                   math.degrees(math.atan2(y0 - cy, x0 - cx)))

@@ -98,8 +98,9 @@ class FanSpec:
 
 class Fan:
     """The fan of one trial: ``spec``, the circle's ``center`` (m) and the chaser's
-    start bearing ``start_deg`` about it (the bearings of C and D are counted from
-    there, counter-clockwise), ``seed`` (None: the spec's). ``force(t, h, x, y, th)``
+    start bearing ``start_deg`` about it (C and D are bearings about the centre, table
+    frame, from +x; the start says which way round the arc between them is met first),
+    ``seed`` (None: the spec's). ``force(t, h, x, y, th)``
     steps the gusts by ``h`` (s) and returns the table-frame force (fx, fy) N on the
     chaser at (x, y) m, attitude th rad."""
 
