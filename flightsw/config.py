@@ -765,15 +765,19 @@ def _check_io(cfg: FlightConfig, source: str, errs: _Errors | None = None,
 
 def _braking_mps2(cfg) -> float:
     """The deceleration (m/s^2) the hold's speed is checked against: half the nozzles'
-    force (duty-limited) in the weakest of 72 directions, over the mass. Half: the
-    nozzles also hold the attitude, and the controller does not brake flat out."""
+    force (duty-limited) in the weakest direction, over the mass. Half: the nozzles
+    also hold the attitude, and the controller does not brake flat out.
+
+    The force along u, sum c_i max(0, d_i . u), is between the directions square to a
+    nozzle a single sinusoid A . u, positive, so concave: its minimum is at one of
+    those directions, and trying them all is exact."""
     duty = cfg.thrusters.duty_max_percent / 100.0
     worst = math.inf
-    for k in range(72):
-        ux, uy = math.cos(k * math.pi / 36.0), math.sin(k * math.pi / 36.0)
-        f = sum(n.max_thrust_n * duty * max(0.0, n.direction[0] * ux + n.direction[1] * uy)
-                for n in cfg.thrusters.nozzle)
-        worst = min(worst, f)
+    for m in cfg.thrusters.nozzle:
+        for ux, uy in ((-m.direction[1], m.direction[0]), (m.direction[1], -m.direction[0])):
+            f = sum(n.max_thrust_n * duty * max(0.0, n.direction[0] * ux + n.direction[1] * uy)
+                    for n in cfg.thrusters.nozzle)
+            worst = min(worst, f)
     return 0.5 * worst / cfg.platform.mass_kg
 
 

@@ -91,8 +91,10 @@ class FanSpec:
     on_sd_s: float = number("s", ge=0, le=10, default=2.0)
     bearing_sd_deg: float = number("deg", ge=0, le=45, default=10.0)
     aim_sd_deg: float = number("deg", ge=0, le=45, default=1.0)
-    # the fan's motor: a new setting is reached with this time constant (s)
+    # the fan's motor: a higher setting is reached with this time constant (s), the
+    # motor driving it; a lower one with spindown_s, the blades slowed by the air only
     spinup_s: float = number("s", ge=0, le=30, default=1.0)
+    spindown_s: float = number("s", ge=0, le=60, default=1.0)
     seed: int = integer(ge=0, default=0)
 
 
@@ -156,8 +158,9 @@ class Fan:
         setting = self.setting(t, x, y)
         self._setting = setting
         want = (0.0 if setting == OFF else s.medium_n if setting == MEDIUM else s.low_n)
-        if s.spinup_s > 0.0:              # the motor: first order, exact for the step h
-            self.level += (want - self.level) * (1.0 - math.exp(-h / s.spinup_s))
+        tau = s.spinup_s if want > self.level else s.spindown_s
+        if tau > 0.0:                     # the motor: first order, exact for the step h
+            self.level += (want - self.level) * (1.0 - math.exp(-h / tau))
         else:
             self.level = want
         if setting == OFF or self.level <= 0.0:

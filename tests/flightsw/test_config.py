@@ -761,6 +761,9 @@ def test_configuration_is_frozen():
     ({"thrusters.nozzle.8.max_thrust_n": 0.3},
      "override: thrusters.nozzle.8.max_thrust_n: unknown key (expected an index 0..7 of "
      "thrusters.nozzle), got '8'"),
+    ({"thrusters.nozzle.-1.max_thrust_n": 0.3},
+     "override: thrusters.nozzle.-1.max_thrust_n: unknown key (expected an index 0..7 of "
+     "thrusters.nozzle), got '-1'"),
     ({"thrusters.nozzel.0.max_thrust_n": 0.3},
      "override: thrusters.nozzel.0.max_thrust_n: unknown key (expected one of the tables "
      "of thrusters: nozzle), got 'nozzel'"),
@@ -1397,6 +1400,44 @@ def test_a_hold_too_fast_to_stop_inside_the_geofence_margin_is_refused(cfg):
     assert with_overrides(cfg, **hold, **strong, **{"guidance.hold_speed_mps": 0.15})
     # the circle's runs do not use the hold's speed: not checked there
     assert with_overrides(cfg, **{"guidance.hold_speed_mps": 1.0})
+
+
+def test_the_holds_braking_is_the_weakest_direction_and_the_duty_limit(cfg):
+    """Half the duty at 50 %: 0.00725 m/s^2, 0.0539 m/s for 0.2 m. The nozzles turned by
+    2.5 deg: the weakest direction turns with them, and the figure is the minimum
+    over every direction (a search over 0.01 deg steps agrees to 1e-6)."""
+    from flightsw.config import ConfigError, _braking_mps2, with_overrides
+
+    hold = {"guidance.kind": "hold", "guidance.hold_position_m": [1.0, 1.0]}
+    with pytest.raises(ConfigError, match=r"expected at most 0\.0539 m/s .* 0\.00725 m/s\^2\)"):
+        with_overrides(cfg, **hold, **{"thrusters.duty_max_percent": 50.0,
+                                       "guidance.hold_speed_mps": 0.06})
+    a = math.radians(2.5)
+    turned = {}
+    for i, n in enumerate(cfg.thrusters.nozzle):
+        dx, dy = n.direction
+        turned[f"thrusters.nozzle.{i}.direction"] = [dx * math.cos(a) - dy * math.sin(a),
+                                                     dx * math.sin(a) + dy * math.cos(a)]
+    c = with_overrides(cfg, **turned)
+    fine = min(sum(n.max_thrust_n * max(0.0, n.direction[0] * math.cos(u) + n.direction[1]
+                                        * math.sin(u)) for n in c.thrusters.nozzle)
+               for u in np.linspace(0.0, 2 * math.pi, 36001))
+    assert _braking_mps2(c) == pytest.approx(0.5 * fine / c.platform.mass_kg, rel=1e-6)
+    assert _braking_mps2(c) == pytest.approx(_braking_mps2(cfg), rel=1e-9)
+    # two nozzles fewer on -y: that direction is the weakest now, at half the force
+    weak = with_overrides(cfg, **{"thrusters.nozzle.6.max_thrust_n": 0.001,
+                                  "thrusters.nozzle.7.max_thrust_n": 0.001})
+    assert _braking_mps2(weak) == pytest.approx(0.5 * 0.002 / 17.24, rel=1e-9)
+
+
+def test_a_hold_target_below_or_above_the_geofence_is_refused(cfg):
+    from flightsw.config import ConfigError, with_overrides
+
+    for y in (0.1, cfg.table.size_m[1] - 0.1):
+        with pytest.raises(ConfigError, match="guidance.hold_position_m: expected a point "
+                                              "inside the geofence"):
+            with_overrides(cfg, **{"guidance.kind": "hold",
+                                   "guidance.hold_position_m": [1.0, y]})
 
 
 def test_a_hold_settle_time_of_zero_is_refused(cfg):

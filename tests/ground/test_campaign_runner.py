@@ -145,6 +145,8 @@ def test_a_trial_not_ended_clean_stops_the_campaign_and_is_kept_on_record(daemon
 @pytest.mark.parametrize("answer, says", [
     ({"exit": 4}, "exit 4"),
     ({"summary": {"faults": [], "settled": False}}, "not settled at the start"),
+    ({"summary": {"faults": []}}, "not settled at the start"),      # no word on it
+    ({"summary": None}, "not settled at the start"),
     ({"valves_off": False}, "valves NOT CONFIRMED CLOSED"),
 ])
 def test_a_return_not_ended_clean_stops_before_the_next_trial(daemon, tmp_path, answer, says):
@@ -198,6 +200,8 @@ def test_a_return_whose_last_pose_is_not_a_number_does_not_pass(daemon, tmp_path
 @pytest.mark.parametrize("end, what", [
     ((START[0] + 0.021, START[1], START[2]), "2.1 cm and 0.0 deg"),
     ((START[0], START[1], START[2] + math.radians(2.1)), "0.0 cm and 2.1 deg"),
+    ((START[0], START[1], START[2] - math.radians(2.1)), "0.0 cm and 2.1 deg"),
+    ((START[0], START[1], START[2] - math.radians(10.0)), "0.0 cm and 10.0 deg"),
 ])
 def test_a_return_ended_beyond_2_cm_or_2_deg_stops_the_campaign(daemon, tmp_path, end, what):
     daemon.return_end = end
@@ -213,3 +217,31 @@ def test_a_return_just_inside_the_tolerances_goes_on(daemon, tmp_path):
     flown = fly_campaign(plan(trials=1), daemon, tmp_path)
     assert daemon.order() == ["pd", "return", "sac"]
     assert flown.stopped is None
+
+
+def test_a_return_exactly_on_the_tolerances_goes_on(monkeypatch, tmp_path):
+    """Within means at most: binary-exact numbers, so that the check's <= is what is
+    tested (1/64 m and 1/2 deg from the start)."""
+    d = Daemon()
+    start = (1.0, 1.0, 0.0)
+    d.return_end = (1.0 + 0.015625, 1.0, math.radians(0.5))
+    monkeypatch.setattr(runner, "first_pose", lambda folder: start)
+    monkeypatch.setattr(runner, "final_pose", lambda folder: d.ends[folder.name])
+    p = plan(trials=1, tolerance_m=0.015625, tolerance_deg=0.5)
+    flown = fly_campaign(p, d, tmp_path)
+    assert d.order() == ["pd", "return", "sac"] and flown.stopped is None
+    assert pose_error((0.0, 0.0, -0.25), (0.0, 0.0, 0.25))[1] > 0
+
+
+def test_a_second_ctrl_c_while_aborting_is_still_the_campaigns_stop(daemon, tmp_path):
+    def impatient(op, **kw):
+        if op == "abort":
+            raise KeyboardInterrupt
+        return daemon(op, **kw)
+
+    daemon.raise_at = {2: KeyboardInterrupt()}
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), impatient, tmp_path)
+    assert exc.value.interrupted
+    assert "red could NOT be told to abort (KeyboardInterrupt" in str(exc.value)
+    assert exc.value.flown.trials == {"pd": ["run00"], "sac": []}

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from hil.cli import main as hil_main
 from hil.study.campaign import (SERIES, CampaignSpec, run_campaign, run_trial, trial_draws,
                                 write_outputs)
 from hil.model.scenario import builtin_scenarios
+from ground.campaign.stats import Campaign, ControllerStats, Trial
 
 SPEC = CampaignSpec(duration_s=40.0)
 
@@ -87,14 +89,36 @@ def test_the_outputs_hold_the_same_numbers(campaign, tmp_path):
     assert rows[0][:5] == ["t_s", "err_mm_mean", "err_mm_sd", "err_mm_lo3", "err_mm_hi3"]
     got = np.array(rows[1:], float)
     assert np.array_equal(got[:, 0], campaign.t) and np.array_equal(got[:, 1], sac.mean[0])
+    assert np.array_equal(got[:, 2], sac.sd[0])
+    assert np.array_equal(got[:, 3], sac.mean[0] - 3 * sac.sd[0])
     assert np.array_equal(got[:, 4], sac.mean[0] + 3 * sac.sd[0])
     trials = np.loadtxt(tmp_path / "sac-trials.csv", delimiter=",", skiprows=1)
     assert trials.shape == (3 * campaign.t.size, 2 + len(SERIES))
+    assert np.array_equal(trials[:, 0], np.repeat([11, 12, 13], campaign.t.size))
+    assert np.array_equal(trials[:campaign.t.size, 1], campaign.t)
     assert np.array_equal(trials[campaign.t.size:2 * campaign.t.size, 2:].T,
                           sac.trials[1].series)
     m = loadmat(tmp_path / "campaign.mat")
     assert np.array_equal(m["sac_mean"], sac.mean) and np.array_equal(m["sac_sd"], sac.sd)
+    assert m["sac_seeds"].ravel().tolist() == [11, 12, 13]
     assert m["sac_trials"].shape == (3, len(SERIES), campaign.t.size)
+
+
+def test_one_trial_has_no_spread_and_summary_json_stays_json(tmp_path):
+    """N = 1: the sample standard deviation is undefined; NaN, not 0 (which would read
+    as no dispersion), and null in summary.json (NaN is not JSON)."""
+    t = np.arange(0.0, 40.0, 0.05)
+    tr = Trial(7, "pd", t, np.ones((len(SERIES), t.size)), 1.0, 1.0, 1.0, [], 0.0)
+    st = ControllerStats.of("pd", [tr])
+    assert np.isnan(st.sd).all() and np.array_equal(st.mean, tr.series)
+    assert st.steady_max_of_mean_mm == 1.0
+    assert math.isnan(st.steady_max_of_upper_mm) and math.isnan(st.steady_max_3sd_mm)
+    camp = Campaign("fan", 7, {}, t, {"pd": st}, 0.0, 1)
+    write_outputs(camp, tmp_path, make_figures=False)
+    summ = json.loads((tmp_path / "summary.json").read_text(),
+                      parse_constant=lambda c: pytest.fail(f"{c} in summary.json"))
+    assert summ["controllers"]["pd"]["steady_max_3sd_mm"] is None
+    assert summ["controllers"]["pd"]["steady_max_of_mean_plus_3sd_mm"] is None
 
 
 def test_the_command_runs_a_small_campaign(tmp_path, capsys):

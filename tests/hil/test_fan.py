@@ -19,7 +19,7 @@ CENTER = (1.752, 1.206)
 R = 0.8
 START_DEG = -90.0              # the thesis' runs start below the centre (initial bearing)
 STILL = dict(gust_sd=0.0, level_sd=0.0, on_sd_s=0.0, bearing_sd_deg=0.0, aim_sd_deg=0.0,
-             spinup_s=0.0)
+             spinup_s=0.0, spindown_s=0.0)
 
 
 def _fan(**kw):
@@ -176,3 +176,38 @@ def test_the_motor_reaches_a_new_setting_with_its_time_constant():
     for k in range(int(round(20.0 / h))):
         fan.force(17.0 + k * h, h, x, y, 0.0)
     assert fan.level == pytest.approx(FanSpec().low_n, rel=1e-4)
+
+
+def test_the_blades_slow_down_with_their_own_time_constant():
+    """spindown_s: from MEDIUM down to LOW (past D) the level falls as a first-order lag
+    of its own, 63 % of the step after one time constant; going up it is spinup_s."""
+    spec = FanSpec()
+    fan = _fan(spinup_s=0.5, spindown_s=4.0)
+    h = 0.002
+    medium, low = _on_circle(150.0), _on_circle(300.0)   # inside C..D, and past D
+    for k in range(int(round(10.0 / h))):                # MEDIUM, reached
+        fan.force(20.0 + k * h, h, *medium, 0.0)
+    assert fan.level == pytest.approx(spec.medium_n, rel=1e-6)
+    for k in range(int(round(4.0 / h))):                 # 4 s in LOW
+        fan.force(30.0 + k * h, h, *low, 0.0)
+    want = spec.low_n + (spec.medium_n - spec.low_n) * math.exp(-1.0)
+    assert fan.level == pytest.approx(want, rel=1e-6)
+    for k in range(int(round(0.5 / h))):                 # and up again: 0.5 s
+        fan.force(34.0 + k * h, h, *medium, 0.0)
+    up = spec.medium_n - (spec.medium_n - want) * math.exp(-1.0)
+    assert fan.level == pytest.approx(up, rel=1e-6)
+
+
+def test_a_gust_never_stops_the_fan():
+    """The gust's factor is max(gust_floor, 1 + g): with g at -1.5 the force is the
+    floor's share of the still force, never zero or reversed."""
+    x, y = _on_circle(0)
+    still = _fan()
+    gusty = _fan(gust_sd=2.0)
+    gusty.step_gust = lambda h: -1.5                 # a deep lull, held
+    f0 = still.force(20.0, 0.002, x, y, 0.0)
+    f1 = gusty.force(20.0, 0.002, x, y, 0.0)
+    floor = FanSpec().gust_floor
+    assert f1[0] == pytest.approx(floor * f0[0], rel=1e-12)
+    assert f1[1] == pytest.approx(floor * f0[1], rel=1e-12)
+    assert f1[0] < 0.0 < f1[1]

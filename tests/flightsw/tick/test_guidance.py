@@ -11,7 +11,7 @@ from conftest import buf
 from flightsw.config import with_overrides
 from flightsw.tick.guidance import CircleGuidance
 
-X, Y, TH, VX, VY, W = range(6)
+X, Y, TH, VX, VY, W, ERR = range(7)
 
 
 def sample(g, out, times):
@@ -115,7 +115,9 @@ def test_hold_moves_on_the_straight_line_within_its_limits_and_stays(cfg):
 
 
 @pytest.mark.parametrize("theta0_deg, expected_deg", [
-    (40.0, 10.0), (40.0 + 720.0, 730.0), (-200.0, -350.0), (170.0 + 360.0, 370.0)])
+    (40.0, 10.0), (40.0 + 720.0, 730.0), (-200.0, -350.0), (170.0 + 360.0, 370.0),
+    # more than half a turn's fraction away: the next turn up, not the one below
+    (-20.0, 10.0), (355.0, 370.0), (-300.0, -350.0)])
 def test_hold_target_attitude_is_the_turn_nearest_the_start(cfg, theta0_deg, expected_deg):
     """GUI-5: after turns of the circle the estimate's attitude is many turns up; the
     hold turns at most half a turn back to the target, never the turns."""
@@ -145,3 +147,48 @@ def test_hold_arrived_exactly_within_both_tolerances(cfg):
     assert not g.arrived()
     est[TH] = math.radians(9.01)
     assert g.arrived()
+
+
+def test_hold_a_turn_backwards_on_the_spot_keeps_the_rate_limit(cfg):
+    """From 40 deg to -50 deg without moving: the turn is negative, its time still
+    pi/2 * 90 deg / 5 deg/s, the rate never above 5 deg/s, and it ends there."""
+    g, out, est = _hold(cfg, **{"guidance.hold_position_m": [1.75, 0.8],
+                                "guidance.hold_attitude_deg": -50.0})
+    est[TH] = math.radians(40.0)
+    g.start(0.0, 1.75, 0.8)
+    assert g.duration == pytest.approx(math.pi / 2 * 90.0 / 5.0, rel=1e-12)
+    d = sample(g, out, np.linspace(0.0, g.duration + 1.0, 2001))
+    assert np.max(np.abs(d[:, W])) <= math.radians(5.0) + 1e-12
+    assert d[:, W].min() < -math.radians(4.99)
+    assert d[-1, TH] == pytest.approx(math.radians(-50.0), abs=1e-12)
+
+
+def test_hold_arrived_after_turns_and_exactly_on_the_tolerance(cfg):
+    """After two turns of the circle the estimate is at 730 deg: that is the target's
+    attitude (10 deg), arrived. Binary-exact numbers: a tolerance of 1/128 m is within
+    (inclusive)."""
+    g, out, est = _hold(cfg, **{"guidance.hold_position_m": [1.75, 0.75],
+                                "guidance.hold_attitude_deg": 10.0,
+                                "guidance.hold_tolerance_m": 0.0078125})
+    est[TH] = math.radians(700.0)
+    g.start(0.0, 1.8, 0.8)
+    est[X], est[Y], est[TH] = 1.75, 0.75 + 0.0078125, math.radians(730.0)
+    assert g.arrived()
+    est[Y] = 0.75 + 0.0078125 * 1.01
+    assert not g.arrived()
+
+
+def test_hold_tracking_error_is_to_the_set_point_on_the_way(cfg):
+    """Mid-move the tracking error is the distance to the moving set-point (0 on it),
+    not to the target."""
+    g, out, est = _hold(cfg, **{"guidance.hold_position_m": [1.75, 0.8],
+                                "guidance.hold_attitude_deg": 10.0})
+    est[TH] = math.radians(10.0)
+    g.start(0.0, 2.5, 0.8)
+    g.update(g.duration / 2)
+    est[X], est[Y] = out[X], out[Y]
+    g.update(g.duration / 2)
+    assert out[ERR] == 0.0 and out[X] == pytest.approx((2.5 + 1.75) / 2, abs=1e-12)
+    est[Y] = out[Y] + 0.003
+    g.update(g.duration / 2)
+    assert out[ERR] == pytest.approx(0.003, abs=1e-12)
