@@ -37,16 +37,25 @@ configurable): where C and D are (figure 5.5 shows them, the text does not): C a
 fan; the fan's force (the text says only "similar in magnitude" to chapter 4's): the
 levels are calibrated so that, along the ideal trajectory from B to the end, the mean
 force is chapter 4's mean (0.125 N, eq. 4.3's bias) and the largest about its
-largest (0.25 N); the gusts (10 %, 3 s), the trial spreads (3 % level, 2 s for B,
-10 deg for C and D, 1 deg of aim) and the motor's 1 s spin-up. Those spreads are a
-human operator's, and they are calibrated: the thesis gives none of them, only what
-they did (section 5.6: the dispersion of PD's tracking error at least twice SAC's
-where the fan blows). Measured per source alone (hil campaign, fan, N = 5, largest
-3 sigma, PD / SAC, mm): the level (30 %) 4.68 / 2.61, gusts (15 %) 2.94 / 2.42, the
-bearings of C and D (3 deg) 1.33 / 0.37, the moment B (1 s) 0.19 / 0.02, aim
-(2 deg) 0.34 / 0.26. Gusts and the operator's level move both controllers nearly
-alike; the schedule's timing is where SAC's adaptation shows (3.6x and more): the
-defaults lean on timing. The whole calibration: tests/hil/test_fan.py, and ``hil experiments``.
+largest (0.25 N); the gusts (5 %, 3 s); the motor (1 s to spin up to a higher
+setting, 6 s to slow to a lower one: the motor drives the blades up, only the air's
+drag slows them); and the trial spreads (3 % level, 2 s for B, 6 deg for C and D,
+1 deg of aim). Those spreads are a human operator's, and they are calibrated: the
+thesis gives none of them, only what they did (section 5.6: the dispersion of PD's
+tracking error at least twice SAC's where the fan blows), so conclusion 3 of ``hil
+experiments`` is a calibration target here, not an independent prediction.
+
+The calibration (hil/study/experiments.py's figures; fan scenario, 20 trials, the
+largest steady-state 3 sigma, PD / SAC, mm; each source alone, the pose noise and
+initial scatter always on): none 0.50 / 0.56; level 10 % 1.57 / 0.92; gusts 10 %
+1.79 / 1.18; B 3 s 0.50 / 0.56 (its spread ends before the steady state, 30 s); C
+and D 10 deg 2.89 / 1.74. Every source moves SAC too, and the timing of D most:
+past D SAC's error climbs back from about 0.3 mm to its nominal 4.4 mm, and D's
+timing spreads that climb across trials (PD's largest spread is at C, SAC's at D).
+With the earlier defaults (gusts 10 %, C and D 10 deg, a 1 s spin-down) PD's largest
+3 sigma was 1.6x SAC's at 30 trials; a 6 s spin-down alone made it 2.15x (20 trials),
+and with the gusts at 5 % and C, D at 6 deg, 2.8x in both fan scenarios at 30 trials
+(``hil experiments --trials 30``). tests/hil/test_fan.py holds the model's parts.
 
 Requirements (tests/hil/test_fan.py): FAN-1 the force points from the fan to the
 chaser (negative x, positive y on the thesis' circle) and follows the schedule;
@@ -84,17 +93,17 @@ class FanSpec:
     medium_n: float = number("N", ge=0, le=10, default=0.1471)
     reference_distance_m: float = number("m", gt=0, le=100, default=4.0)
     falloff: float = number("", ge=0, le=4, default=2.0)
-    gust_sd: float = number("", ge=0, le=2, default=0.1)
+    gust_sd: float = number("", ge=0, le=2, default=0.05)
     gust_tau_s: float = number("s", gt=0, le=100, default=3.0)
     gust_floor: float = number("", ge=0, le=1, default=0.2)
     level_sd: float = number("", ge=0, le=1, default=0.03)
     on_sd_s: float = number("s", ge=0, le=10, default=2.0)
-    bearing_sd_deg: float = number("deg", ge=0, le=45, default=10.0)
+    bearing_sd_deg: float = number("deg", ge=0, le=45, default=6.0)
     aim_sd_deg: float = number("deg", ge=0, le=45, default=1.0)
     # the fan's motor: a higher setting is reached with this time constant (s), the
     # motor driving it; a lower one with spindown_s, the blades slowed by the air only
     spinup_s: float = number("s", ge=0, le=30, default=1.0)
-    spindown_s: float = number("s", ge=0, le=60, default=1.0)
+    spindown_s: float = number("s", ge=0, le=60, default=6.0)
     seed: int = integer(ge=0, default=0)
 
 

@@ -208,3 +208,53 @@ def test_hil_experiments_reports_the_table_and_the_three_checks(tmp_path, capsys
         assert f"({n}) {'PASS' if c['passed'] else 'FAIL'}  {c['text']}" in stdout
     assert hil_main(["experiments", "--trials", "1", "--out", str(out)]) == 2
     assert "--trials: expected an integer >= 2" in capsys.readouterr().err
+
+
+# (mean, mean + 3 sigma, largest 3 sigma) per scenario and controller: hil experiments
+# at N = 5 with the shipped fan
+MEASURED = {
+    ("nominal", "pd"): (1.41, 1.47, 0.10), ("nominal", "sac"): (4.43, 4.50, 0.13),
+    ("unknown-mass", "pd"): (2.20, 2.25, 0.10), ("unknown-mass", "sac"): (4.41, 4.47, 0.11),
+    ("fan", "pd"): (7.02, 8.35, 3.20), ("fan", "sac"): (5.64, 5.87, 0.90),
+    ("fan-unknown-mass", "pd"): (7.80, 9.22, 3.24), ("fan-unknown-mass", "sac"): (5.63, 5.82, 0.90),
+}
+
+
+class _Figures:
+    def __init__(self, table):
+        self.table = table
+
+    def figure(self, scenario, controller, what):
+        return self.table[(scenario, controller)][("mean", "upper", "width").index(what)]
+
+
+def _passed(**changes):
+    from hil.study.experiments import checks
+
+    table = dict(MEASURED)
+    for key, (i, value) in changes.items():
+        s, c = key.rsplit("_", 1)
+        row = list(table[(s.replace("_", "-"), c)])
+        row[i] = value
+        table[(s.replace("_", "-"), c)] = tuple(row)
+    return [c.passed for c in checks(_Figures(table))]
+
+
+def test_the_three_checks_on_the_measured_figures_and_each_one_failing():
+    """Each conclusion's check passes on the measured table and fails when one figure
+    it rests on moves the wrong way (0 mean, 1 mean + 3 sigma, 2 largest 3 sigma)."""
+    assert _passed() == [True, True, True]
+    # 1: SAC's growth over nominal above PD's; SAC's mean + 3 sigma above PD's with the fan
+    assert _passed(unknown_mass_sac=(1, 5.40)) == [False, True, True]
+    assert _passed(fan_sac=(1, 8.40)) == [False, True, True]
+    # 2: the fan below the mass; PD with both below the fan, or its width below either
+    assert _passed(fan_pd=(1, 2.20)) == [False, False, True]
+    assert _passed(fan_unknown_mass_pd=(1, 8.30)) == [True, False, True]
+    assert _passed(fan_unknown_mass_pd=(2, 3.19)) == [True, False, True]
+    assert _passed(unknown_mass_sac=(1, 5.83)) == [False, False, True]
+    # 2 for SAC: both against the fan is printed, not checked (SAC adapts to the mass)
+    assert _passed(fan_unknown_mass_sac=(2, 0.89)) == [True, True, True]
+    # 3: PD's largest 3 sigma under twice SAC's in either fan scenario
+    assert _passed(fan_sac=(2, 1.61)) == [True, True, False]
+    assert _passed(fan_unknown_mass_sac=(2, 1.63)) == [True, True, False]
+    assert _passed(fan_sac=(2, 1.60)) == [True, True, True]

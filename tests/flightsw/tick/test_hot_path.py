@@ -565,26 +565,14 @@ def test_the_hold_and_its_monitor_make_nothing_with_no_slack(cfg, tolerance_m):
     """The hold guidance (its move and, through the monitor, ``arrived``: never with
     1 mm, every tick with 1 m and 90 deg) under the zero-slack probe."""
     from flightsw.config import with_overrides
-    from flightsw.tick.safety import SafetyMonitor, State
+    from flightsw.tick.safety import State
 
     c = with_overrides(cfg, **{"guidance.kind": "hold", "guidance.hold_position_m": [1.752, 1.206],
                                "guidance.hold_attitude_deg": 100.0,
                                "guidance.hold_tolerance_m": tolerance_m,
                                "guidance.hold_tolerance_deg": 90.0 if tolerance_m == 1.0 else 1.0,
                                "guidance.hold_settle_s": 600.0})
-    ts, xs, ys, ths = _poses(2000 + N)
-    rows = [array.array("d", (k + 1, ts[k], xs[k], ys[k], ths[k])) for k in range(len(ts))]
-    p = Pipeline(c, ReplayPoses(rows), controller="pd")
-    m = SafetyMonitor(c, p, None)
-    p.set_monitor(m)
-    for t in ts[:1800]:
-        p.tick(t)
-    probe = AllocProbe()
-    timed = ts[1800:1800 + N]
-    with gc_paused():
-        base = probe.baseline(timed)
-        seen = probe.run(p.tick, timed)
-    assert AllocProbe.within(seen, base), (sorted(seen)[-3:], sorted(base))
+    m = _monitored_zero_slack(c, "pd", warm=1800, total=2000 + N)
     assert m.state == State.RUNNING
     assert (m.t_arrived is not None) == (tolerance_m == 1.0)
 
@@ -593,19 +581,28 @@ def test_the_hold_and_its_monitor_make_nothing_with_no_slack(cfg, tolerance_m):
 def test_the_tick_with_its_safety_monitor_makes_nothing_with_no_slack(cfg, controller):
     """The monitor runs in every flown tick: the zero-slack probe over ticks past 30 s
     (the steady-state statistics run), with the monitor set."""
-    from flightsw.tick.safety import SafetyMonitor, State
+    from flightsw.tick.safety import State
 
-    ts, xs, ys, ths = _poses(15000 + N)
+    m = _monitored_zero_slack(cfg, controller, warm=15000, total=15000 + N)
+    assert m.state == State.RUNNING and m.err_steady_n == N
+
+
+def _monitored_zero_slack(cfg, controller, warm: int, total: int):
+    """A pipeline with its safety monitor set, fed ``total`` replayed poses: ``warm``
+    ticks flown, then N under the zero-slack probe (asserted); the monitor back."""
+    from flightsw.tick.safety import SafetyMonitor
+
+    ts, xs, ys, ths = _poses(total)
     rows = [array.array("d", (k + 1, ts[k], xs[k], ys[k], ths[k])) for k in range(len(ts))]
     p = Pipeline(cfg, ReplayPoses(rows), controller=controller)
     m = SafetyMonitor(cfg, p, None)
     p.set_monitor(m)
-    for t in ts[:15000]:
+    for t in ts[:warm]:
         p.tick(t)
     probe = AllocProbe()
-    timed = ts[15000:15000 + N]
+    timed = ts[warm:warm + N]
     with gc_paused():
         base = probe.baseline(timed)
         seen = probe.run(p.tick, timed)
     assert AllocProbe.within(seen, base), (sorted(seen)[-3:], sorted(base))
-    assert m.state == State.RUNNING and m.err_steady_n == N
+    return m
