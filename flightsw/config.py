@@ -747,20 +747,33 @@ def _check_io(cfg: FlightConfig, source: str, errs: _Errors | None = None,
             if cfg.guidance.kind == "hold" and not (m <= hx <= sx - m and m <= hy <= sy - m):
                 bad("guidance.hold_position_m", f"expected a point inside the geofence "
                     f"(table {sx:g} x {sy:g} m less {m:g} m), got ({hx:g}, {hy:g})")
-            if cfg.guidance.kind == "hold":
-                v, a = cfg.guidance.hold_speed_mps, _braking_mps2(cfg)
-                if a <= 0 or v * v / (2.0 * a) > m:
-                    vmax = math.sqrt(2.0 * a * m) if a > 0 else 0.0
-                    bad("guidance.hold_speed_mps", f"expected at most {vmax:.3g} m/s (a "
-                        f"stop within safety.geofence_margin_m, {m:g} m, on half the "
-                        f"nozzles' force in the weakest direction, {a:.3g} m/s^2), got {v:g}")
             (cx, cy), r = cfg.guidance.center_m, cfg.guidance.radius_m
             if cx - r < m or cy - r < m or cx + r > sx - m or cy + r > sy - m:
                 bad("guidance.radius_m", f"expected a circle inside the geofence (table "
                     f"{sx:g} x {sy:g} m less {m:g} m), got radius {r:g} m about "
                     f"({cx:g}, {cy:g})")
+    # The hold's speed stops within the margin (its own check: a bad mass or nozzle is
+    # reported where it is, and hides nothing here; a bad layout is not checked again)
+    with _skip():
+        if cfg.guidance.kind == "hold" and _layout_sound(cfg.thrusters):
+            m = cfg.safety.geofence_margin_m
+            v, a = cfg.guidance.hold_speed_mps, _braking_mps2(cfg)
+            if a <= 0 or v * v / (2.0 * a) > m:
+                vmax = math.sqrt(2.0 * a * m) if a > 0 else 0.0
+                bad("guidance.hold_speed_mps", f"expected at most {vmax:.3g} m/s (a "
+                    f"stop within safety.geofence_margin_m, {m:g} m, on half the "
+                    f"nozzles' force in the weakest direction, {a:.3g} m/s^2), got {v:g}")
     if own:
         errs.raise_if_any()
+
+
+def _layout_sound(thrusters) -> bool:
+    """4 to NOZZLES_MAX nozzles of unit directions that push every way (what _check
+    reports otherwise)."""
+    nozzles = thrusters.nozzle
+    return (4 <= len(nozzles) <= NOZZLES_MAX
+            and all(abs(math.hypot(*n.direction) - 1.0) <= 1e-3 for n in nozzles)
+            and _layout_problem(thrusters) is None)
 
 
 def _braking_mps2(cfg) -> float:
@@ -845,7 +858,8 @@ def with_overrides(cfg: FlightConfig, **dotted: Any) -> FlightConfig:
         for depth, p in enumerate(parts[:-1]):
             if isinstance(node, list):     # a list of tables (thrusters.nozzle.3.x)
                 where = ".".join(parts[:depth])
-                if not (p.isdigit() and int(p) < len(node)):
+                if not (p.isascii() and p.isdigit() and int(p) < len(node)
+                        and (p == "0" or not p.startswith("0"))):
                     raise ConfigError(f"override: {key}: unknown key (expected an index "
                                       f"0..{len(node) - 1} of {where}), got {p!r}")
                 node = node[int(p)]
@@ -861,6 +875,10 @@ def with_overrides(cfg: FlightConfig, **dotted: Any) -> FlightConfig:
                 raise ConfigError(f"override: {key}: unknown key (expected {expected}), "
                                   f"got {p!r}")
             node = sub
+        if isinstance(node, list):         # thrusters.nozzle.0 = ...: a table, whole
+            where = ".".join(parts[:-1])
+            raise ConfigError(f"override: {key}: unknown key (expected a key of one of "
+                              f"the tables of {where}: {where}.N.KEY), got {parts[-1]!r}")
         node[parts[-1]] = as_dict(value)   # tuples, as the config holds them, become lists
     return _from_data(data, "override")
 

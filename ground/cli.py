@@ -28,10 +28,12 @@ on a terminal only.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -654,8 +656,9 @@ def cmd_campaign(args) -> int:
         lambda line: print(f"campaign: {line}", file=sys.stderr, flush=True))
     stopped, interrupted = None, False
     try:
-        flown = fly_campaign(plan, lambda op, **kw: call(args, op, **kw), runs_dir,
-                             confirm=None if args.yes else _ask, say=say)
+        with _hangup_is_ctrl_c():
+            flown = fly_campaign(plan, lambda op, **kw: call(args, op, **kw), runs_dir,
+                                 confirm=None if args.yes else _ask, say=say)
     except CampaignError as exc:
         stopped, interrupted = str(exc), exc.interrupted
         flown = exc.flown
@@ -665,9 +668,10 @@ def cmd_campaign(args) -> int:
     ok = {c: fs for c, fs in ok.items() if fs}
     if not ok:
         if interrupted:
-            print(f"campaign: {stopped}", file=sys.stderr)
-            return 130
-        raise Failed(f"campaign: {stopped or 'no trial flown'}; no trial to report")
+            return _error(args.json, f"campaign: {stopped}; no trial to report",
+                          "interrupted", 130)
+        raise Failed(f"campaign: {stopped or 'no trial flown'}; no trial to report",
+                     "stopped" if stopped else "failed")
     camp = campaign_from_logs(args.scenario, ok, spec={
         "platform": args.platform, "start": list(flown.start) if flown.start else None,
         "returns": flown.returns, "stopped": stopped})
@@ -676,6 +680,11 @@ def cmd_campaign(args) -> int:
     summary = camp.summary()
     summary["out"] = str(out)
     summary["files"] = [str(f) for f in files]
+    # with --json one document: a campaign stopped early says so in it
+    summary["ok"] = stopped is None
+    if stopped:
+        summary["error"] = f"campaign: {stopped}"
+        summary["code"] = "interrupted" if interrupted else "stopped"
     lines = [f"campaign {args.scenario} on {args.platform}: "
              + ", ".join(f"{c.upper()} {len(fs)} trials" for c, fs in ok.items())]
     for c, st in camp.stats.items():
@@ -688,21 +697,37 @@ def cmd_campaign(args) -> int:
     if stopped:
         lines.append(f"  stopped early: {stopped}")
     _out(args, summary, "\n".join(lines))
-    if interrupted:
-        print(f"campaign: {stopped}", file=sys.stderr)
-        return 130
     if stopped:
-        raise Failed(f"campaign: {stopped}")
+        if not args.json:
+            print(f"ground: campaign: {stopped}", file=sys.stderr)
+        return 130 if interrupted else 1
     return 0
 
 
+@contextlib.contextmanager
+def _hangup_is_ctrl_c():
+    """SIGHUP (the terminal or the ssh session gone) and SIGTERM stop a campaign as
+    Ctrl-C does: the platform told to abort, what flew reported."""
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    old = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGHUP, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
 def _trial_ok(folder: Path) -> bool:
-    """A trial for the statistics: collected, exit 0, no fault (the runner's test)."""
+    """A trial for the statistics: collected, exit 0, no fault, the valves confirmed
+    closed (ground.campaign.runner's test of a clean end)."""
     try:
         meta = json.loads((folder / "run.json").read_text())
     except (OSError, ValueError):
         return False
     return (meta.get("state") == "collected" and meta.get("exit") == 0
+            and meta.get("valves_off") is True
             and not (meta.get("summary") or {}).get("faults"))
 
 

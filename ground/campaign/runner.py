@@ -27,6 +27,7 @@ Every call to the ground daemon goes through ``call(op, **params)`` (the CLI's).
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -72,6 +73,7 @@ class Flown:
     trials: dict = field(default_factory=dict)     # controller -> [run name]
     returns: list = field(default_factory=list)    # {run, error_m, error_deg}
     stopped: str | None = None
+    calling: bool = False                          # a run asked for, not yet answered
 
 
 def return_overrides(start, tolerance_m: float = 0.02, tolerance_deg: float = 2.0) -> dict:
@@ -107,31 +109,67 @@ def fly_campaign(plan: CampaignPlan, call: Callable[..., dict], runs_dir: Path,
     try:
         _fly(plan, call, runs_dir, confirm, say, flown)
     except KeyboardInterrupt:
-        told = _abort(plan, call)
-        flown.stopped = (f"interrupted (Ctrl-C): {told}")
+        # at the prompt nothing flies; during a call a run may be flying, or about to
+        # start (the ground daemon goes on with run_start after the client has gone)
+        told = (_abort(plan, call, linger_s=ABORT_LINGER_S) if flown.calling
+                else "nothing was flying")
+        flown.stopped = f"interrupted (Ctrl-C, SIGHUP or SIGTERM): {told}"
         exc = CampaignError(flown.stopped, flown)
         exc.interrupted = True
         raise exc from None
     return flown
 
 
-def _abort(plan, call) -> str:
-    """Tell the platform to abort whatever it flies (best effort: say what came of it)."""
-    try:
-        call("abort", platform=plan.platform)
-        return f"{plan.platform} was told to abort its run"
-    except BaseException as exc:  # noqa: BLE001 - a second Ctrl-C, the daemon gone
-        return (f"{plan.platform} could NOT be told to abort ({type(exc).__name__}: "
-                f"{exc}): check it with `ground status {plan.platform}`")
+# how long an abort keeps being sent while the platform says no run is in progress:
+# longer than the ground daemon takes to start one (a 5 s wait for the link, the clock)
+ABORT_LINGER_S = 10.0
+
+
+def _abort(plan, call, linger_s: float = 0.0, sleep=None) -> str:
+    """Tell the platform to abort whatever it flies, and say what came of it (best
+    effort). While it answers that no run is in progress, ask again every second for
+    ``linger_s``: a run asked for may still be on its way."""
+    deadline = time.monotonic() + linger_s
+    while True:
+        try:
+            call("abort", platform=plan.platform)
+            return f"{plan.platform} was told to abort its run"
+        except BaseException as exc:  # noqa: BLE001 - a second Ctrl-C, the daemon gone
+            if getattr(exc, "code", None) != "no_run":
+                return (f"{plan.platform} could NOT be told to abort ({type(exc).__name__}: "
+                        f"{exc}): check it with `ground status {plan.platform}`")
+        if time.monotonic() >= deadline:
+            return f"nothing was flying on {plan.platform}"
+        try:
+            (sleep or time.sleep)(1.0)
+        except KeyboardInterrupt:
+            return (f"{plan.platform} had no run in progress when last asked; check it "
+                    f"with `ground status {plan.platform}`")
 
 
 def _run(plan, call, what, flown, **kw) -> dict:
     """One flight through the daemon; a failed call stops the campaign, the platform
     told to abort (a run may have started before the call failed)."""
+    flown.calling = True          # (left set by a Ctrl-C: fly_campaign aborts then)
     try:
-        return call("run", platform=plan.platform, wait=True, **kw)
+        r = call("run", platform=plan.platform, wait=True, **kw)
     except Exception as exc:  # noqa: BLE001 - the daemon's refusal, a lost connection
-        flown.stopped = f"{what}: {exc}; {_abort(plan, call)}"
+        flown.calling = False
+        # a lost connection may leave a run on its way to the platform; a refusal not
+        linger = ABORT_LINGER_S if isinstance(exc, OSError) else 0.0
+        flown.stopped = f"{what}: {exc}; {_abort(plan, call, linger_s=linger)}"
+        raise CampaignError(flown.stopped, flown) from exc
+    flown.calling = False
+    return r
+
+
+def _pose(read, folder: Path, what: str, flown):
+    """A pose from a collected log (first_pose/final_pose); a log that cannot be read
+    stops the campaign with what flew until then (nothing is flying: it was collected)."""
+    try:
+        return read(folder)
+    except (ValueError, OSError) as exc:         # ConfigError and LogFormatError too
+        flown.stopped = f"{what}, run {folder.name}: its log cannot be read: {exc}"
         raise CampaignError(flown.stopped, flown) from exc
 
 
@@ -150,7 +188,10 @@ def _accept(r: dict, what: str, flown, *, hold: bool = False) -> None:
         problems.append(f"faults {', '.join(map(str, faults))}")
     if hold and summary.get("settled") is not True:
         problems.append("not settled at the start within its time-out")
-    if r.get("valves_off") is not True:
+    if "valves_off" not in r:
+        problems.append("the ground daemon did not say whether the valves closed (an "
+                        "older one: restart it); check the platform now")
+    elif r.get("valves_off") is not True:
         problems.append("valves NOT CONFIRMED CLOSED: check the platform now")
     if problems:
         flown.stopped = f"{what}, run {r.get('run')}: {'; '.join(problems)}: the campaign stops"
@@ -179,7 +220,7 @@ def _fly(plan, call, runs_dir, confirm, say, flown) -> None:
             flown.trials[c].append(run)
             _accept(r, what, flown)
             if flown.start is None:
-                flown.start = first_pose(runs_dir / run)
+                flown.start = _pose(first_pose, runs_dir / run, what, flown)
                 say(f"start pose (trial 1's): x {flown.start[0]:.4f} m, y "
                     f"{flown.start[1]:.4f} m, theta {math.degrees(flown.start[2]):.2f} deg")
             say(f"{what}: done, run {run}")
@@ -194,7 +235,7 @@ def _return(plan, call, runs_dir, flown, say) -> None:
              overrides=return_overrides(flown.start, plan.tolerance_m, plan.tolerance_deg))
     run = r["run"]
     _accept(r, what, flown, hold=True)
-    d, a = pose_error(final_pose(runs_dir / run), flown.start)
+    d, a = pose_error(_pose(final_pose, runs_dir / run, what, flown), flown.start)
     flown.returns.append({"run": run, "error_m": round(d, 5), "error_deg": round(a, 4)})
     # "not within" rather than "beyond": a NaN pose is not within anything
     if not (d <= plan.tolerance_m and a <= plan.tolerance_deg):

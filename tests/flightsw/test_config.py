@@ -764,6 +764,15 @@ def test_configuration_is_frozen():
     ({"thrusters.nozzle.-1.max_thrust_n": 0.3},
      "override: thrusters.nozzle.-1.max_thrust_n: unknown key (expected an index 0..7 of "
      "thrusters.nozzle), got '-1'"),
+    ({"thrusters.nozzle.\u00b2.max_thrust_n": 0.3},
+     "override: thrusters.nozzle.\u00b2.max_thrust_n: unknown key (expected an index 0..7 "
+     "of thrusters.nozzle), got '\u00b2'"),
+    ({"thrusters.nozzle.01.max_thrust_n": 0.3},
+     "override: thrusters.nozzle.01.max_thrust_n: unknown key (expected an index 0..7 of "
+     "thrusters.nozzle), got '01'"),
+    ({"thrusters.nozzle.0": 1},
+     "override: thrusters.nozzle.0: unknown key (expected a key of one of the tables of "
+     "thrusters.nozzle: thrusters.nozzle.N.KEY), got '0'"),
     ({"thrusters.nozzel.0.max_thrust_n": 0.3},
      "override: thrusters.nozzel.0.max_thrust_n: unknown key (expected one of the tables "
      "of thrusters: nozzle), got 'nozzel'"),
@@ -1438,6 +1447,22 @@ def test_a_hold_target_below_or_above_the_geofence_is_refused(cfg):
                                               "inside the geofence"):
             with_overrides(cfg, **{"guidance.kind": "hold",
                                    "guidance.hold_position_m": [1.0, y]})
+
+
+def test_the_holds_speed_check_hides_nothing_and_adds_nothing(cfg):
+    """A bad mass with the hold: the mass's error and the circle's, both (the speed's
+    check has its own block); a bad nozzle: its own error only, not a consequence."""
+    from flightsw.config import ConfigError, with_overrides
+
+    hold = {"guidance.kind": "hold", "guidance.hold_position_m": [1.0, 1.0]}
+    with pytest.raises(ConfigError) as e:
+        with_overrides(cfg, **hold, **{"platform.mass_kg": -1.0, "guidance.radius_m": 3.0})
+    assert [x.split(":")[1].strip() for x in e.value.errors] == ["platform.mass_kg",
+                                                                 "guidance.radius_m"]
+    with pytest.raises(ConfigError) as e:
+        with_overrides(cfg, **hold, **{"thrusters.nozzle.0.direction": [0.0, 0.0]})
+    assert e.value.errors == ["override: thrusters.nozzle[0].direction: expected a unit "
+                              "vector (length 1 within 0.001), got [0.0, 0.0] (length 0)"]
 
 
 def test_a_hold_settle_time_of_zero_is_refused(cfg):

@@ -59,12 +59,13 @@ def test_ctrl_c_aborts_the_platform_and_exits_130(ground_cfg, monkeypatch, capsy
                      "--yes"])
     err = capsys.readouterr().err
     assert code == 130 and calls == [("run", "red"), ("abort", "red")]
-    assert "campaign: interrupted (Ctrl-C): red was told to abort its run" in err
+    assert "campaign: interrupted (Ctrl-C, SIGHUP or SIGTERM): red was told to abort its run" in err
 
 
 def _meta(folder, **kw):
     folder.mkdir(parents=True, exist_ok=True)
-    meta = {"run": folder.name, "state": "collected", "exit": 0, "summary": {"faults": []}}
+    meta = {"run": folder.name, "state": "collected", "exit": 0, "valves_off": True,
+            "summary": {"faults": []}}
     meta.update(kw)
     (folder / "run.json").write_text(json.dumps(meta))
     return folder
@@ -77,6 +78,8 @@ def _meta(folder, **kw):
     ({"summary": {"faults": ["watchdog"]}}, False),
     ({"state": "ended"}, False),                   # its log not collected
     ({"summary": None}, True),                     # an older daemon: no summary kept
+    ({"valves_off": False}, False),                # the campaign stopped on it
+    ({"valves_off": None}, False),
 ])
 def test_a_trial_is_in_the_statistics_only_when_it_ended_clean(tmp_path, kw, ok):
     assert cli._trial_ok(_meta(tmp_path / "r", **kw)) is ok
@@ -135,9 +138,9 @@ def test_ctrl_c_after_a_good_trial_reports_it_and_exits_130(ground_cfg, platform
                      "--yes", "--no-figures", "--out", str(out_dir)])
     out, err = capsys.readouterr()
     assert code == 130 and p.calls == ["run", "run", "run", "abort"]
-    assert "campaign: interrupted (Ctrl-C): red was told to abort its run" in err
+    assert "campaign: interrupted (Ctrl-C, SIGHUP or SIGTERM): red was told to abort its run" in err
     summary = json.loads((out_dir / "summary.json").read_text())
-    assert summary["spec"]["stopped"] == "interrupted (Ctrl-C): red was told to abort its run"
+    assert summary["spec"]["stopped"] == "interrupted (Ctrl-C, SIGHUP or SIGTERM): red was told to abort its run"
     assert list(summary["controllers"]) == ["pd"]
     assert "stopped early: interrupted" in out
 
@@ -156,3 +159,51 @@ def test_a_bad_return_after_a_good_trial_reports_it_and_exits_1(ground_cfg, plat
     # one trial: no spread (null, not NaN, which is not JSON)
     assert summary["controllers"]["pd"]["steady_max_3sd_mm"] is None
     assert math.isclose(summary["controllers"]["pd"]["steady_max_of_mean_mm"], 1.0)
+
+
+def test_with_json_a_stopped_campaign_is_one_document(ground_cfg, platform, capsys, tmp_path):
+    platform({}, {"exit": 3})
+    code = cli.main(["--config", str(ground_cfg), "--json", "campaign", "red", "--scenario",
+                     "fan", "--yes", "--no-figures", "--out", str(tmp_path / "r")])
+    out, err = capsys.readouterr()
+    doc = json.loads(out)                          # one JSON document, nothing after it
+    assert code == 1 and err == ""
+    assert doc["ok"] is False and doc["code"] == "stopped"
+    assert doc["error"] == ("campaign: the return to the start, run run02: exit 3: the "
+                            "campaign stops")
+    assert list(doc["controllers"]) == ["pd"]
+
+
+def test_with_json_an_interrupted_campaign_with_nothing_to_report_says_so(ground_cfg, platform,
+                                                                          capsys):
+    platform(KeyboardInterrupt())
+    code = cli.main(["--config", str(ground_cfg), "--json", "campaign", "red", "--scenario",
+                     "fan", "--yes"])
+    out, err = capsys.readouterr()
+    assert code == 130
+    assert json.loads(out) == {"ok": False, "code": "interrupted",
+                               "error": "campaign: interrupted (Ctrl-C, SIGHUP or SIGTERM): red was told to "
+                                        "abort its run; no trial to report"}
+
+
+def test_a_hangup_stops_the_campaign_as_ctrl_c_does(ground_cfg, platform, capsys):
+    """SIGHUP (the ssh session gone) during a run: the platform told to abort, 130."""
+    import os
+    import signal
+
+    p = platform()
+
+    def hung_up(args, op, **kw):
+        p.calls.append(op)
+        if op == "run":
+            os.kill(os.getpid(), signal.SIGHUP)
+            return {"never": "reached"}
+        return {"ok": True}
+
+    cli.call = hung_up                             # (the fixture's monkeypatch restores it)
+    before = signal.getsignal(signal.SIGHUP)
+    code = cli.main(["--config", str(ground_cfg), "campaign", "red", "--scenario", "fan",
+                     "--yes"])
+    assert code == 130 and p.calls == ["run", "abort"]
+    assert "interrupted (Ctrl-C, SIGHUP or SIGTERM): red was told to abort its run" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGHUP) is before          # put back

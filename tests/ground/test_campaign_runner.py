@@ -173,7 +173,7 @@ def test_ctrl_c_tells_the_platform_to_abort_and_keeps_what_flew(daemon, tmp_path
         fly_campaign(plan(), daemon, tmp_path)
     assert exc.value.interrupted and daemon.aborts == 1
     assert exc.value.flown.trials == {"pd": ["run00"], "sac": []}
-    assert str(exc.value) == "interrupted (Ctrl-C): red was told to abort its run"
+    assert str(exc.value) == "interrupted (Ctrl-C, SIGHUP or SIGTERM): red was told to abort its run"
 
 
 def test_an_abort_that_cannot_be_sent_says_so(daemon, tmp_path):
@@ -245,3 +245,77 @@ def test_a_second_ctrl_c_while_aborting_is_still_the_campaigns_stop(daemon, tmp_
     assert exc.value.interrupted
     assert "red could NOT be told to abort (KeyboardInterrupt" in str(exc.value)
     assert exc.value.flown.trials == {"pd": ["run00"], "sac": []}
+
+
+class NoRun(Exception):
+    """The platform's answer to abort with nothing in progress, as call raises it."""
+    code = "no_run"
+
+
+def test_ctrl_c_at_the_prompt_sends_no_abort(daemon, tmp_path):
+    def confirm(q):
+        raise KeyboardInterrupt
+
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), daemon, tmp_path, confirm=confirm)
+    assert exc.value.interrupted and daemon.aborts == 0 and daemon.calls == []
+    assert str(exc.value) == "interrupted (Ctrl-C, SIGHUP or SIGTERM): nothing was flying"
+
+
+def test_an_abort_keeps_being_sent_while_a_run_may_still_be_starting():
+    """The daemon may send run_start after the CLI has gone: no_run is asked again
+    every second for the linger, and a run that starts meanwhile is aborted."""
+    answers = [NoRun("no run in progress"), NoRun("no run in progress"), {"ok": True}]
+    slept = []
+
+    def call(op, **kw):
+        a = answers.pop(0)
+        if isinstance(a, Exception):
+            raise a
+        return a
+
+    p = plan()
+    assert runner._abort(p, call, linger_s=10.0, sleep=slept.append) == \
+        "red was told to abort its run"
+    assert slept == [1.0, 1.0] and answers == []
+
+    def never(op, **kw):
+        raise NoRun("no run in progress")
+
+    assert runner._abort(p, never, linger_s=0.0, sleep=slept.append) == "nothing was flying on red"
+
+
+def test_ctrl_c_during_a_run_lingers_on_no_run(daemon, tmp_path, monkeypatch):
+    monkeypatch.setattr(runner, "ABORT_LINGER_S", 0.0)
+
+    def starting(op, **kw):
+        if op == "abort":
+            raise NoRun("no run in progress")
+        raise KeyboardInterrupt                    # before run_start reached it
+
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), starting, tmp_path)
+    assert str(exc.value) == "interrupted (Ctrl-C, SIGHUP or SIGTERM): nothing was flying on red"
+
+
+def test_a_log_that_cannot_be_read_stops_the_campaign_with_what_flew(daemon, tmp_path, monkeypatch):
+    from flightsw.config import ConfigError
+
+    def broken(folder):
+        raise ConfigError("run run01: expected a log with RUNNING ticks, got none (it never flew)")
+
+    monkeypatch.setattr(runner, "final_pose", broken)
+    with pytest.raises(CampaignError) as exc:
+        fly_campaign(plan(), daemon, tmp_path)
+    assert str(exc.value) == ("the return to the start, run run01: its log cannot be read: run "
+                              "run01: expected a log with RUNNING ticks, got none (it never flew)")
+    assert exc.value.flown.trials["pd"] == ["run00"]
+
+
+def test_an_answer_without_valves_off_names_an_older_daemon(daemon, tmp_path):
+    daemon.answers = {0: {"valves_off": ...}}
+    r = dict(run="run00", state="collected", exit=0, summary={"faults": []})
+    with pytest.raises(CampaignError) as exc:
+        runner._accept(r, "trial 1", runner.Flown())
+    assert "the ground daemon did not say whether the valves closed (an older one: " \
+           "restart it)" in str(exc.value)
