@@ -19,6 +19,9 @@
                  [--seed S] [--jobs N] [--duration S] [--noise-m SIGMA] [--noise-rad SIGMA]
                  [--scatter-m SIGMA] [--scatter-deg SIGMA] [--out DIR] [--mat] [--json]
     hil experiments [--trials N] [--seed S] [--jobs N] [--duration S] [--out DIR] [--json]
+    hil sweep SPEC [--out DIR] [--jobs N | --scheduler tcp://HOST:8786] [--scenarios FILE]
+              [--config FILE] [--no-report] [--json]
+    hil sweep report DIR [--format png|pdf|svg]
     hil scenarios
 
 Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr),
@@ -111,6 +114,25 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--format", action="append", metavar="png|pdf|svg",
                     help="figure format: repeatable or a comma list (default png)")
     ex.add_argument("--json", action="store_true", help="print experiments.json")
+
+    sw = sub.add_parser("sweep", help="campaigns over a design of parameters (a TOML "
+                        "spec) on a local pool or a Dask cluster; or: hil sweep report DIR")
+    sw.add_argument("spec", metavar="SPEC|report", help="the sweep's TOML file, or 'report'")
+    sw.add_argument("folder", nargs="?", type=Path, metavar="DIR",
+                    help="with 'report': the sweep's output folder")
+    sw.add_argument("--out", type=Path, help="output folder (default: hil-results/sweeps/NAME)")
+    sw.add_argument("--jobs", type=int, default=None,
+                    help="local processes (default: CPU count; not with --scheduler)")
+    sw.add_argument("--scheduler", metavar="tcp://HOST:8786",
+                    help="a Dask scheduler's address: run the tasks on its workers")
+    sw.add_argument("--scenarios", type=Path, metavar="FILE",
+                    help="a scenario file whose scenarios the spec may start from")
+    sw.add_argument("--config", type=Path, help="flight configuration (default: shipped)")
+    sw.add_argument("--no-report", action="store_true",
+                    help="do not write points.csv and the maps at the end")
+    sw.add_argument("--format", action="append", metavar="png|pdf|svg",
+                    help="figure format: repeatable or a comma list (default png)")
+    sw.add_argument("--json", action="store_true", help="print the run's summary as JSON")
 
     r = sub.add_parser("run", help="one scenario with one controller")
     r.add_argument("--scenario", required=True,
@@ -375,6 +397,65 @@ def cmd_experiments(args) -> int:
     write_json(summ, args.out / "experiments.json")
     print(json.dumps(summ, indent=2) if args.json else format_report(ex))
     return 0 if all(c.passed for c in checks(ex)) else 1
+
+
+def cmd_sweep(args) -> int:
+    """Fly what is missing of a sweep, then its report; ``report DIR``: the report.
+    Exit status 1 when a task failed (the rest is on record: run it again)."""
+    from hil.study.sweep import load_sweep, run_sweep
+    from hil.study.sweep.report import point_figures, write_report
+    from hil.model.scenario import scenario_data
+
+    formats = figures.parse_formats(args.format)
+    if args.spec == "report":
+        if args.folder is None or not (args.folder / "spec.json").is_file():
+            raise ConfigError(f"report: expected a sweep's output folder (with spec.json), "
+                              f"got {str(args.folder) if args.folder else 'nothing'}")
+        files = write_report(args.folder, formats)
+        _, pts = point_figures(args.folder)
+        print(_sweep_table(pts))
+        print(f"{len(files)} files in {args.folder}")
+        return 0
+    if args.folder is not None:
+        raise ConfigError(f"DIR: expected only with 'report', got {str(args.folder)!r}")
+    if args.scheduler is not None and args.jobs is not None:
+        raise ConfigError("--jobs: expected none with --scheduler (the cluster's workers "
+                          f"are its processes), got {args.jobs}")
+    if args.scheduler is not None and not args.scheduler.startswith(("tcp://", "tls://")):
+        raise ConfigError(f"--scheduler: expected tcp://HOST:PORT, got {args.scheduler!r}")
+    _positive("jobs", args.jobs)
+    spec = load_sweep(args.spec)
+    cfg = load_config(args.config)
+    out = args.out or Path("hil-results/sweeps") / spec.name
+    run = run_sweep(spec, cfg, out, jobs=args.jobs, scheduler=args.scheduler,
+                    scenarios=scenario_data(args.scenarios),
+                    progress=lambda line: print(line, file=sys.stderr, flush=True))
+    summ = run.summary()
+    summ["out"] = str(out)
+    if not args.no_report:
+        summ["files"] = [str(f) for f in write_report(out, formats)]
+    if args.json:
+        print(json.dumps(summ, indent=2))
+    else:
+        print(f"sweep {spec.name}: {run.points} points, {run.trials} trials: {run.before} on "
+              f"record before, {run.flown} flown now ({run.where}, {run.wall_s:.1f} s)"
+              + (f"; {len(run.failed)} tasks FAILED (run it again)" if run.failed else ""))
+        if not args.no_report:
+            print(_sweep_table(point_figures(out)[1]))
+        print(f"results: {out}")
+    return 1 if run.failed else 0
+
+
+def _sweep_table(pts) -> str:
+    lines = []
+    for p in pts:
+        vals = ", ".join(f"{k.split('.')[-1]}={v:g}" for k, v in p.values.items())
+        figs = "  ".join(f"{c.upper()} {p.mean[c]:.2f}±{3 * p.sd[c]:.2f}" if p.sd[c] == p.sd[c]
+                         else f"{c.upper()} {p.mean[c]:.2f}" for c in p.mean)
+        adv = p.advantage
+        lines.append(f"  {p.index:>4}  {vals:<44} {figs}  advantage {adv:.2f}"
+                     + ("  SAC LOSES" if p.sac_loses else ""))
+    return "\n".join(lines)
 
 
 def cmd_run(args) -> int:
@@ -713,7 +794,7 @@ def main(argv: list[str] | None = None) -> int:
         return usage_error(exc, argv)
     try:
         return {"thesis": cmd_thesis, "run": cmd_run, "scenarios": cmd_scenarios,
-                "campaign": cmd_campaign, "experiments": cmd_experiments,
+                "campaign": cmd_campaign, "experiments": cmd_experiments, "sweep": cmd_sweep,
                 "bench-run": cmd_bench_run, "serve": cmd_serve,
                 "bench-ground": cmd_bench_ground, "bench": cmd_bench}[args.command](args)
     except ConfigError as exc:

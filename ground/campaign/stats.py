@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +54,9 @@ class Trial:
     transient_max_mm: float | None
     faults: list
     wall_s: float
+    # more figures of the run where known (a simulated trial's: impulse_ns, the
+    # nozzles' total impulse, N s; force_saturated_s, torque_saturated_s)
+    info: dict = field(default_factory=dict)
 
 
 @dataclass

@@ -28,7 +28,7 @@ from flightsw.schema import ConfigError, build, integer, number, section, text, 
 from hil.model.fan import FanSpec
 
 __all__ = ["Scenario", "PerturbationSpec", "PoseNoise", "builtin_scenarios", "load_scenarios",
-           "get_scenario", "SCENARIO_NAMES"]
+           "get_scenario", "derive_scenario", "scenario_data", "SCENARIO_NAMES"]
 
 SCENARIO_NAMES = ("nominal", "unknown-mass", "perturbation", "off-nominal")
 
@@ -197,3 +197,31 @@ def get_scenario(spec: str) -> Scenario:
                               f"{', '.join(found)}, got {name!r}")
         return found[name]
     return next(iter(found.values()))
+
+
+def derive_scenario(base: str, changes: dict, *, name: str, source: str = "sweep",
+                    known: dict[str, dict] | None = None) -> Scenario:
+    """A scenario ``name``: ``base`` (a shipped scenario, or one of ``known``: the
+    merged data :func:`load_scenarios` keeps) with ``changes`` (nested tables, e.g.
+    ``{"mass_kg": 35, "perturbation": {"period_s": 7}}``) on top, checked as a file's
+    scenario is (ConfigError naming the key)."""
+    raw = dict(_builtin()[1])
+    raw.update(known or {})
+    if base not in raw:
+        raise ConfigError(f"{source}: scenario: expected one of {', '.join(raw)}, got "
+                          f"{base!r}")
+    merged = _merge(raw[base], {**changes, "name": name})
+    return build(Scenario, merged, key="scenario", source=source)
+
+
+def scenario_data(path: str | Path | None = None) -> dict[str, dict]:
+    """The merged TOML data of every scenario a sweep may start from: the shipped ones,
+    and a file's (by name) when given."""
+    if path is None:
+        return dict(_builtin()[1])
+    path = Path(path)
+    try:
+        text_ = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: expected a readable file, got: {exc.strerror}") from None
+    return _parse(text_, path.name, _builtin()[1])[1]

@@ -104,8 +104,11 @@ def run_trial(cfg: FlightConfig, scenario: Scenario, controller: str, seed: int,
     rows = [r.error_m[k] * 1e3, r.true[k, 0] - cx, r.true[k, 1] - cy]
     rows += [r.column(f)[k] for f in KE_FIELDS]
     m = r.metrics
+    info = {"impulse_ns": float(r.info.get("impulse_ns", float("nan"))),
+            "force_saturated_s": r.last("sat_force") * r.dt,
+            "torque_saturated_s": r.last("sat_torque") * r.dt}
     return Trial(seed, controller, r.t[k].copy(), np.vstack(rows), m.steady.max_mm,
-                 m.steady.rms_mm, m.transient.max_mm, list(r.info["faults"]), r.wall_s)
+                 m.steady.rms_mm, m.transient.max_mm, list(r.info["faults"]), r.wall_s, info)
 
 
 def run_campaign(cfg: FlightConfig, scenario: Scenario, controllers=("pd", "sac"), *,

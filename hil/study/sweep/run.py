@@ -1,0 +1,236 @@
+"""Flying a sweep: the missing trials, grouped into tasks, on a local process pool or
+on a Dask cluster, the results recorded as they arrive.
+
+The one unit of work is a campaign's trial (:func:`hil.study.campaign.run_trial`,
+seed by seed): a task is some trials of one point and one controller, and returns
+their rows. Tasks are grouped (``group`` trials each; by default a point's trials
+for a controller, at most 8) so that a task takes seconds against the milliseconds a
+scheduler spends on it.
+
+Where they run:
+
+- no scheduler: a process pool of ``jobs`` processes here (concurrent.futures), the
+  embedded default;
+- ``scheduler="tcp://HOST:8786"``: a Dask cluster (``distributed``) started by the
+  user (``dask scheduler``; ``dask worker tcp://HOST:8786`` on each machine, with the
+  project installed there). A worker lost mid-task is the scheduler's to recover: its
+  tasks go to another worker; what comes back twice is recorded once (the store).
+
+A task that fails (raises, or is lost more often than the scheduler allows) is
+counted and named; the sweep goes on, and a re-run flies what is missing.
+
+Requirements (tests/e2e/test_sweep_dask.py): SWP-5 a sweep on a real Dask cluster
+(a scheduler and two worker processes on loopback) gives, trial by trial, the local
+pool's results; SWP-6 a worker killed mid-sweep (SIGKILL), the sweep completes with
+every trial exactly once; an interrupted sweep resumed flies only what is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from flightsw.config import FlightConfig
+
+from hil.model.scenario import Scenario
+from hil.study.campaign import CampaignSpec, run_trial
+from hil.study.sweep.spec import Point, SweepSpec, code_version, trial_key
+from hil.study.sweep.store import ResultStore
+
+__all__ = ["Task", "SweepRun", "plan_tasks", "run_task", "run_sweep"]
+
+DEFAULT_GROUP_MAX = 8
+
+
+@dataclass(frozen=True)
+class Task:
+    """Trials ``seeds`` of one point for one controller; what a worker needs, all of
+    it picklable."""
+
+    sweep: str
+    point: str
+    index: int
+    values: dict
+    scenario: Scenario
+    cfg: FlightConfig
+    controller: str
+    seeds: tuple[int, ...]
+    spec: CampaignSpec
+    code: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.sweep}-{self.point}-{self.controller}-{self.seeds[0]}"
+
+
+def run_task(task: Task) -> list[dict]:
+    """Fly a task's trials (run_trial, the campaign's); one row each (the store's
+    columns)."""
+    rows = []
+    for seed in task.seeds:
+        tr = run_trial(task.cfg, task.scenario, task.controller, seed, task.spec)
+        row = {"sweep": task.sweep, "point": task.point, "point_index": task.index,
+               "trial_key": trial_key(task.point, task.controller, seed),
+               "controller": task.controller, "seed": int(seed)}
+        row.update(task.values)
+        row.update({"steady_max_mm": _f(tr.steady_max_mm), "steady_rms_mm": _f(tr.steady_rms_mm),
+                    "transient_max_mm": _f(tr.transient_max_mm),
+                    "impulse_ns": _f(tr.info.get("impulse_ns")),
+                    "force_saturated_s": _f(tr.info.get("force_saturated_s")),
+                    "torque_saturated_s": _f(tr.info.get("torque_saturated_s")),
+                    "faults": ",".join(map(str, tr.faults)), "wall_s": float(tr.wall_s),
+                    "code": task.code})
+        rows.append(row)
+    return rows
+
+
+def _f(x) -> float:
+    return math.nan if x is None else float(x)
+
+
+def plan_tasks(spec: SweepSpec, points: list[Point], done: set[str],
+               version: str | None = None) -> list[Task]:
+    """The tasks for every trial not in ``done`` (trial keys), point by point."""
+    version = version or code_version()
+    group = spec.group or max(1, min(spec.trials, DEFAULT_GROUP_MAX))
+    seeds = [spec.seed + i for i in range(spec.trials)]
+    cspec = spec.campaign_spec()
+    tasks = []
+    for p in points:
+        for c in spec.controllers:
+            missing = [s for s in seeds if trial_key(p.key, c, s) not in done]
+            for i in range(0, len(missing), group):
+                tasks.append(Task(spec.name, p.key, p.index, p.values, p.scenario, p.cfg, c,
+                                  tuple(missing[i:i + group]), cspec, version))
+    return tasks
+
+
+@dataclass
+class SweepRun:
+    """What a run of a sweep did: trials in the design, on record before, flown now,
+    and the tasks that failed (name: why)."""
+
+    points: int
+    trials: int
+    before: int
+    flown: int = 0
+    failed: dict = field(default_factory=dict)
+    wall_s: float = 0.0
+    where: str = ""
+
+    def summary(self) -> dict:
+        return {"points": self.points, "trials": self.trials, "on_record_before": self.before,
+                "flown": self.flown, "failed_tasks": self.failed, "wall_s": round(self.wall_s, 3),
+                "where": self.where}
+
+
+def run_sweep(spec: SweepSpec, cfg: FlightConfig, out: Path, *, jobs: int | None = None,
+              scheduler: str | None = None, scenarios: dict | None = None,
+              progress: Callable[[str], None] | None = None,
+              stop_after: int | None = None) -> SweepRun:
+    """Fly what is missing of ``spec`` into ``out`` (its store, spec.json, points.json);
+    ``stop_after``: stop once that many tasks are recorded (a test's interruption)."""
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    points = spec.points(cfg, scenarios)
+    store = ResultStore(out)
+    _write_meta(out, spec, points)
+    done = store.done()
+    total = len(points) * len(spec.controllers) * spec.trials
+    ours = {trial_key(p.key, c, spec.seed + i) for p in points for c in spec.controllers
+            for i in range(spec.trials)}
+    run = SweepRun(len(points), total, len(done & ours))
+    tasks = plan_tasks(spec, points, done)
+    say = progress or (lambda line: None)
+    say(f"sweep {spec.name}: {len(points)} points, {total} trials, {run.before} on record, "
+        f"{sum(len(t.seeds) for t in tasks)} to fly in {len(tasks)} tasks")
+    if not tasks:
+        run.wall_s = time.perf_counter() - t0
+        return run
+    recorded = 0
+
+    def got(task, rows=None, error=None):
+        nonlocal recorded
+        if error is not None:
+            run.failed[task.name] = error
+            say(f"task {task.name}: FAILED: {error}")
+            return
+        run.flown += store.write(rows)
+        recorded += 1
+        say(f"[{len(store.done() & ours)}/{total}] point {task.index} {task.controller} "
+            f"seeds {task.seeds[0]}..{task.seeds[-1]}")
+
+    if scheduler:
+        run.where = f"dask {scheduler}"
+        _on_dask(scheduler, tasks, got, stop_after=stop_after)
+    else:
+        jobs = max(1, min(jobs or os.cpu_count() or 1, len(tasks)))
+        run.where = f"local pool of {jobs}"
+        if jobs == 1:
+            for task in tasks:
+                try:
+                    got(task, run_task(task))
+                except Exception as exc:  # noqa: BLE001 - named, counted, the sweep goes on
+                    got(task, error=f"{type(exc).__name__}: {exc}")
+                if stop_after is not None and recorded >= stop_after:
+                    break
+        else:
+            with ProcessPoolExecutor(jobs) as pool:
+                futs = {pool.submit(run_task, t): t for t in tasks}
+                try:
+                    for fut in as_completed(futs):
+                        try:
+                            got(futs[fut], fut.result())
+                        except Exception as exc:  # noqa: BLE001
+                            got(futs[fut], error=f"{type(exc).__name__}: {exc}")
+                        if stop_after is not None and recorded >= stop_after:
+                            break
+                finally:
+                    for f in futs:
+                        f.cancel()
+    run.wall_s = time.perf_counter() - t0
+    return run
+
+
+def _on_dask(address: str, tasks, got, stop_after=None) -> None:
+    try:
+        from distributed import Client, as_completed as dask_completed
+    except ImportError:
+        raise RuntimeError("hil sweep --scheduler needs Dask: pip install 'flightsw[sweep]'") \
+            from None
+    with Client(address, timeout="30s") as client:
+        futs = {client.submit(run_task, t, pure=False, key=f"hil-sweep-{t.name}"): t
+                for t in tasks}
+        n = 0
+        try:
+            for fut in dask_completed(list(futs)):
+                t = futs[fut]
+                try:
+                    got(t, fut.result())
+                    n += 1
+                except Exception as exc:  # noqa: BLE001 - KilledWorker too
+                    got(t, error=f"{type(exc).__name__}: {exc}")
+                if stop_after is not None and n >= stop_after:
+                    break
+        finally:
+            client.cancel(list(futs))
+
+
+def _write_meta(out: Path, spec: SweepSpec, points: list[Point]) -> None:
+    """spec.json: the sweep as flown (its parameters, designs, points and their keys),
+    for the report and for a reader of the results."""
+    meta = {"name": spec.name, "scenario": spec.scenario, "design": spec.design,
+            "controllers": list(spec.controllers), "trials": spec.trials, "seed": spec.seed,
+            "duration_s": spec.duration_s, "parameters": [p.key for p in spec.parameters],
+            "code": code_version(),
+            "points": [{"index": p.index, "key": p.key, "values": p.values} for p in points]}
+    tmp = out / ".spec.json.tmp"
+    tmp.write_text(json.dumps(meta, indent=2))
+    os.replace(tmp, out / "spec.json")

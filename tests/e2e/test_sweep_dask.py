@@ -1,0 +1,148 @@
+"""SWP-5, SWP-6 (hil/study/sweep/run.py): a sweep on a real Dask cluster started here
+(``dask scheduler`` and two ``dask worker`` processes on loopback, no nanny), trial by
+trial the local pool's results; a worker SIGKILLed mid-sweep, the sweep completes with
+every trial exactly once; ``hil sweep`` as a user runs it, a process."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from flightsw.config import default_config
+from hil.bench.station import free_port
+from hil.study.sweep import ResultStore, parse_sweep, run_sweep, trial_key
+
+pytest.importorskip("distributed")
+pytestmark = pytest.mark.slow
+
+SPEC = """
+[sweep]
+name = "dask"
+scenario = "perturbation"
+trials = 2
+group = 1
+duration_s = 35.0
+[[sweep.parameter]]
+key = "scenario.perturbation.period_s"
+values = [7.0, 10.0]
+[[sweep.parameter]]
+key = "scenario.mass_kg"
+values = [17.24, 30.0]
+"""
+METRICS = ("steady_max_mm", "steady_rms_mm", "transient_max_mm", "impulse_ns",
+           "force_saturated_s", "torque_saturated_s", "faults")
+
+
+class Cluster:
+    def __init__(self, tmp_path):
+        self.port = free_port(socket.SOCK_STREAM)
+        self.address = f"tcp://127.0.0.1:{self.port}"
+        env = dict(os.environ)
+        log = open(tmp_path / "cluster.log", "w")
+        self.scheduler = subprocess.Popen(
+            [sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port",
+             str(self.port), "--no-dashboard"], stdout=log, stderr=log, env=env)
+        self.workers = [subprocess.Popen(
+            [sys.executable, "-m", "dask", "worker", self.address, "--nthreads", "1",
+             "--no-nanny", "--no-dashboard", "--name", f"w{i}"], stdout=log, stderr=log,
+            env=env, cwd=tmp_path) for i in range(2)]
+        from distributed import Client
+
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                with Client(self.address, timeout="5s") as c:
+                    if len(c.scheduler_info()["workers"]) == 2:
+                        break
+            except OSError:
+                pass
+            assert time.monotonic() < deadline, (tmp_path / "cluster.log").read_text()
+            time.sleep(0.5)
+
+    def worker_pids(self):
+        return [w.pid for w in self.workers if w.poll() is None]
+
+    def stop(self):
+        for p in self.workers + [self.scheduler]:
+            if p.poll() is None:
+                p.terminate()
+        for p in self.workers + [self.scheduler]:
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+@pytest.fixture(scope="module")
+def local(tmp_path_factory):
+    out = tmp_path_factory.mktemp("local")
+    run_sweep(parse_sweep(SPEC), default_config(), out, jobs=2)
+    return {r["trial_key"]: r for r in ResultStore(out).table().to_pylist()}
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    c = Cluster(tmp_path)
+    yield c
+    c.stop()
+
+
+def _expected_keys():
+    spec = parse_sweep(SPEC)
+    return {trial_key(p.key, c, s) for p in spec.points(default_config())
+            for c in ("pd", "sac") for s in (0, 1)}
+
+
+def test_on_the_cluster_the_trials_are_the_local_pools(tmp_path, cluster, local):
+    """SWP-5, through the command (a process), as a user runs it."""
+    path = tmp_path / "s.toml"
+    path.write_text(SPEC)
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-m", "hil", "sweep", str(path), "--out", str(out),
+                        "--scheduler", cluster.address, "--json", "--no-report"],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    summ = json.loads(p.stdout)
+    assert (summ["trials"], summ["flown"], summ["failed_tasks"]) == (16, 16, {})
+    assert summ["where"] == f"dask {cluster.address}"
+    rows = {r["trial_key"]: r for r in ResultStore(out).table().to_pylist()}
+    assert set(rows) == set(local) == _expected_keys()
+    for k, r in rows.items():
+        for m in METRICS:
+            assert r[m] == local[k][m], (k, m)
+
+
+def test_a_worker_killed_mid_sweep_and_every_trial_once(tmp_path, cluster, local):
+    """SWP-6: SIGKILL one worker once two tasks are recorded; the scheduler gives its
+    task to the other; every trial on record once, each equal to the local pool's."""
+    path = tmp_path / "s.toml"
+    path.write_text(SPEC)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "hil", "sweep", str(path), "--out", str(out),
+                             "--scheduler", cluster.address, "--json", "--no-report"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    parts = out / "trials.parquet"
+    deadline = time.monotonic() + 300
+    while not (parts.is_dir() and len(list(parts.glob("part-*.parquet"))) >= 2):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+    victim = cluster.worker_pids()[0]
+    os.kill(victim, signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr[-3000:]
+    summ = json.loads(stdout)
+    assert summ["failed_tasks"] == {} and summ["flown"] == 16
+    assert len(list(parts.glob("part-*.parquet"))) == 16          # one task, one trial
+    keys = ResultStore(out).table().column("trial_key").to_pylist()
+    assert len(keys) == 16 and set(keys) == _expected_keys()
+    assert cluster.workers[0].wait(10) == -signal.SIGKILL
+    rows = {r["trial_key"]: r for r in ResultStore(out).table().to_pylist()}
+    for k, r in rows.items():
+        assert r["steady_max_mm"] == local[k]["steady_max_mm"], k

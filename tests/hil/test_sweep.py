@@ -1,0 +1,239 @@
+"""SWP-1..4, SWP-7: hil sweep's file, designs, keys, store and report; a small sweep
+flown on the local pool, interrupted and resumed; the map of where SAC loses.
+(SWP-5, SWP-6 on a real Dask cluster: tests/e2e/test_sweep_dask.py.)"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from flightsw.config import default_config, with_overrides
+from flightsw.schema import ConfigError
+from hil.cli import main as hil_main
+from hil.study.sweep import ResultStore, parse_sweep, plan_tasks, run_sweep, trial_key
+from hil.study.sweep.report import point_figures, write_report
+
+GRID = """
+[sweep]
+name = "period-mass"
+scenario = "off-nominal"
+trials = 1
+[sweep.fixed]
+"scenario.perturbation.amplitude_n" = 0.2
+"scenario.perturbation.bias_n" = 0.1
+"scenario.perturbation.direction_deg" = 45.0
+[[sweep.parameter]]
+key = "scenario.perturbation.period_s"
+values = [7.0, 30.0]
+[[sweep.parameter]]
+key = "scenario.mass_kg"
+values = [17.24, 35.0]
+"""
+
+
+def _spec(body: str, head: str = '[sweep]\nname = "s"\n'):
+    return parse_sweep(head + body, "s.toml")
+
+
+@pytest.mark.parametrize("body, message", [
+    ('design = "random"\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = [1.0]\n',
+     "s.toml: sweep.design: expected one of 'grid', 'lhs', 'list', got 'random'"),
+    ('controllers = ["pd", "lqr"]\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = [1.0]\n',
+     "s.toml: sweep.controllers: expected a list of 'pd' and/or 'sac', each once, got "
+     "['pd', 'lqr']"),
+    ('trials = 0\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = [1.0]\n',
+     "s.toml: sweep.trials: expected an integer in [1, 10000], got 0"),
+    ('[[sweep.parameter]]\nkey = "mass_kg"\nvalues = [1.0]\n',
+     "s.toml: sweep.parameter[0].key: expected 'scenario.<key>' or 'config.<section>.<key>', "
+     "got 'mass_kg'"),
+    ('[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = []\n',
+     "s.toml: sweep.parameter[0].values: expected a non-empty list of finite numbers, got []"),
+    ('[[sweep.parameter]]\nkey = "scenario.mass_kg"\nmin = 2.0\nmax = 1.0\nn = 3\n',
+     "s.toml: sweep.parameter[0].min: expected min and max, finite numbers, min <= max, "
+     "got 2.0 and 1.0"),
+    ('[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = [1.0]\nstep = 1\n',
+     "s.toml: sweep.parameter[0].step: expected one of: key, values, min, max, n, got 'step'"),
+    ('design = "lhs"\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\nmin = 1.0\nmax = 2.0\n',
+     "s.toml: sweep.samples: expected the number of points, with the design 'lhs', got nothing"),
+    ('design = "list"\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\n'
+     '[[sweep.point]]\n"scenario.inertia_zz_kgm2" = 1.0\n',
+     "s.toml: sweep.point[0]: expected a value for each parameter (scenario.mass_kg), got no "
+     "'scenario.mass_kg'"),
+    ('colour = 1\n', "s.toml: sweep.colour: expected one of: controllers, design, duration_s, "
+     "fixed, group, name, parameter, point, samples, scenario, seed, trials, got 'colour'"),
+    ('', "s.toml: sweep.parameter: expected an array of tables ([[sweep.parameter]]), at "
+     "least one, got []"),
+])
+def test_a_specs_errors_name_the_key_the_expected_and_the_actual(body, message):
+    """SWP-1."""
+    with pytest.raises(ConfigError) as e:
+        _spec(body)
+    assert str(e.value) == message
+
+
+def test_a_points_bad_value_is_refused_naming_the_point_and_the_key():
+    s = _spec('[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = [17.0, -1.0]\n')
+    with pytest.raises(ConfigError, match=r"sweep point 1: scenario.mass_kg: expected a "
+                                          r"number > 0 \(kg\), got -1.0"):
+        s.points(default_config())
+    s = _spec('[[sweep.parameter]]\nkey = "config.control.pd.kp"\nvalues = [-1.0]\n')
+    with pytest.raises(ConfigError, match=r"sweep point 0: override: control.pd.kp: "
+                                          r"expected a number in \[0, 1000\]"):
+        s.points(default_config())
+
+
+def test_the_designs():
+    """SWP-2: the grid is the product; the Latin hypercube one sample per stratum and
+    parameter, seeded; the list its points."""
+    g = _spec('[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = [17.0, 35.0]\n'
+              '[[sweep.parameter]]\nkey = "scenario.perturbation.period_s"\nmin = 5.0\n'
+              'max = 15.0\nn = 3\n').designed()
+    assert g == [{"scenario.mass_kg": m, "scenario.perturbation.period_s": p}
+                 for m in (17.0, 35.0) for p in (5.0, 10.0, 15.0)]
+    body = ('design = "lhs"\nsamples = 10\nseed = 4\n[[sweep.parameter]]\n'
+            'key = "scenario.mass_kg"\nmin = 10.0\nmax = 30.0\n[[sweep.parameter]]\n'
+            'key = "config.control.pd.kp"\nmin = 0.0\nmax = 1.0\n')
+    h = _spec(body).designed()
+    assert h == _spec(body).designed() and len(h) == 10
+    for key, lo, hi in (("scenario.mass_kg", 10.0, 30.0), ("config.control.pd.kp", 0.0, 1.0)):
+        strata = sorted(int((p[key] - lo) / (hi - lo) * 10) for p in h)
+        assert strata == list(range(10))
+    assert _spec(body.replace("seed = 4", "seed = 5")).designed() != h
+    lst = _spec('design = "list"\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\n'
+                '[[sweep.point]]\n"scenario.mass_kg" = 20\n[[sweep.point]]\n'
+                '"scenario.mass_kg" = 30.5\n').designed()
+    assert lst == [{"scenario.mass_kg": 20.0}, {"scenario.mass_kg": 30.5}]
+
+
+def test_a_points_key_is_what_decides_its_trials():
+    """SWP-3: the values, fixed values, the configuration and the code's version change
+    it; the sweep's name and its other points do not."""
+    cfg = default_config()
+    base = _spec(GRID.split("\n", 3)[3], head='[sweep]\nname = "a"\n')
+    keys = [p.key for p in base.points(cfg, version="1.0")]
+    assert len(set(keys)) == 4
+    assert [p.key for p in base.points(cfg, version="1.0")] == keys
+    renamed = _spec(GRID.split("\n", 3)[3], head='[sweep]\nname = "b"\n')
+    assert [p.key for p in renamed.points(cfg, version="1.0")] == keys
+    assert [p.key for p in base.points(cfg, version="1.1")][0] != keys[0]
+    other = with_overrides(cfg, **{"control.pd.kp": 0.03})
+    assert base.points(other, version="1.0")[0].key != keys[0]
+    fewer = _spec(GRID.split("\n", 3)[3].replace("values = [7.0, 30.0]", "values = [7.0]"),
+                  head='[sweep]\nname = "a"\n')
+    assert [p.key for p in fewer.points(cfg, version="1.0")] == [keys[0], keys[1]]
+    changed = _spec(GRID.split("\n", 3)[3].replace('"scenario.perturbation.bias_n" = 0.1',
+                                                   '"scenario.perturbation.bias_n" = 0.11'),
+                    head='[sweep]\nname = "a"\n')
+    assert changed.points(cfg, version="1.0")[0].key != keys[0]
+
+
+def _row(key, controller="pd", seed=0, steady=1.0, point="p"):
+    return {"sweep": "s", "point": point, "point_index": 0, "controller": controller,
+            "seed": seed, "trial_key": key, "steady_max_mm": steady}
+
+
+def test_the_store_records_a_trial_once_and_a_part_whole(tmp_path):
+    """SWP-4."""
+    st = ResultStore(tmp_path)
+    assert st.write([_row("a"), _row("b")]) == 2
+    assert st.write([_row("b"), _row("c"), _row("c")]) == 1
+    (st.folder / ".part-x.tmp").write_bytes(b"half a file")    # a write cut short
+    again = ResultStore(tmp_path)
+    assert again.done() == {"a", "b", "c"}
+    assert sorted(again.table().column("trial_key").to_pylist()) == ["a", "b", "c"]
+
+
+def test_the_report_s_advantage_is_pds_mean_over_sacs(tmp_path):
+    """SWP-7: over the trials on record; SAC loses under 1."""
+    (tmp_path / "spec.json").write_text(json.dumps({
+        "name": "s", "controllers": ["pd", "sac"], "trials": 2, "parameters": ["scenario.mass_kg"],
+        "points": [{"index": 0, "key": "p0", "values": {"scenario.mass_kg": 17.0}},
+                   {"index": 1, "key": "p1", "values": {"scenario.mass_kg": 35.0}}]}))
+    st = ResultStore(tmp_path)
+    st.write([_row("p0:pd:0", "pd", 0, 10.0, "p0"), _row("p0:pd:1", "pd", 1, 12.0, "p0"),
+              _row("p0:sac:0", "sac", 0, 5.0, "p0"), _row("p0:sac:1", "sac", 1, 6.0, "p0"),
+              _row("p1:pd:0", "pd", 0, 10.0, "p1"), _row("p1:sac:0", "sac", 0, 14.0, "p1")])
+    _, pts = point_figures(tmp_path)
+    assert pts[0].mean == {"pd": 11.0, "sac": 5.5} and pts[0].advantage == 2.0
+    assert pts[0].sd["pd"] == pytest.approx(np.std([10.0, 12.0], ddof=1))
+    assert not pts[0].sac_loses
+    assert pts[1].advantage == pytest.approx(10.0 / 14.0) and pts[1].sac_loses
+    assert math.isnan(pts[1].sd["pd"])
+    files = write_report(tmp_path, make_figures=True)
+    rows = (tmp_path / "points.csv").read_text().splitlines()
+    assert rows[0].split(",")[-2:] == ["advantage", "sac_loses"]
+    assert rows[2].split(",")[-1] == "1" and rows[1].split(",")[-1] == "0"
+    assert any(f.name == "map-scenario.mass_kg.png" for f in files)
+
+
+@pytest.fixture(scope="module")
+def grid_run(tmp_path_factory):
+    """The small grid of the issue: periods 7 s and 30 s, masses 17.24 and 35 kg, the
+    perturbation 0.2 N, bias 0.1 N, towards 45 deg; one trial per point and
+    controller, on two local processes."""
+    out = tmp_path_factory.mktemp("grid")
+    spec = parse_sweep(GRID)
+    run = run_sweep(spec, default_config(), out, jobs=2)
+    return spec, out, run
+
+
+def test_the_map_has_sac_losing_at_a_short_period_on_a_heavy_platform(grid_run):
+    spec, out, run = grid_run
+    assert (run.trials, run.before, run.flown, run.failed) == (8, 0, 8, {})
+    _, pts = point_figures(out)
+    loses = {(p.values["scenario.perturbation.period_s"], p.values["scenario.mass_kg"])
+             for p in pts if p.sac_loses}
+    assert (7.0, 35.0) in loses
+    heavy_short = next(p for p in pts if p.values == {"scenario.perturbation.period_s": 7.0,
+                                                       "scenario.mass_kg": 35.0})
+    assert heavy_short.mean["sac"] > heavy_short.mean["pd"] * 1.2
+    assert (30.0, 17.24) not in loses
+    files = write_report(out)
+    assert (out / "map-scenario.perturbation.period_s--scenario.mass_kg.png") in files
+
+
+def test_the_thesis_off_nominal_point_has_sac_ahead(tmp_path):
+    """The thesis' off-nominal scenario as a one-point list sweep (its own values)."""
+    spec = parse_sweep('[sweep]\nname = "thesis"\nscenario = "off-nominal"\ndesign = "list"\n'
+                       '[[sweep.parameter]]\nkey = "scenario.mass_kg"\n'
+                       '[[sweep.point]]\n"scenario.mass_kg" = 26.37\n')
+    run_sweep(spec, default_config(), tmp_path, jobs=2)
+    _, (p,) = point_figures(tmp_path)
+    assert p.advantage > 1.3 and not p.sac_loses
+
+
+def test_an_interrupted_sweep_resumed_flies_only_what_is_missing(tmp_path):
+    """SWP-6's local half: stopped after one task, then run again: the rest only, and
+    each trial once; a third run flies nothing."""
+    spec = parse_sweep('[sweep]\nname = "r"\nscenario = "nominal"\ntrials = 2\ngroup = 1\n'
+                       'duration_s = 2.0\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\n'
+                       'values = [17.24, 20.0]\n')
+    first = run_sweep(spec, default_config(), tmp_path, jobs=1, stop_after=3)
+    assert (first.trials, first.flown) == (8, 3)
+    second = run_sweep(spec, default_config(), tmp_path, jobs=2)
+    assert (second.before, second.flown, second.failed) == (3, 5, {})
+    keys = ResultStore(tmp_path).table().column("trial_key").to_pylist()
+    assert sorted(keys) == sorted({trial_key(p.key, c, s) for p in spec.points(default_config())
+                                   for c in ("pd", "sac") for s in (0, 1)})
+    third = run_sweep(spec, default_config(), tmp_path, jobs=2)
+    assert (third.before, third.flown) == (8, 0)
+    assert plan_tasks(spec, spec.points(default_config()), ResultStore(tmp_path).done()) == []
+
+
+def test_the_command(tmp_path, capsys):
+    path = tmp_path / "s.toml"
+    path.write_text('[sweep]\nname = "c"\nscenario = "nominal"\nduration_s = 2.0\n'
+                    '[[sweep.parameter]]\nkey = "config.control.pd.kp"\nvalues = [0.02, 0.03]\n')
+    out = tmp_path / "out"
+    assert hil_main(["sweep", str(path), "--out", str(out), "--jobs", "1", "--json"]) == 0
+    summ = json.loads(capsys.readouterr().out)
+    assert summ["trials"] == 4 and summ["flown"] == 4 and summ["where"] == "local pool of 1"
+    assert hil_main(["sweep", "report", str(out)]) == 0
+    assert "advantage" in capsys.readouterr().out
+    assert hil_main(["sweep", str(path), "--jobs", "2", "--scheduler", "tcp://h:1"]) == 2
+    assert "--jobs: expected none with --scheduler" in capsys.readouterr().err
+    assert hil_main(["sweep", "report", str(tmp_path)]) == 2
+    assert "report: expected a sweep's output folder (with spec.json)" in capsys.readouterr().err
