@@ -22,6 +22,7 @@
     hil sweep SPEC [--out DIR] [--jobs N | --scheduler tcp://HOST:8786] [--scenarios FILE]
               [--config FILE] [--no-report] [--json]
     hil sweep report DIR [--format png|pdf|svg]
+    hil sweep bench [--tasks N] [--duration S] [--no-dask] [--json]
     hil scenarios
 
 Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr),
@@ -117,7 +118,8 @@ def _parser() -> argparse.ArgumentParser:
 
     sw = sub.add_parser("sweep", help="campaigns over a design of parameters (a TOML "
                         "spec) on a local pool or a Dask cluster; or: hil sweep report DIR")
-    sw.add_argument("spec", metavar="SPEC|report", help="the sweep's TOML file, or 'report'")
+    sw.add_argument("spec", metavar="SPEC|report|bench",
+                    help="the sweep's TOML file; 'report' DIR; or 'bench'")
     sw.add_argument("folder", nargs="?", type=Path, metavar="DIR",
                     help="with 'report': the sweep's output folder")
     sw.add_argument("--out", type=Path, help="output folder (default: hil-results/sweeps/NAME)")
@@ -133,6 +135,11 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--format", action="append", metavar="png|pdf|svg",
                     help="figure format: repeatable or a comma list (default png)")
     sw.add_argument("--json", action="store_true", help="print the run's summary as JSON")
+    sw.add_argument("--tasks", type=int, default=12, help="with 'bench': trials (default 12)")
+    sw.add_argument("--duration", type=float, default=60.0, metavar="S",
+                    help="with 'bench': each trial's seconds (default 60)")
+    sw.add_argument("--no-dask", action="store_true",
+                    help="with 'bench': the local pool only (no loopback Dask cluster)")
 
     r = sub.add_parser("run", help="one scenario with one controller")
     r.add_argument("--scenario", required=True,
@@ -407,6 +414,16 @@ def cmd_sweep(args) -> int:
     from hil.model.scenario import scenario_data
 
     formats = figures.parse_formats(args.format)
+    if args.spec == "bench":
+        from hil.study.sweep.bench import format_bench, run_bench
+
+        _positive("tasks", args.tasks)
+        _positive("duration", args.duration)
+        b = run_bench(load_config(args.config), tasks=args.tasks, duration_s=args.duration,
+                      dask=not args.no_dask,
+                      say=lambda line: print(line, file=sys.stderr, flush=True))
+        print(json.dumps(b, indent=2) if args.json else format_bench(b))
+        return 1 if any(w["failed"] for w in b["ways"]) else 0
     if args.spec == "report":
         if args.folder is None or not (args.folder / "spec.json").is_file():
             raise ConfigError(f"report: expected a sweep's output folder (with spec.json), "

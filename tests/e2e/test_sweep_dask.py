@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,8 +15,8 @@ import time
 import pytest
 
 from flightsw.config import default_config
-from hil.bench.station import free_port
 from hil.study.sweep import ResultStore, parse_sweep, run_sweep, trial_key
+from hil.study.sweep.cluster import LoopbackCluster
 
 pytest.importorskip("distributed")
 pytestmark = pytest.mark.slow
@@ -40,46 +39,6 @@ METRICS = ("steady_max_mm", "steady_rms_mm", "transient_max_mm", "impulse_ns",
            "force_saturated_s", "torque_saturated_s", "faults")
 
 
-class Cluster:
-    def __init__(self, tmp_path):
-        self.port = free_port(socket.SOCK_STREAM)
-        self.address = f"tcp://127.0.0.1:{self.port}"
-        env = dict(os.environ)
-        log = open(tmp_path / "cluster.log", "w")
-        self.scheduler = subprocess.Popen(
-            [sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port",
-             str(self.port), "--no-dashboard"], stdout=log, stderr=log, env=env)
-        self.workers = [subprocess.Popen(
-            [sys.executable, "-m", "dask", "worker", self.address, "--nthreads", "1",
-             "--no-nanny", "--no-dashboard", "--name", f"w{i}"], stdout=log, stderr=log,
-            env=env, cwd=tmp_path) for i in range(2)]
-        from distributed import Client
-
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                with Client(self.address, timeout="5s") as c:
-                    if len(c.scheduler_info()["workers"]) == 2:
-                        break
-            except OSError:
-                pass
-            assert time.monotonic() < deadline, (tmp_path / "cluster.log").read_text()
-            time.sleep(0.5)
-
-    def worker_pids(self):
-        return [w.pid for w in self.workers if w.poll() is None]
-
-    def stop(self):
-        for p in self.workers + [self.scheduler]:
-            if p.poll() is None:
-                p.terminate()
-        for p in self.workers + [self.scheduler]:
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-
-
 @pytest.fixture(scope="module")
 def local(tmp_path_factory):
     out = tmp_path_factory.mktemp("local")
@@ -89,9 +48,8 @@ def local(tmp_path_factory):
 
 @pytest.fixture
 def cluster(tmp_path):
-    c = Cluster(tmp_path)
-    yield c
-    c.stop()
+    with LoopbackCluster(2, log=tmp_path / "cluster.log") as c:
+        yield c
 
 
 def _expected_keys():
