@@ -186,11 +186,17 @@ def test_the_map_has_sac_losing_at_a_short_period_on_a_heavy_platform(grid_run):
     _, pts = point_figures(out)
     loses = {(p.values["scenario.perturbation.period_s"], p.values["scenario.mass_kg"])
              for p in pts if p.sac_loses}
+    at = {(p.values["scenario.perturbation.period_s"], p.values["scenario.mass_kg"]): p
+          for p in pts}
+    # the point: 35 kg, 7 s: SAC about 13.9 mm against PD's 10.0
     assert (7.0, 35.0) in loses
-    heavy_short = next(p for p in pts if p.values == {"scenario.perturbation.period_s": 7.0,
-                                                       "scenario.mass_kg": 35.0})
-    assert heavy_short.mean["sac"] > heavy_short.mean["pd"] * 1.2
-    assert (30.0, 17.24) not in loses
+    assert at[7.0, 35.0].mean["sac"] == pytest.approx(13.9, abs=0.1)
+    assert at[7.0, 35.0].mean["pd"] == pytest.approx(10.0, abs=0.1)
+    # and the other side of the map: a slow perturbation on the heavy platform, SAC ahead
+    assert (30.0, 35.0) not in loses and at[30.0, 35.0].advantage > 1.05
+    # the short period is where SAC does worst, at either mass
+    for m in (17.24, 35.0):
+        assert at[7.0, m].advantage < at[30.0, m].advantage - 0.2
     files = write_report(out)
     assert (out / "map-scenario.perturbation.period_s--scenario.mass_kg.png") in files
 

@@ -107,12 +107,14 @@ def write_report(folder: Path, formats=("png",), make_figures: bool = True) -> l
 
 
 def _map(plt, pts, pair, meta):
-    title = f"{meta['name']}: SAC's advantage (PD max / SAC max), {meta['trials']} trials per point"
+    n = meta["trials"]
+    title = (f"{meta['name']}: SAC's advantage (PD max / SAC max), {n} trial"
+             f"{'' if n == 1 else 's'} per point and controller")
     if len(pair) == 1:
         (a,) = pair
         order = sorted(pts, key=lambda p: p.values[a])
         x = np.array([p.values[a] for p in order])
-        fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+        fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4), layout="constrained")
         adv = np.array([p.advantage for p in order])
         ax1.plot(x, adv, "o-")
         ax1.axhline(1.0, color="k", lw=0.8)
@@ -140,7 +142,7 @@ def _map(plt, pts, pair, meta):
     worst = np.array([min(p.advantage for p in v) for v in cells.values()])
     sd_sac = np.array([max(np.nan_to_num(p.sd["sac"]) for p in v) for v in cells.values()])
     sd_pd = np.array([max(np.nan_to_num(p.sd["pd"]) for p in v) for v in cells.values()])
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.8))
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5.2), layout="constrained")
     from matplotlib.colors import TwoSlopeNorm
 
     lo, hi = np.nanmin(worst), np.nanmax(worst)
@@ -155,8 +157,9 @@ def _map(plt, pts, pair, meta):
                                                           if len(meta["parameters"]) > 2 else ""))
     ax1.set_xlabel(a)
     ax1.set_ylabel(b)
+    ax1.margins(0.12)
     if lose.any():
-        ax1.legend(loc="best")
+        ax1.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), frameon=False)
     ax1.set_title("(a) SAC's advantage")
     scale = 400.0 / max(1e-9, float(max(sd_sac.max(), sd_pd.max())) * 3)
     ax2.scatter(xs, ys, s=3 * sd_pd * scale + 4, facecolors="none", edgecolors="C0",
@@ -165,6 +168,7 @@ def _map(plt, pts, pair, meta):
     ax2.set_xlabel(a)
     ax2.set_ylabel(b)
     ax2.set_title("(b) dispersion over the trials (3σ of the steady max)")
-    ax2.legend(loc="best")
+    ax2.margins(0.12)
+    ax2.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)
     fig.suptitle(title)
     return fig
