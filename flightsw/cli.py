@@ -53,6 +53,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="lockstep: one tick per pose of a simulator, on its time (hil serve)")
     r.add_argument("--lockstep-timeout", type=float, default=5.0, metavar="S",
                    help="with --clock lockstep: seconds without a pose before SAFE (default 5)")
+    r.add_argument("--busy-poll", action="store_true",
+                   help="with --clock lockstep: wait for poses by spinning, not sleeping "
+                        "(a faster bench; a core kept busy)")
     r.add_argument("--telemetry-token", type=int, default=0, metavar="N",
                    help="the run's token in every live frame (the ground's, 0..2^32-1)")
     r.add_argument("--status-fd", type=int, default=-1, metavar="FD",
@@ -138,6 +141,9 @@ def cmd_run(args) -> int:
     if not 0.1 <= args.lockstep_timeout <= 600.0:
         raise ConfigError(f"--lockstep-timeout: expected seconds in [0.1, 600], got "
                           f"{args.lockstep_timeout!r}")
+    if args.busy_poll and args.clock != "lockstep":
+        raise ConfigError(f"--busy-poll: expected with --clock lockstep (a simulator's "
+                          f"bench), got --clock {args.clock}")
     cfg = load_config(args.config)
     if args.actuator:
         cfg = with_overrides(cfg, **{"actuator.kind": args.actuator})
@@ -150,7 +156,7 @@ def cmd_run(args) -> int:
                         log_dir=False if args.no_log else args.log_dir, run_id=args.run_id,
                         realtime=not args.no_realtime and not lockstep, config_text=text,
                         clock="lockstep" if lockstep else None,
-                        lockstep_timeout_s=args.lockstep_timeout,
+                        lockstep_timeout_s=args.lockstep_timeout, busy_poll=args.busy_poll,
                         telemetry_token=args.telemetry_token, status_fd=args.status_fd,
                         status_line=sys.stderr.isatty())   # a terminal only: quiet otherwise
     except LogError as exc:        # nothing moved: the valves were closed and stay so

@@ -198,6 +198,11 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--garbage", type=float, default=0.0, metavar="P",
                        help="serial: probability per read of line noise before the bytes read")
         q.add_argument("--seed", type=int, default=0)
+        q.add_argument("--busy-poll", action="store_true",
+                       help="lockstep over udp: wait for frames by spinning, not sleeping "
+                            "(faster; a core kept busy)" + (", the flight's too" if bench else
+                                                              "; the flight has its own "
+                                                              "flightsw run --busy-poll"))
         q.add_argument("--json", action="store_true")
 
     b = sub.add_parser("bench-run", help="the shim and an unmodified flightsw run, together")
@@ -537,6 +542,9 @@ def cmd_run(args) -> int:
 
 
 def _wire_common(args):
+    if args.busy_poll and (args.timing != "lockstep" or args.transport != "udp"):
+        raise ConfigError(f"--busy-poll: expected with --timing lockstep and --transport udp, "
+                          f"got --timing {args.timing} --transport {args.transport}")
     _positive("duration", args.duration)
     _positive("pwm-hz", args.pwm_hz)
     _positive("latency", args.latency, strict=False)
@@ -587,6 +595,7 @@ def cmd_bench_run(args) -> int:
                             drop=args.drop, dropouts=dropouts,
                             dropout_silent=args.dropout_silent, device=args.device,
                             garbage=args.garbage, on_start=on_start,
+                            busy_poll=args.busy_poll,
                             progress=bar.write if bar else
                             (lambda line: print(line, file=sys.stderr, flush=True)))
     finally:
@@ -733,7 +742,8 @@ def cmd_serve(args) -> int:
                           f"air bearing off), got {args.flights}")
     mocap, (host, port), poses = _serve_mocap(args, cfg)
     board = Board(len(cfg.thrusters.nozzle), args.transport, args.framing, device=args.device,
-                  udp_port=args.udp_port, garbage=args.garbage, seed=args.seed)
+                  udp_port=args.udp_port, garbage=args.garbage, seed=args.seed,
+                  busy_poll=args.busy_poll)
     where = (f"serial {board.device} ({args.framing} framing)" if args.transport == "serial"
              else f"udp {board.address[0]}:{board.address[1]} (checked framing)")
     # (on stdout also with --json, before the JSON: callers read it as the sign that

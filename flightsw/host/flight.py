@@ -103,7 +103,8 @@ class Flight:
                  clock=None, actuator=None, poses=None, log_dir=None, live: bool = True,
                  realtime: bool = True, run_id: str | None = None,
                  config_text: str | None = None, lockstep_timeout_s: float = 5.0,
-                 telemetry_token: int = 0, status_fd: int = -1, status_line: bool = False):
+                 telemetry_token: int = 0, status_fd: int = -1, status_line: bool = False,
+                 busy_poll: bool = False):
         self.cfg = cfg
         # 1. Valves closed before anything else happens.
         self.actuator = actuator if actuator is not None else make_actuator(cfg)
@@ -120,7 +121,7 @@ class Flight:
                     cfg.pose, None, limits=cfg.pose_limits)
                 self.clock = LockstepClock(self.poses.sock, cfg.period_s, lockstep_timeout_s,
                                            jump_s=cfg.pose.timeout_s + cfg.period_s,
-                                           source=self.poses)
+                                           source=self.poses, busy_poll=busy_poll)
                 self.poses.set_capture_clock(self.clock.capture_time)
             else:
                 # the capture clock carries the injected offset (FLIGHTSW_CAPTURE_CLOCK_

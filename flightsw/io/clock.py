@@ -147,15 +147,28 @@ class LockstepClock(ClockBase):
     ``sock``: the pose socket (a dup of its descriptor is used, with a timeout, so the
     pose source's own non-blocking reads are untouched). Time starts one period
     before 0, so that the loop's first deadline is 0, the simulator's first pose.
+
+    ``busy_poll``: wait by asking the socket again and again (non-blocking) instead of
+    sleeping in the kernel until a packet comes. Lockstep's pace is its round trip,
+    and a sleeping process's wake-up is most of it; spinning keeps a core busy for
+    it. For a simulator's bench only (lockstep is never a real flight); the wall
+    time-out holds the same.
     """
 
     def __init__(self, sock, period_s: float, wall_timeout_s: float = 5.0,
-                 jump_s: float = 1.0, source=None):
+                 jump_s: float = 1.0, source=None, busy_poll: bool = False):
         import os
         import socket as _socket
+        import time as _time
 
         self._sock = _socket.socket(fileno=os.dup(sock.fileno()))
         self._sock.settimeout(wall_timeout_s)
+        self._busy = None
+        if busy_poll:
+            self._busy = _socket.socket(fileno=os.dup(sock.fileno()))
+            self._busy.setblocking(False)
+            self._wall_timeout = wall_timeout_s
+            self._monotonic = _time.monotonic
         self._peek_flags = _socket.MSG_PEEK
         self._timeout = _socket.timeout
         self._buf = bytearray(80)      # a pose packet, signed (72 bytes) or not (56)
@@ -174,16 +187,39 @@ class LockstepClock(ClockBase):
     def capture_time(self) -> float:
         return self._t
 
+    def _spin_peek(self) -> int:
+        """Busy-poll: the next datagram's size (peeked), or -1 after the wall time-out:
+        1000 non-blocking asks (a few hundred microseconds, a lockstep round trip's
+        usual wait), then the blocking wait with its time-out."""
+        busy = self._busy
+        buf, flags = self._buf, self._peek_flags
+        for _ in range(1000):
+            try:
+                return busy.recv_into(buf, 80, flags)
+            except BlockingIOError:
+                pass
+        try:                              # then sleep for it, as without busy_poll
+            return self._sock.recv_into(buf, 80, flags)
+        except self._timeout:
+            return -1
+
     def sleep_until(self, deadline: float) -> None:
         sock = self._sock
         drops = 0
         while True:
-            try:
-                n = sock.recv_into(self._buf, 80, self._peek_flags)
-            except self._timeout:
-                self.stalls += 1
-                self._t = deadline + self._jump
-                return
+            if self._busy is not None:
+                n = self._spin_peek()
+                if n < 0:
+                    self.stalls += 1
+                    self._t = deadline + self._jump
+                    return
+            else:
+                try:
+                    n = sock.recv_into(self._buf, 80, self._peek_flags)
+                except self._timeout:
+                    self.stalls += 1
+                    self._t = deadline + self._jump
+                    return
             if n == 56 or n == 72:              # (its tag is the pose source's to check)
                 t = self._time[0]
                 if not t - t == 0.0:           # NaN or infinite: no time at all (the
@@ -211,3 +247,5 @@ class LockstepClock(ClockBase):
 
     def close(self) -> None:
         self._sock.close()
+        if self._busy is not None:
+            self._busy.close()

@@ -78,11 +78,13 @@ def bench_run(base: FlightConfig, scenario: Scenario, controller: str, *,
               dropout_silent: bool = False, device: str | None = None,
               run_id: str | None = None, on_start=None, timeout_s: float | None = None,
               progress=None, ports: tuple[int, int, int] | None = None,
-              garbage: float = 0.0) -> dict:
+              garbage: float = 0.0, busy_poll: bool = False) -> dict:
     """Run one bench run; returns its summary (the ``--json`` document).
 
-    ``ports``: (pose, telemetry, UDP board) ports to use instead of free ones picked
-    now; the flight log holds the configuration's text, so two runs whose logs are to
+    ``busy_poll`` (lockstep over UDP): both the shim and the flight process spin on
+    their sockets instead of sleeping (two cores busy; the round trip without two
+    wake-ups). ``ports``: (pose, telemetry, UDP board) ports to use instead of free
+    ones picked now; the flight log holds the configuration's text, so two runs whose logs are to
     match byte for byte need the same ports.
     """
     out_dir = Path(out_dir)
@@ -90,7 +92,7 @@ def bench_run(base: FlightConfig, scenario: Scenario, controller: str, *,
     n = len(base.thrusters.nozzle)
     pose_port, tel_port, board_port = ports if ports else (free_port(), free_port(), 0)
     board = Board(n, transport, framing, device=device, udp_port=board_port,
-                  garbage=garbage, seed=seed)
+                  garbage=garbage, seed=seed, busy_poll=busy_poll)
     cfg = bench_config(base, transport=transport, framing=framing, board=board,
                        pose_port=pose_port, telemetry_port=tel_port, timing=timing,
                        valves=valves, pwm_hz=pwm_hz)
@@ -105,7 +107,7 @@ def bench_run(base: FlightConfig, scenario: Scenario, controller: str, *,
            "--controller", controller, "--duration", repr(duration), "--run-id", run_id,
            "--log-dir", str(flight_logs), "--json"]
     if timing == "lockstep":
-        cmd += ["--clock", "lockstep", "--no-realtime"]
+        cmd += ["--clock", "lockstep", "--no-realtime"] + (["--busy-poll"] if busy_poll else [])
     say = progress or (lambda line: None)
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

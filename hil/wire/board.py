@@ -25,6 +25,7 @@ import os
 import select
 import socket
 import struct
+import time
 import tty
 
 from flightsw.config import ConfigError
@@ -34,6 +35,11 @@ from flightsw.wire import CheckedReader, SpotReader, ValveFrame, decode_checked
 __all__ = ["Board"]
 
 
+# busy_poll: non-blocking reads before sleeping in the kernel (about 0.3 us each: a
+# few hundred microseconds, longer than a lockstep round trip's usual wait)
+SPIN_READS = 1000
+
+
 class Board:
     """``n`` valves. ``latest`` is the command in force: n duties (%) then the air
     bearing (1.0 / 0.0). ``frames`` counts decoded frames."""
@@ -41,7 +47,7 @@ class Board:
     def __init__(self, n: int, transport: str, framing: str = "checked", *,
                  device: str | None = None, baud: int = 115200, udp_port: int = 0,
                  udp_host: str = "127.0.0.1", watchdog_s: float = 2.0,
-                 garbage: float = 0.0, seed: int = 0):
+                 garbage: float = 0.0, seed: int = 0, busy_poll: bool = False):
         if transport not in ("serial", "udp"):
             raise ValueError(f"Board: transport: expected 'serial' or 'udp', got {transport!r}")
         if transport == "udp" and framing != "checked":
@@ -68,6 +74,9 @@ class Board:
         self._serial = None
         self.sock = None
         self._pending = b""          # a datagram wait() already read
+        # UDP: wait() spins on non-blocking reads instead of sleeping in the kernel
+        # (lockstep's round trip is mostly two wake-ups; a core kept busy for it)
+        self.busy_poll = bool(busy_poll) and transport == "udp"
         if transport == "udp":
             self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self.sock.bind((udp_host, udp_port))
@@ -166,6 +175,8 @@ class Board:
     def wait(self, timeout_s: float) -> bool:
         """Block until bytes arrive (True) or ``timeout_s`` passes (False)."""
         if self.transport == "udp":
+            if self.busy_poll:
+                return self._spin(timeout_s)
             # one blocking read (at most 50 ms) instead of select + read: lockstep's
             # round trip sets the bench's pace, and every system call counts
             try:
@@ -175,6 +186,22 @@ class Board:
                 return False
         r, _, _ = select.select([self._fd], [], [], timeout_s)
         return bool(r)
+
+    def _spin(self, timeout_s: float) -> bool:
+        """Busy-poll: non-blocking reads until a datagram (True) or ``timeout_s`` (the
+        clock read every 1024 empty reads)."""
+        recv, flag = self.sock.recv, socket.MSG_DONTWAIT
+        for _ in range(SPIN_READS):
+            try:
+                self._pending = recv(4096, flag)
+                return True
+            except (BlockingIOError, InterruptedError):
+                pass
+        try:                              # then sleep for it, as without busy_poll
+            self._pending = self.sock.recv(4096)
+            return True
+        except (BlockingIOError, InterruptedError):
+            return False
 
     def _apply(self, f: ValveFrame, now: float) -> None:
         self.frames += 1

@@ -32,3 +32,15 @@ def test_the_shim_refuses_it_too():
     with pytest.raises(ValueError, match="flights: expected 1 with safety.air_bearing_in_safe"):
         Shim(cfg, builtin_scenarios()["nominal"], board=None, platform=("127.0.0.1", 9),
              timing="lockstep", flights=2)
+
+
+def test_busy_poll_is_for_lockstep_over_udp_only(capsys):
+    from flightsw.cli import main as flightsw_main
+
+    code = main(["serve", "--platform", "127.0.0.1:9", "--timing", "realtime", "--busy-poll"])
+    assert code == 2
+    assert capsys.readouterr().err == ("hil: --busy-poll: expected with --timing lockstep and "
+                                       "--transport udp, got --timing realtime --transport udp\n")
+    assert flightsw_main(["run", "--config", "x.toml", "--busy-poll"]) == 2
+    assert capsys.readouterr().err == ("flightsw: --busy-poll: expected with --clock lockstep "
+                                       "(a simulator's bench), got --clock monotonic\n")

@@ -222,6 +222,41 @@ def test_the_lockstep_clock_takes_its_time_from_a_signed_packet(udp_pair):
         clock.close()
 
 
+@pytest.mark.parametrize("busy_poll", [False, True])
+def test_the_lockstep_clock_spinning_or_sleeping_takes_the_same_time(udp_pair, busy_poll):
+    """busy_poll: the same packets, the same times and drops; a packet sent while it
+    spins is taken; with none the wall time-out is a stall, as sleeping."""
+    import threading
+
+    rx, tx = udp_pair
+    clock = LockstepClock(rx, 0.002, wall_timeout_s=0.3, jump_s=1.0, busy_poll=busy_poll)
+    try:
+        key = bytes(32)
+        early = bytearray(signed(key, 2, 6))
+        early[16:24] = struct.pack("<d", 0.001)
+        late = bytearray(signed(key, 3, 7))
+        late[16:24] = struct.pack("<d", 0.006)
+        tx.sendto(bytes(early), rx.getsockname())
+        tx.sendto(bytes(late), rx.getsockname())
+        wait_readable(rx)
+        time.sleep(0.01)
+        clock.sleep_until(0.006)
+        assert (clock.now(), clock.dropped, clock.stalls) == (0.006, 1, 0)
+        assert rx.recv(100) == bytes(late)                 # peeked, left for the source
+        # one sent 50 ms into the wait: taken when it comes
+        later = bytearray(signed(key, 4, 8))
+        later[16:24] = struct.pack("<d", 0.008)
+        threading.Timer(0.05, tx.sendto, (bytes(later), rx.getsockname())).start()
+        clock.sleep_until(0.008)
+        assert (clock.now(), clock.stalls) == (0.008, 0)
+        rx.recv(100)
+        # none: after the wall time-out, a stall, time jumps past the deadline
+        clock.sleep_until(0.010)
+        assert clock.stalls == 1 and clock.now() == pytest.approx(1.010)
+    finally:
+        clock.close()
+
+
 def test_the_capture_clock_offset_from_the_environment():
     assert capture_offset_from_env({}) == 0.0
     assert capture_offset_from_env({CAPTURE_OFFSET_ENV: "  "}) == 0.0
