@@ -435,8 +435,15 @@ def cmd_sweep(args) -> int:
                               f"got {str(args.folder) if args.folder else 'nothing'}")
         files = write_report(args.folder, formats)
         _, pts = point_figures(args.folder)
-        print(_sweep_table(pts))
-        print(f"{len(files)} files in {args.folder}")
+        if args.json:
+            print(json.dumps({"points": [{"index": p.index, "values": p.values, "trials": p.n,
+                                          "mean_mm": p.mean, "sd_mm": p.sd,
+                                          "advantage": p.advantage, "sac_loses": p.sac_loses}
+                                         for p in pts], "files": [str(f) for f in files]},
+                             indent=2, default=lambda x: None))
+        else:
+            print(_sweep_table(pts))
+            print(f"{len(files)} files in {args.folder}")
         return 0
     if args.folder is not None:
         raise ConfigError(f"DIR: expected only with 'report', got {str(args.folder)!r}")
@@ -449,9 +456,19 @@ def cmd_sweep(args) -> int:
     spec = load_sweep(args.spec)
     cfg = load_config(args.config)
     out = args.out or Path("hil-results/sweeps") / spec.name
-    run = run_sweep(spec, cfg, out, jobs=args.jobs, scheduler=args.scheduler,
-                    scenarios=scenario_data(args.scenarios),
-                    progress=lambda line: print(line, file=sys.stderr, flush=True))
+    from hil.study.sweep.store import ResultStore, StoreBusy
+
+    try:
+        run = run_sweep(spec, cfg, out, jobs=args.jobs, scheduler=args.scheduler,
+                        scenarios=scenario_data(args.scenarios),
+                        progress=lambda line: print(line, file=sys.stderr, flush=True))
+    except (StoreBusy, ConnectionError) as exc:
+        return error("hil", args.json, str(exc), "busy" if isinstance(exc, StoreBusy)
+                     else "scheduler", 1)
+    except KeyboardInterrupt:
+        n = len(ResultStore(out).done())
+        return error("hil", args.json, f"sweep {spec.name}: interrupted: {n} trials on record "
+                     f"in {out}; run it again to fly the rest", "interrupted", 130)
     summ = run.summary()
     summ["out"] = str(out)
     if not args.no_report:
@@ -459,8 +476,9 @@ def cmd_sweep(args) -> int:
     if args.json:
         print(json.dumps(summ, indent=2))
     else:
+        where = f"{run.where}, {run.wall_s:.1f} s" if run.where else "nothing to fly"
         print(f"sweep {spec.name}: {run.points} points, {run.trials} trials: {run.before} on "
-              f"record before, {run.flown} flown now ({run.where}, {run.wall_s:.1f} s)"
+              f"record before, {run.flown} flown now ({where})"
               + (f"; {len(run.failed)} tasks FAILED (run it again)" if run.failed else ""))
         if not args.no_report:
             print(_sweep_table(point_figures(out)[1]))

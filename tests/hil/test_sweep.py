@@ -13,7 +13,7 @@ import pytest
 from flightsw.config import default_config, with_overrides
 from flightsw.schema import ConfigError
 from hil.cli import main as hil_main
-from hil.study.sweep import ResultStore, parse_sweep, plan_tasks, run_sweep, trial_key
+from hil.study.sweep import ResultStore, parse_sweep, plan_tasks, run_sweep, run_task, trial_key
 from hil.study.sweep.report import point_figures, write_report
 
 GRID = """
@@ -215,7 +215,7 @@ def test_an_interrupted_sweep_resumed_flies_only_what_is_missing(tmp_path):
     """SWP-6's local half: stopped after one task, then run again: the rest only, and
     each trial once; a third run flies nothing."""
     spec = parse_sweep('[sweep]\nname = "r"\nscenario = "nominal"\ntrials = 2\ngroup = 1\n'
-                       'duration_s = 2.0\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\n'
+                       'duration_s = 31.0\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\n'
                        'values = [17.24, 20.0]\n')
     first = run_sweep(spec, default_config(), tmp_path, jobs=1, stop_after=3)
     assert (first.trials, first.flown) == (8, 3)
@@ -231,7 +231,7 @@ def test_an_interrupted_sweep_resumed_flies_only_what_is_missing(tmp_path):
 
 def test_the_command(tmp_path, capsys):
     path = tmp_path / "s.toml"
-    path.write_text('[sweep]\nname = "c"\nscenario = "nominal"\nduration_s = 2.0\n'
+    path.write_text('[sweep]\nname = "c"\nscenario = "nominal"\nduration_s = 31.0\n'
                     '[[sweep.parameter]]\nkey = "config.control.pd.kp"\nvalues = [0.02, 0.03]\n')
     out = tmp_path / "out"
     assert hil_main(["sweep", str(path), "--out", str(out), "--jobs", "1", "--json"]) == 0
@@ -243,3 +243,147 @@ def test_the_command(tmp_path, capsys):
     assert "--jobs: expected none with --scheduler" in capsys.readouterr().err
     assert hil_main(["sweep", "report", str(tmp_path)]) == 2
     assert "report: expected a sweep's output folder (with spec.json)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("body, message", [
+    ('[[sweep.parameter]]\nkey = "scenario.name"\nvalues = [1.0]\n',
+     "sweep.parameter[0].key: expected a key a sweep may set (the sweep names each point's "
+     "scenario), got 'scenario.name'"),
+    ('[[sweep.parameter]]\nkey = "scenario.pose_noise.attitude_rad"\nvalues = [0.1]\n',
+     "sweep.parameter[0].key: expected a key a sweep may set (each trial draws its pose noise"),
+    ('[[sweep.parameter]]\nkey = "scenario.fan.seed"\nvalues = [1.0]\n',
+     "expected a key a sweep may set (each trial draws its own (its seed))"),
+    ('[sweep.fixed]\n"scenario.duration_s" = 60.0\n[[sweep.parameter]]\n'
+     'key = "scenario.mass_kg"\nvalues = [1.0]\n',
+     "sweep.fixed.\"scenario.duration_s\": expected a key a sweep may set (a trial's length "
+     "is sweep.duration_s)"),
+    ('[sweep.fixed]\n"scenario.perturbation" = 1.0\n[[sweep.parameter]]\n'
+     'key = "scenario.perturbation.period_s"\nvalues = [7.0]\n',
+     "sweep.parameter: expected keys none of which holds another, got 'scenario.perturbation' "
+     "and 'scenario.perturbation.period_s'"),
+    ('[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = [1.0]\nmin = 1.0\n',
+     "sweep.parameter[0].min: expected values, or min, max and n (grid); min and max (lhs); "
+     "none (list: the points give them), got min with the design 'grid'"),
+    ('design = "lhs"\nsamples = 3\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\nmin = 1.0\n'
+     'max = 2.0\nn = 3\n', "sweep.parameter[0].n: expected values, or min, max and n"),
+    ('samples = 3\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = [1.0]\n',
+     "sweep.samples: expected none unless design = 'lhs', got 3"),
+    ('duration_s = 30.0\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = [1.0]\n',
+     "sweep.duration_s: expected more than 30 s (a trial's figures are its steady state's, "
+     "from 30 s), got 30.0"),
+])
+def test_what_a_sweep_may_not_set_is_refused_before_it_flies(body, message):
+    """SWP-1: keys that would be keyed and then not flown (a trial's own draws, the
+    sweep's own), keys inside keys, settings that do not apply, a run with no steady
+    state."""
+    with pytest.raises(ConfigError) as e:
+        _spec(body)
+    assert message in str(e.value)
+
+
+def test_a_design_with_a_point_twice_is_refused():
+    s = _spec('[[sweep.parameter]]\nkey = "scenario.mass_kg"\nmin = 20.0\nmax = 20.0\nn = 2\n')
+    with pytest.raises(ConfigError, match=r"sweep point 1: expected a point not in the design "
+                                          r"already, got the values of point 0"):
+        s.points(default_config())
+    # -0.0 and 0.0 are one value
+    s = _spec('[[sweep.parameter]]\nkey = "scenario.perturbation.phase_deg"\nvalues = [-0.0, 0.0]\n',
+              head='[sweep]\nname = "s"\nscenario = "perturbation"\n')
+    with pytest.raises(ConfigError, match="sweep point 1: expected a point not in the design"):
+        s.points(default_config())
+
+
+def test_one_writer_at_a_time_and_a_key_once_on_read(tmp_path):
+    from hil.study.sweep.store import StoreBusy
+
+    a, b = ResultStore(tmp_path), ResultStore(tmp_path)
+    a.lock()
+    try:
+        with pytest.raises(StoreBusy, match="another sweep is writing to it"):
+            b.lock()
+    finally:
+        a.unlock()
+    b.lock()
+    b.unlock()
+    # parts from two writers of old, one key in both: read once
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for name in ("part-a.parquet", "part-b.parquet"):
+        pq.write_table(pa.Table.from_pylist([_row("k", steady=1.0), _row(name, steady=2.0)]),
+                       a.folder / name)
+    keys = ResultStore(tmp_path).table().column("trial_key").to_pylist()
+    assert sorted(keys) == ["k", "part-a.parquet", "part-b.parquet"]
+
+
+def test_a_worker_with_other_code_refuses_its_task():
+    from hil.study.sweep.run import plan_tasks, run_task
+
+    spec = parse_sweep(GRID)
+    task = plan_tasks(spec, spec.points(default_config()), set(), version="0.0+other")[0]
+    with pytest.raises(RuntimeError, match=r"this worker's code \(.*\) is not the sweep's "
+                                           r"\(0.0\+other\)"):
+        run_task(task)
+
+
+def test_the_map_of_three_parameters_marks_a_loss_beside_a_point_not_flown(tmp_path):
+    """Worst over the third parameter: a point with no SAC trial yet does not hide one
+    where SAC loses."""
+    pts = [{"index": i, "key": f"p{i}", "values": {"a": 1.0, "b": 1.0, "c": float(i)}}
+           for i in range(2)]
+    (tmp_path / "spec.json").write_text(json.dumps({
+        "name": "s", "controllers": ["pd", "sac"], "trials": 1, "parameters": ["a", "b", "c"],
+        "points": pts}))
+    ResultStore(tmp_path).write([_row("p0:pd:0", "pd", 0, 10.0, "p0"),
+                                 _row("p1:pd:0", "pd", 0, 10.0, "p1"),
+                                 _row("p1:sac:0", "sac", 0, 20.0, "p1")])
+    from hil.study.sweep import report
+
+    _, figs = report.point_figures(tmp_path)
+    cells = {}
+    for p in figs:
+        cells.setdefault((p.values["a"], p.values["b"]), []).append(p.advantage)
+    assert math.isnan(cells[1.0, 1.0][0]) and cells[1.0, 1.0][1] == 0.5
+    assert write_report(tmp_path)         # draws: the (a, b) cell is a loss, 0.5
+
+
+def test_a_lost_local_worker_is_a_new_pool_not_a_failed_sweep(tmp_path, monkeypatch):
+    """A pool worker dies (os._exit) in its first task: the pool is rebuilt, the tasks
+    not back go to it, and every trial is on record once, none failed."""
+    import hil.study.sweep.run as run_mod
+
+    marker = tmp_path / "died"
+    monkeypatch.setattr(run_mod, "run_task", _dies_once)
+    monkeypatch.setenv("SWEEP_TEST_DIE_MARKER", str(marker))
+    spec = parse_sweep('[sweep]\nname = "k"\nscenario = "nominal"\ngroup = 1\n'
+                       'duration_s = 31.0\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\n'
+                       'values = [17.24, 20.0]\n')
+    run = run_sweep(spec, default_config(), tmp_path / "out", jobs=2)
+    assert marker.exists() and run.failed == {} and run.flown == 4
+    assert len(ResultStore(tmp_path / "out").table()) == 4
+
+
+def test_a_scheduler_that_cannot_be_reached_is_one_line(tmp_path, monkeypatch):
+    pytest.importorskip("distributed")
+    import hil.study.sweep.run as run_mod
+
+    monkeypatch.setattr(run_mod, "CONNECT_TIMEOUT_S", 1.0)
+    spec = parse_sweep(GRID)
+    with pytest.raises(ConnectionError, match=r"--scheduler: cannot reach tcp://127.0.0.1:9 "):
+        run_sweep(spec, default_config(), tmp_path, scheduler="tcp://127.0.0.1:9")
+
+
+def _dies_once(task):
+    """A pool worker's task that kills its process the first time (a marker file says
+    it has), then flies as run_task does. Module level: the pool pickles it by name."""
+    import os
+
+    marker = os.environ["SWEEP_TEST_DIE_MARKER"]
+    if not os.path.exists(marker):
+        with open(marker, "w") as f:
+            f.write("x")
+        os._exit(3)
+    return _REAL_RUN_TASK(task)
+
+
+_REAL_RUN_TASK = run_task      # the real one (the test above replaces the module's)

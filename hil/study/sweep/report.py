@@ -61,7 +61,8 @@ def point_figures(folder: Path) -> tuple[dict, list[PointFigures]]:
     for p in meta["points"]:
         n, mean, sd = {}, {}, {}
         for c in meta["controllers"]:
-            xs = np.array([x for x in by.get((p["key"], c), []) if x is not None], float)
+            xs = np.array([x for x in by.get((p["key"], c), [])
+                           if x is not None and x == x], float)     # NaN: no steady state
             n[c] = int(xs.size)
             mean[c] = float(xs.mean()) if xs.size else math.nan
             sd[c] = float(xs.std(ddof=1)) if xs.size > 1 else math.nan
@@ -139,7 +140,9 @@ def _map(plt, pts, pair, meta):
         cells.setdefault((p.values[a], p.values[b]), []).append(p)
     xs = np.array([k[0] for k in cells])
     ys = np.array([k[1] for k in cells])
-    worst = np.array([min(p.advantage for p in v) for v in cells.values()])
+    # the worst over the other parameters, the points not (yet) complete left out
+    worst = np.array([np.nanmin([p.advantage for p in v]) if any(
+        p.advantage == p.advantage for p in v) else np.nan for v in cells.values()])
     sd_sac = np.array([max(np.nan_to_num(p.sd["sac"]) for p in v) for v in cells.values()])
     sd_pd = np.array([max(np.nan_to_num(p.sd["pd"]) for p in v) for v in cells.values()])
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5.2), layout="constrained")

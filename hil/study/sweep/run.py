@@ -71,7 +71,12 @@ class Task:
 
 def run_task(task: Task) -> list[dict]:
     """Fly a task's trials (run_trial, the campaign's); one row each (the store's
-    columns)."""
+    columns). A worker whose code is not the sweep's refuses (its results would be
+    recorded under the sweep's version)."""
+    mine = code_version()
+    if mine != task.code:
+        raise RuntimeError(f"this worker's code ({mine}) is not the sweep's ({task.code}): "
+                           f"install the same build on every worker")
     rows = []
     for seed in task.seeds:
         tr = run_trial(task.cfg, task.scenario, task.controller, seed, task.spec)
@@ -141,6 +146,14 @@ def run_sweep(spec: SweepSpec, cfg: FlightConfig, out: Path, *, jobs: int | None
     out.mkdir(parents=True, exist_ok=True)
     points = spec.points(cfg, scenarios)
     store = ResultStore(out)
+    store.lock()
+    try:
+        return _run(spec, points, store, out, t0, jobs, scheduler, progress, stop_after)
+    finally:
+        store.unlock()
+
+
+def _run(spec, points, store, out, t0, jobs, scheduler, progress, stop_after) -> SweepRun:
     _write_meta(out, spec, points)
     done = store.done()
     total = len(points) * len(spec.controllers) * spec.trials
@@ -182,21 +195,54 @@ def run_sweep(spec: SweepSpec, cfg: FlightConfig, out: Path, *, jobs: int | None
                 if stop_after is not None and recorded >= stop_after:
                     break
         else:
-            with ProcessPoolExecutor(jobs) as pool:
-                futs = {pool.submit(run_task, t): t for t in tasks}
-                try:
-                    for fut in as_completed(futs):
-                        try:
-                            got(futs[fut], fut.result())
-                        except Exception as exc:  # noqa: BLE001
-                            got(futs[fut], error=f"{type(exc).__name__}: {exc}")
-                        if stop_after is not None and recorded >= stop_after:
-                            break
-                finally:
-                    for f in futs:
-                        f.cancel()
+            _on_pool(jobs, tasks, got, lambda: recorded, stop_after, say)
     run.wall_s = time.perf_counter() - t0
     return run
+
+
+POOL_REBUILDS = 3       # a local worker lost (killed, out of memory): a new pool, so often
+
+
+def _on_pool(jobs, tasks, got, recorded, stop_after, say) -> None:
+    """The tasks on a local process pool; a pool broken by a lost worker is rebuilt
+    (up to POOL_REBUILDS times) and the tasks not yet back go to the new one."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    left = list(tasks)
+    for attempt in range(POOL_REBUILDS + 1):
+        broken = False
+        with ProcessPoolExecutor(jobs) as pool:
+            futs = {pool.submit(run_task, t): t for t in left}
+            back = set()
+            try:
+                for fut in as_completed(futs):
+                    t = futs[fut]
+                    try:
+                        rows = fut.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        break
+                    except Exception as exc:  # noqa: BLE001 - named, counted, goes on
+                        got(t, error=f"{type(exc).__name__}: {exc}")
+                    else:
+                        got(t, rows)
+                    back.add(id(t))
+                    if stop_after is not None and recorded() >= stop_after:
+                        return
+            finally:
+                for f in futs:
+                    f.cancel()
+        if not broken:
+            return
+        left = [t for t in left if id(t) not in back]
+        if attempt < POOL_REBUILDS:
+            say(f"a local worker was lost: a new pool for the {len(left)} tasks left")
+    for t in left:
+        got(t, error="BrokenProcessPool: local workers lost "
+                     f"{POOL_REBUILDS + 1} times; run the sweep again")
+
+
+CONNECT_TIMEOUT_S = 20.0
 
 
 def _on_dask(address: str, tasks, got, stop_after=None) -> None:
@@ -205,7 +251,12 @@ def _on_dask(address: str, tasks, got, stop_after=None) -> None:
     except ImportError:
         raise RuntimeError("hil sweep --scheduler needs Dask: pip install 'flightsw[sweep]'") \
             from None
-    with Client(address, timeout="30s") as client:
+    try:
+        client = Client(address, timeout=f"{CONNECT_TIMEOUT_S}s")
+    except OSError as exc:
+        raise ConnectionError(f"--scheduler: cannot reach {address} ({exc}): is `dask "
+                              f"scheduler` running there?") from None
+    with client:
         futs = {client.submit(run_task, t, pure=False, key=f"hil-sweep-{t.name}"): t
                 for t in tasks}
         n = 0
@@ -229,6 +280,7 @@ def _write_meta(out: Path, spec: SweepSpec, points: list[Point]) -> None:
     meta = {"name": spec.name, "scenario": spec.scenario, "design": spec.design,
             "controllers": list(spec.controllers), "trials": spec.trials, "seed": spec.seed,
             "duration_s": spec.duration_s, "parameters": [p.key for p in spec.parameters],
+            "fixed": dict(spec.fixed),
             "code": code_version(),
             "points": [{"index": p.index, "key": p.key, "values": p.values} for p in points]}
     tmp = out / ".spec.json.tmp"

@@ -66,6 +66,7 @@ import flightsw
 from flightsw.config import FlightConfig, dumps, with_overrides
 from flightsw.schema import ConfigError
 
+from hil.model.metrics import STEADY_START_S as STEADY_FROM_S
 from hil.model.scenario import Scenario, derive_scenario, scenario_data
 from hil.study.campaign import CampaignSpec
 
@@ -78,10 +79,26 @@ MAX_POINTS = 1_000_000
 MAX_TRIALS = 10_000
 
 
+_VERSION: str | None = None
+
+
 def code_version() -> str:
     """What the results depend on in the code: the package's version (a checkout's
-    carries its commit, hil.bench.station's wheels too)."""
-    return flightsw.__version__
+    carries its commit) and a hash of the sources of flightsw, hil and ground as they
+    are (an edit not committed changes it; a version string alone would not)."""
+    global _VERSION
+    if _VERSION is None:
+        import ground
+        import hil
+
+        h = hashlib.sha256()
+        for pkg in (flightsw, hil, ground):
+            root = Path(pkg.__file__).parent
+            for f in sorted(root.rglob("*.py")):
+                h.update(str(f.relative_to(root.parent)).encode())
+                h.update(f.read_bytes())
+        _VERSION = f"{flightsw.__version__}+src.{h.hexdigest()[:12]}"
+    return _VERSION
 
 
 @dataclass(frozen=True)
@@ -150,8 +167,15 @@ class SweepSpec:
         version = version or code_version()
         base = json.dumps(known[self.scenario], sort_keys=True, default=str)
         out = []
+        seen: dict[tuple, int] = {}
         for i, swept in enumerate(self.designed()):
             where = f"sweep point {i}"
+            swept = {k: v + 0.0 for k, v in swept.items()}       # -0.0 is 0.0
+            same = tuple(sorted(swept.items()))
+            if same in seen:
+                raise ConfigError(f"{where}: expected a point not in the design already, got "
+                                  f"the values of point {seen[same]} ({dict(same)})")
+            seen[same] = i
             values = {**dict(self.fixed), **swept}
             nested: dict = {}
             dotted: dict = {}
@@ -215,6 +239,25 @@ def _key_problem(key) -> bool:
     return head not in ("scenario", "config") or not rest or any(not p for p in key.split("."))
 
 
+# scenario keys a sweep may not set: they are a trial's or the sweep's own, and a value
+# given would be keyed and then not flown
+_NOT_SWEPT = {
+    "scenario.name": "the sweep names each point's scenario",
+    "scenario.description": "a text, not a number",
+    "scenario.base": "the sweep's scenario is sweep.scenario",
+    "scenario.duration_s": "a trial's length is sweep.duration_s",
+    "scenario.fan.seed": "each trial draws its own (its seed)",
+}
+
+
+def _not_swept(key: str) -> str | None:
+    if key in _NOT_SWEPT:
+        return _NOT_SWEPT[key]
+    if key == "scenario.pose_noise" or key.startswith("scenario.pose_noise."):
+        return "each trial draws its pose noise (hil.study.campaign's spec)"
+    return None
+
+
 def parse_sweep(text: str, source: str = "sweep.toml") -> SweepSpec:
     """A sweep from its TOML text (module docstring); ConfigError naming the key, the
     expected and the actual value (SWP-1)."""
@@ -261,6 +304,9 @@ def parse_sweep(text: str, source: str = "sweep.toml") -> SweepSpec:
     dur = d.get("duration_s")
     if dur is not None and not (_number(dur) and 0 < dur <= 86400):
         bad("sweep.duration_s", "a number in (0, 86400] (s)", _got(dur))
+    if dur is not None and dur <= STEADY_FROM_S:
+        bad("sweep.duration_s", f"more than {STEADY_FROM_S:g} s (a trial's figures are its "
+            f"steady state's, from {STEADY_FROM_S:g} s)", _got(dur))
     plist = d.get("parameter", [])
     if not isinstance(plist, list) or not plist or not all(isinstance(p, dict) for p in plist):
         bad("sweep.parameter", "an array of tables ([[sweep.parameter]]), at least one",
@@ -275,11 +321,20 @@ def parse_sweep(text: str, source: str = "sweep.toml") -> SweepSpec:
         key = p.get("key")
         if _key_problem(key):
             bad(f"{at}.key", "'scenario.<key>' or 'config.<section>.<key>'", _got(key))
+        if _not_swept(key):
+            bad(f"{at}.key", f"a key a sweep may set ({_not_swept(key)})", _got(key))
         if key in seen:
             bad(f"{at}.key", "a key not swept by an earlier parameter", _got(key))
         seen.add(key)
         values = ()
         lo = hi = None
+        extra = ({"values", "min", "max", "n"} & set(p)) - (
+            {"values"} if "values" in p and design == "grid" else {"min", "max", "n"}
+            if design == "grid" else {"min", "max"} if design == "lhs" else set())
+        if extra:
+            k = sorted(extra)[0]
+            bad(f"{at}.{k}", "values, or min, max and n (grid); min and max (lhs); none "
+                f"(list: the points give them)", f"{k} with the design {design!r}")
         if design == "grid":
             if "values" in p:
                 v = p["values"]
@@ -325,10 +380,20 @@ def parse_sweep(text: str, source: str = "sweep.toml") -> SweepSpec:
         if _key_problem(k):
             bad(f"sweep.fixed.{json.dumps(k)}", "'scenario.<key>' or 'config.<section>.<key>'",
                 repr(k))
+        if _not_swept(k):
+            bad(f"sweep.fixed.{json.dumps(k)}", f"a key a sweep may set ({_not_swept(k)})",
+                repr(k))
         if k in seen:
             bad(f"sweep.fixed.{json.dumps(k)}", "a key not also swept", repr(k))
         if not _number(v):
             bad(f"sweep.fixed.{json.dumps(k)}", "a finite number", _got(v))
+    every = sorted(seen | set(fixed))
+    for a in every:
+        for b in every:
+            if b.startswith(a + "."):
+                bad(f"sweep.parameter", f"keys none of which holds another", f"{a!r} and {b!r}")
+    if ints["samples"] and design != "lhs":
+        bad("sweep.samples", "none unless design = 'lhs'", str(ints["samples"]))
     if design == "lhs" and not ints["samples"]:
         bad("sweep.samples", "the number of points, with the design 'lhs'", "nothing")
     spec = SweepSpec(name, scenario, design, tuple(ctl), ints["trials"], ints["seed"],

@@ -23,9 +23,10 @@ from __future__ import annotations
 
 import hashlib
 import os
+import uuid
 from pathlib import Path
 
-__all__ = ["ResultStore", "METRICS"]
+__all__ = ["ResultStore", "StoreBusy", "METRICS"]
 
 METRICS = ("steady_max_mm", "steady_rms_mm", "transient_max_mm", "impulse_ns",
            "force_saturated_s", "torque_saturated_s")
@@ -40,13 +41,40 @@ def _pa():
     return pa, pq
 
 
+class StoreBusy(RuntimeError):
+    """Another sweep is writing to the folder."""
+
+
 class ResultStore:
-    """The trials of a sweep in ``folder``/trials.parquet (module docstring)."""
+    """The trials of a sweep in ``folder``/trials.parquet (module docstring). A writer
+    holds the folder's lock (:meth:`lock`): two sweeps into one folder would each
+    believe its own view of what is on record."""
 
     def __init__(self, folder: Path):
         self.folder = Path(folder) / "trials.parquet"
         self.folder.mkdir(parents=True, exist_ok=True)
         self._done: set[str] | None = None
+        self._lock_fd: int | None = None
+
+    def lock(self) -> None:
+        """Take the folder for writing (an advisory lock, let go at exit or
+        :meth:`unlock`); StoreBusy if another process holds it."""
+        import fcntl
+
+        fd = os.open(self.folder / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise StoreBusy(f"{self.folder.parent}: another sweep is writing to it (its "
+                            f"lock {self.folder / '.lock'} is held)") from None
+        self._lock_fd = fd
+        self._done = None                      # what is on record, read under the lock
+
+    def unlock(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
 
     def parts(self) -> list[Path]:
         return sorted(p for p in self.folder.glob("part-*.parquet"))
@@ -76,7 +104,7 @@ class ResultStore:
         pa, pq = _pa()
         table = pa.Table.from_pylist(fresh)
         name = hashlib.sha256("\n".join(sorted(seen)).encode()).hexdigest()[:24]
-        tmp = self.folder / f".part-{name}.tmp"
+        tmp = self.folder / f".part-{name}-{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp"
         pq.write_table(table, tmp)
         with open(tmp, "rb") as f:             # on disk before it is on record
             os.fsync(f.fileno())
@@ -90,4 +118,12 @@ class ResultStore:
         parts = self.parts()
         if not parts:
             return pa.table({})
-        return pa.concat_tables([pq.read_table(p) for p in parts], promote_options="default")
+        table = pa.concat_tables([pq.read_table(p) for p in parts], promote_options="default")
+        # a key once, whatever was written twice (a folder from before the lock)
+        keys = table.column("trial_key").to_pylist()
+        if len(set(keys)) == len(keys):
+            return table
+        first: dict[str, int] = {}
+        for i, k in enumerate(keys):
+            first.setdefault(k, i)
+        return table.take(sorted(first.values()))
