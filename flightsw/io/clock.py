@@ -131,6 +131,11 @@ class VirtualClock(ClockBase):
         self._t = float(t)
 
 
+# busy_poll: non-blocking asks before sleeping in the kernel (about 0.3 us each: a few
+# milliseconds, far longer than a lockstep round trip's usual wait)
+SPIN_ASKS = 20000
+
+
 class LockstepClock(ClockBase):
     """Simulated time from the simulator's pose packets (PX4-style lockstep).
 
@@ -189,11 +194,10 @@ class LockstepClock(ClockBase):
 
     def _spin_peek(self) -> int:
         """Busy-poll: the next datagram's size (peeked), or -1 after the wall time-out:
-        1000 non-blocking asks (a few hundred microseconds, a lockstep round trip's
-        usual wait), then the blocking wait with its time-out."""
+        SPIN_ASKS non-blocking asks, then the blocking wait with its time-out."""
         busy = self._busy
         buf, flags = self._buf, self._peek_flags
-        for _ in range(1000):
+        for _ in range(SPIN_ASKS):
             try:
                 return busy.recv_into(buf, 80, flags)
             except BlockingIOError:

@@ -36,8 +36,9 @@ __all__ = ["Board"]
 
 
 # busy_poll: non-blocking reads before sleeping in the kernel (about 0.3 us each: a
-# few hundred microseconds, longer than a lockstep round trip's usual wait)
-SPIN_READS = 1000
+# few milliseconds, far longer than a lockstep round trip's usual wait of ~0.1 ms; a
+# thousand did as well on a quiet machine, less evenly)
+SPIN_READS = 20000
 
 
 class Board:
