@@ -22,7 +22,7 @@
     hil sweep SPEC [--out DIR] [--jobs N | --scheduler tcp://HOST:8786] [--scenarios FILE]
               [--config FILE] [--no-report] [--json]
     hil sweep report DIR [--format png|pdf|svg]
-    hil sweep bench [--tasks N] [--duration S] [--no-dask] [--json]
+    hil sweep bench [--tasks N] [--duration S] [--no-dask] [--trial-times] [--json]
     hil scenarios
 
 Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr),
@@ -140,6 +140,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="with 'bench': each trial's seconds (default 60)")
     sw.add_argument("--no-dask", action="store_true",
                     help="with 'bench': the local pool only (no loopback Dask cluster)")
+    sw.add_argument("--trial-times", action="store_true",
+                    help="with 'bench': also one 180 s trial in process and over the wire "
+                         "(lockstep UDP, sleeping and busy-polling)")
 
     r = sub.add_parser("run", help="one scenario with one controller")
     r.add_argument("--scenario", required=True,
@@ -420,13 +423,18 @@ def cmd_sweep(args) -> int:
 
     formats = figures.parse_formats(args.format)
     if args.spec == "bench":
-        from hil.study.sweep.bench import format_bench, run_bench
+        from hil.bench.sweep import format_bench, run_bench
 
         _positive("tasks", args.tasks)
         _positive("duration", args.duration)
-        b = run_bench(load_config(args.config), tasks=args.tasks, duration_s=args.duration,
-                      dask=not args.no_dask,
-                      say=lambda line: print(line, file=sys.stderr, flush=True))
+        from hil.bench.sweep import trial_times
+
+        say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
+        cfg = load_config(args.config)
+        b = run_bench(cfg, tasks=args.tasks, duration_s=args.duration, dask=not args.no_dask,
+                      say=say)
+        if args.trial_times:
+            b["trial"] = trial_times(cfg, say=say)
         print(json.dumps(b, indent=2) if args.json else format_bench(b))
         return 1 if any(w["failed"] for w in b["ways"]) else 0
     if args.spec == "report":
