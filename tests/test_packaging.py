@@ -131,7 +131,7 @@ PLATFORMS = {"x86_64 linux": ("x86_64", "linux"), "aarch64 linux": ("aarch64", "
              "arm64 darwin": ("arm64", "darwin")}
 PI = {"aarch64 linux", "armv7l linux", "armv6l linux"}   # 64-bit, 32-bit Pi 2-5, Zero/1
 BASE = {"numpy", "pyserial", "msgpack"}
-OFF_THE_PI = {"matplotlib", "scipy", "pyarrow", "tqdm"}   # extras only
+OFF_THE_PI = {"matplotlib", "scipy", "pyarrow", "tqdm", "distributed"}   # extras only
 
 
 def _environment(platform: str, python: str) -> dict[str, str]:
@@ -181,9 +181,12 @@ def test_the_wheels_extras_bring_what_the_pi_goes_without(built):
         assert _required(reqs, env, "progress") - base == {"tqdm"}
     # flightsw[pi]: rpi-lgpio on any machine asked for it (the extra, no marker)
     assert _required(reqs, laptop, "pi") - _required(reqs, laptop) == {"rpi-lgpio"}
-    # the station extra is the three of them
+    # flightsw[sweep]: Parquet and a Dask cluster's client and workers
+    assert _required(reqs, laptop, "sweep") - _required(reqs, laptop) == {"pyarrow",
+                                                                         "distributed"}
+    # the station extra is the lot of them
     (station,) = [r for r in reqs if canonicalize_name(r.name) == "flightsw"]
-    assert station.extras == {"figures", "export", "progress", "relay"}
+    assert station.extras == {"figures", "export", "progress", "relay", "sweep"}
     assert station.marker.evaluate({**laptop, "extra": "station"})
     # flightsw[relay]: natnet anywhere, libmotioncapture only where it has wheels
     assert _required(reqs, laptop, "relay") - _required(reqs, laptop) == {"natnet", "motioncapture"}
