@@ -168,14 +168,19 @@ def builtin_scenarios() -> dict[str, Scenario]:
     return dict(_builtin()[0])
 
 
-def load_scenarios(path: str | Path) -> dict[str, Scenario]:
-    """The scenarios of a file (their ``base`` may name a shipped scenario)."""
+def _parse_file(path: str | Path) -> tuple[dict[str, Scenario], dict[str, dict]]:
+    """A file's scenarios and their merged data (:func:`_parse`)."""
     path = Path(path)
     try:
         text_ = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: expected a readable file, got: {exc.strerror}") from None
-    return _parse(text_, path.name, _builtin()[1])[0]
+    return _parse(text_, path.name, _builtin()[1])
+
+
+def load_scenarios(path: str | Path) -> dict[str, Scenario]:
+    """The scenarios of a file (their ``base`` may name a shipped scenario)."""
+    return _parse_file(path)[0]
 
 
 def get_scenario(spec: str) -> Scenario:
@@ -219,9 +224,4 @@ def scenario_data(path: str | Path | None = None) -> dict[str, dict]:
     and a file's (by name) when given."""
     if path is None:
         return dict(_builtin()[1])
-    path = Path(path)
-    try:
-        text_ = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: expected a readable file, got: {exc.strerror}") from None
-    return _parse(text_, path.name, _builtin()[1])[1]
+    return _parse_file(path)[1]

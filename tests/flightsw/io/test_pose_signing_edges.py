@@ -206,25 +206,15 @@ def test_the_lockstep_clock_takes_its_time_from_a_signed_packet(udp_pair):
         clock.sleep_until(0.002)
         assert clock.now() == 0.004 and clock.stalls == 0 and clock.dropped == 0
         assert len(rx.recv(100)) == 72              # peeked, left for the pose source
-        # an earlier time (a repeat): taken off the socket, the next one counts
-        early = bytearray(signed(key, 2, 6))
-        early[16:24] = struct.pack("<d", 0.001)
-        late = bytearray(signed(key, 3, 7))
-        late[16:24] = struct.pack("<d", 0.006)
-        tx.sendto(bytes(early), rx.getsockname())
-        tx.sendto(bytes(late), rx.getsockname())
-        wait_readable(rx)
-        time.sleep(0.01)
-        clock.sleep_until(0.006)
-        assert clock.now() == 0.006 and clock.dropped == 1
-        assert rx.recv(100) == bytes(late)
+        # (an earlier time, a repeat: the next test, sleeping and spinning)
     finally:
         clock.close()
 
 
 @pytest.mark.parametrize("busy_poll", [False, True])
 def test_the_lockstep_clock_spinning_or_sleeping_takes_the_same_time(udp_pair, busy_poll):
-    """busy_poll: the same packets, the same times and drops; a packet sent while it
+    """An earlier time (a repeat) is taken off the socket and the next one counts;
+    busy_poll: the same packets, the same times and drops; a packet sent while it
     spins is taken; with none the wall time-out is a stall, as sleeping."""
     import threading
 
