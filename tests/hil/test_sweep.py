@@ -387,3 +387,126 @@ def _dies_once(task):
 
 
 _REAL_RUN_TASK = run_task      # the real one (the test above replaces the module's)
+
+
+# -- what a mutation run found untested ------------------------------------------------
+
+def test_the_latin_hypercube_pairs_its_strata_at_random():
+    h = _spec('design = "lhs"\nsamples = 10\nseed = 4\n[[sweep.parameter]]\n'
+              'key = "scenario.mass_kg"\nmin = 10.0\nmax = 30.0\n[[sweep.parameter]]\n'
+              'key = "config.control.pd.kp"\nmin = 0.0\nmax = 1.0\n').designed()
+    a = [int((p["scenario.mass_kg"] - 10.0) / 20.0 * 10) for p in h]
+    b = [int(p["config.control.pd.kp"] * 10) for p in h]
+    assert a != b and a != list(range(10))
+
+
+def test_the_key_holds_the_base_scenario_the_campaign_and_minus_zero_is_zero():
+    """SWP-3."""
+    cfg = default_config()
+    body = '[[sweep.parameter]]\nkey = "scenario.perturbation.phase_deg"\nvalues = [{}]\n'
+    head = '[sweep]\nname = "s"\nscenario = "{}"\n'
+    k = lambda scen, v, extra="": _spec(body.format(v), head.format(scen) + extra).points(  # noqa: E731
+        cfg, version="1")[0]
+    assert k("perturbation", "-0.0").key == k("perturbation", "0.0").key
+    assert k("perturbation", "-0.0").values == {"scenario.perturbation.phase_deg": 0.0}
+    assert k("perturbation", "0.0").key != k("off-nominal", "0.0").key
+    assert (k("perturbation", "0.0", "duration_s = 60.0\n").key
+            != k("perturbation", "0.0", "duration_s = 90.0\n").key)
+
+
+@pytest.mark.parametrize("body, message", [
+    ('[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = [1.0]\n'
+     '[[sweep.parameter]]\nkey = "scenario.mass_kg"\nvalues = [2.0]\n',
+     "sweep.parameter[1].key: expected a key not swept by an earlier parameter, got "
+     "'scenario.mass_kg'"),
+    ('[sweep.fixed]\n"scenario.mass_kg" = 20.0\n[[sweep.parameter]]\nkey = "scenario.mass_kg"\n'
+     'values = [1.0]\n', 'sweep.fixed."scenario.mass_kg": expected a key not also swept'),
+    ('[[sweep.parameter]]\nkey = "scenario.mass_kg"\nmin = 1.0\nmax = 2.0\nn = 101\n'
+     '[[sweep.parameter]]\nkey = "scenario.inertia_zz_kgm2"\nmin = 1.0\nmax = 2.0\nn = 101\n'
+     '[[sweep.parameter]]\nkey = "config.control.pd.kp"\nmin = 0.0\nmax = 1.0\nn = 101\n',
+     "sweep.parameter: expected a design of at most 1000000 points, got 1030301"),
+])
+def test_more_a_spec_refuses(body, message):
+    """SWP-1."""
+    with pytest.raises(ConfigError) as e:
+        _spec(body)
+    assert message in str(e.value)
+
+
+def test_the_lock_reads_what_is_on_record_afresh(tmp_path):
+    a, b = ResultStore(tmp_path), ResultStore(tmp_path)
+    assert b.done() == set()
+    a.write([_row("a")])
+    b.lock()
+    try:
+        assert b.write([_row("a")]) == 0 and b.done() == {"a"}
+    finally:
+        b.unlock()
+
+
+def test_seeds_from_the_sweeps_and_stop_after_on_the_pool_and_before_counts_its_own(tmp_path):
+    spec = parse_sweep('[sweep]\nname = "r"\nscenario = "nominal"\ntrials = 2\nseed = 5\n'
+                       'group = 1\nduration_s = 31.0\n[[sweep.parameter]]\n'
+                       'key = "scenario.mass_kg"\nvalues = [17.24, 20.0]\n')
+    tasks = plan_tasks(spec, spec.points(default_config()), set())
+    assert sorted({t.seeds for t in tasks}) == [(5,), (6,)]
+    ResultStore(tmp_path).write([_row("another sweep's trial")])
+    run = run_sweep(spec, default_config(), tmp_path, jobs=2, stop_after=1)
+    assert run.flown == 1 and run.before == 0
+    seeds = set(ResultStore(tmp_path).table().column("seed").to_pylist())
+    assert seeds <= {5, 6, 0}
+
+
+def test_a_tie_is_not_a_loss_and_a_trial_with_no_steady_state_is_not_counted(tmp_path):
+    from hil.study.sweep.report import PointFigures
+
+    assert PointFigures(0, "k", {}, {}, {"pd": 5.0, "sac": 5.0}, {}).sac_loses is False
+    (tmp_path / "spec.json").write_text(json.dumps({
+        "name": "s", "controllers": ["pd", "sac"], "trials": 2, "parameters": ["a"],
+        "points": [{"index": 0, "key": "p1", "values": {"a": 1.0}}]}))
+    ResultStore(tmp_path).write([_row("p1:pd:0", "pd", 0, 10.0, "p1"),
+                                 _row("p1:sac:0", "sac", 0, 20.0, "p1"),
+                                 _row("p1:sac:1", "sac", 1, math.nan, "p1")])
+    _, (p,) = point_figures(tmp_path)
+    assert p.n["sac"] == 1 and p.advantage == 0.5
+
+
+def test_the_three_parameter_map_marks_the_loss(tmp_path):
+    """The (a, b) cell's worst over c is the loss (0.50), beside c's point not flown."""
+    test_the_map_of_three_parameters_marks_a_loss_beside_a_point_not_flown(tmp_path)
+    from ground import figstyle
+    from hil.study.sweep import report
+
+    meta, figs = report.point_figures(tmp_path)
+    with figstyle.styled() as plt:
+        fig = report._map(plt, figs, ("a", "b"), meta)
+        assert [t.get_text() for t in fig.axes[0].texts] == ["0.50"]
+        plt.close(fig)
+
+
+def test_the_commands_exit_status_when_a_task_fails_or_the_folder_is_busy(tmp_path, capsys,
+                                                                          monkeypatch):
+    import hil.study.sweep.run as run_mod
+
+    path = tmp_path / "s.toml"
+    path.write_text('[sweep]\nname = "c"\nscenario = "nominal"\nduration_s = 31.0\n'
+                    'controllers = ["pd"]\n[[sweep.parameter]]\nkey = "config.control.pd.kp"\n'
+                    'values = [0.02]\n')
+    out = tmp_path / "out"
+
+    def fails(task):
+        raise ValueError("no")
+
+    monkeypatch.setattr(run_mod, "run_task", fails)
+    assert hil_main(["sweep", str(path), "--out", str(out), "--jobs", "1", "--json",
+                     "--no-report"]) == 1
+    summ = json.loads(capsys.readouterr().out)
+    assert list(summ["failed_tasks"].values()) == ["ValueError: no"]
+    holder = ResultStore(out)
+    holder.lock()
+    try:
+        assert hil_main(["sweep", str(path), "--out", str(out), "--jobs", "1", "--json"]) == 1
+        err = json.loads(capsys.readouterr().out)
+        assert err["code"] == "busy" and "another sweep is writing to it" in err["error"]
+    finally:
+        holder.unlock()
