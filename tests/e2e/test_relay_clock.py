@@ -110,11 +110,13 @@ def test_relay_times_on_the_platform_clock_make_max_age_work(tmp_path, monkeypat
         assert code == 0 and s["ended"] and s["faults"] == [], err
         assert s["pose"]["accepted"] > 500, s["pose"]
         # stale: only what queued up while the flight process was starting (its socket
-        # bound, its loop not yet draining it); from its first accepted pose on, none
+        # bound, its loop not yet draining it); from its first accepted pose on, none.
+        # How many queued is the start-up's time (50 at 500 Hz is 100 ms; a loaded CI
+        # machine once took 102 ms): bounded by a second's worth, not timed
         log = read_log(next((tmp_path / "converted" / "logs").glob("*.fswlog")))
         stale, accepted = log.column("rx_stale"), log.column("rx_accepted")
         first = int(np.argmax(accepted > 0))
-        assert stale[-1] == stale[first] == s["pose"]["stale"] < 50, s["pose"]
+        assert stale[-1] == stale[first] == s["pose"]["stale"] < 500, s["pose"]
         red = status["platforms"]["red"]
         assert abs(red["clock_offset_s"] - TRUTH) < 1e-3 and red["clock_warning"] is None
         assert red["poses_out"] > 500
