@@ -121,6 +121,12 @@ class PlatformLink:
             return "the platform closed the link"
         return None
 
+    def _why_lost(self, exc: BaseException) -> str:
+        """Why a request failed, for ``lost``: the stream's own end when the peer
+        ended it (a request in flight when the platform daemon dies sees its EOF first,
+        and must say the same as the watcher would), else the exception."""
+        return self._closed_by_peer() or str(exc) or type(exc).__name__
+
     async def _keep_connected(self) -> None:
         backoff = 0.5
         last = time.monotonic()
@@ -173,7 +179,7 @@ class PlatformLink:
             try:
                 return await asyncio.wait_for(self.link.request(req), timeout)
             except (LinkError, OSError, asyncio.TimeoutError, asyncio.IncompleteReadError) as exc:
-                self._drop(str(exc) or type(exc).__name__)
+                self._drop(self._why_lost(exc))
                 raise ConnectionError(f"{self.entry.name} is not reachable (link lost: "
                                       f"{exc or type(exc).__name__})") from None
 
@@ -240,7 +246,7 @@ class PlatformLink:
                                               self.CLOCK_TIMEOUT_S)
             except (LinkError, OSError, asyncio.TimeoutError,
                     asyncio.IncompleteReadError) as exc:
-                self._drop(str(exc) or type(exc).__name__)
+                self._drop(self._why_lost(exc))
                 raise ConnectionError(f"{self.entry.name}: link lost during a clock "
                                       f"sample ({exc or type(exc).__name__})") from None
             t3 = link.rx_unix
