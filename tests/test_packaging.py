@@ -131,7 +131,7 @@ PLATFORMS = {"x86_64 linux": ("x86_64", "linux"), "aarch64 linux": ("aarch64", "
              "arm64 darwin": ("arm64", "darwin")}
 PI = {"aarch64 linux", "armv7l linux", "armv6l linux"}   # 64-bit, 32-bit Pi 2-5, Zero/1
 BASE = {"numpy", "pyserial", "msgpack"}
-OFF_THE_PI = {"matplotlib", "scipy", "pyarrow", "tqdm", "distributed"}   # extras only
+OFF_THE_PI = {"matplotlib", "scipy", "pyarrow", "tqdm", "distributed", "numba"}  # extras only
 
 
 def _environment(platform: str, python: str) -> dict[str, str]:
@@ -184,9 +184,11 @@ def test_the_wheels_extras_bring_what_the_pi_goes_without(built):
     # flightsw[sweep]: Parquet and a Dask cluster's client and workers
     assert _required(reqs, laptop, "sweep") - _required(reqs, laptop) == {"pyarrow",
                                                                          "distributed"}
+    # flightsw[sim]: numba, for the compiled in-process world (hil.model.compiled)
+    assert _required(reqs, laptop, "sim") - _required(reqs, laptop) == {"numba"}
     # the station extra is the lot of them
     (station,) = [r for r in reqs if canonicalize_name(r.name) == "flightsw"]
-    assert station.extras == {"figures", "export", "progress", "relay", "sweep"}
+    assert station.extras == {"figures", "export", "progress", "relay", "sweep", "sim"}
     assert station.marker.evaluate({**laptop, "extra": "station"})
     # flightsw[relay]: natnet anywhere, libmotioncapture only where it has wheels
     assert _required(reqs, laptop, "relay") - _required(reqs, laptop) == {"natnet", "motioncapture"}

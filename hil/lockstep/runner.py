@@ -40,9 +40,10 @@ import numpy as np
 
 from flightsw.config import FlightConfig, with_overrides
 from flightsw.tick import ActuatorBase, Fault, Pipeline, SafetyMonitor, State
-from flightsw.tick import LockstepPoses
+from flightsw.tick import LockstepPoses, RecordLayout
 from flightsw.host import gc_paused
 
+from hil.model import compiled
 from hil.model.metrics import TrackingMetrics, tracking_error, tracking_metrics
 from hil.model.fan import Fan
 from hil.model.plant import Perturbation, Plant
@@ -176,7 +177,8 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
                  duration_s: float | None = None, pose_noise: PoseNoise | None = None,
                  substeps: int = 1, valves: str = "ideal",
                  latency_s: float = 0.0, pose_offsets=(), impulses=(),
-                 progress: Callable[[int, int], None] | None = None) -> RunResult:
+                 progress: Callable[[int, int], None] | None = None,
+                 engine: str = "auto") -> RunResult:
     """Fly ``scenario`` with ``cfg`` (``controller`` overrides ``control.position``).
 
     ``pose_noise`` overrides the scenario's pose noise; ``substeps`` splits each plant
@@ -197,22 +199,29 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     ``progress(k, n)`` is called after every 500 ticks (1 s simulated at 500 Hz) and at
     the end, with the ticks done and the run's; it costs nothing per tick (the loop runs
     in chunks between calls).
+
+    ``engine``: what flies the world around the flight tick. "python": the Python
+    models (hil.model.plant, valves, fan), the reference; "compiled": the same
+    arithmetic compiled (hil.model.compiled, numba from the ``sim`` extra), the same
+    numbers to the bit, about 1 us per tick instead of about 10; "auto" (the default):
+    compiled when numba is installed. The flight tick is the same either way.
     """
     if valves != "ideal":
         raise ValueError(f"run_scenario: valves: expected 'ideal', got {valves!r}")
+    if engine not in ("auto", "python", "compiled"):
+        raise ValueError(f"run_scenario: engine: expected 'auto', 'python' or 'compiled', "
+                         f"got {engine!r}")
+    if engine == "compiled" and not compiled.AVAILABLE:
+        raise ValueError("run_scenario: engine: 'compiled' needs numba (pip install "
+                         "'flightsw[sim]'), which is not installed")
+    use_compiled = engine == "compiled" or (engine == "auto" and compiled.AVAILABLE)
     cfg = ideal_valves_config(cfg)
     dt = cfg.period_s
     duration = duration_s if duration_s is not None else scenario.duration(cfg)
     n = int(round(duration / dt))
-    poses = LockstepPoses()
     max_thrust = [nz.max_thrust_n * scenario.thrust_scale for nz in cfg.thrusters.nozzle]
     model = IdealValves(max_thrust)
     plant = make_plant(cfg, scenario, model, substeps)
-    actuator = PlantValves(model, plant, len(max_thrust))
-    pipe = Pipeline(cfg, poses, actuator, controller=controller)
-    # The run's length is the loop's (n ticks): the monitor watches for faults only.
-    monitor = SafetyMonitor(cfg, pipe, None)
-    pipe.set_monitor(monitor)
     nx, ny, nth = _noise(pose_noise if pose_noise is not None else scenario.pose_noise, n)
     if pose_offsets:
         nx, ny, nth = list(nx), list(ny), list(nth)     # (the no-noise lists are shared)
@@ -230,50 +239,76 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     delay = int(round(latency_s / dt))
     if delay < 0:
         raise ValueError(f"run_scenario: latency_s: expected >= 0, got {latency_s!r}")
-    # the plant's poses of the last ``delay`` ticks (x, y, theta), oldest first: each
-    # tick appends its own and takes the one ``delay`` ticks old
-    history = [(plant.state[0], plant.state[1], plant.state[2])] * delay
-
-    width = pipe.layout.size
-    record = np.empty((n, width))
-    true = np.empty((n, 6))
-    force = np.empty((n, 3))
     t_arr = np.arange(n) * dt
-
-    state = plant.state
-    state_np = plant.state_np
-    force_np = np.frombuffer(plant.force, dtype=np.float64)
-    values = pipe.values
-    put = poses.put
-    tick = pipe.tick
-    step = plant.step
-    remainder = math.remainder
-
     chunk = 500 if progress is not None else max(n, 1)
-    t0 = time.perf_counter()
-    with gc_paused():
-        for first in range(0, n, chunk):
-            for k in range(first, min(n, first + chunk)):
-                t = k * dt
-                if delay:
-                    history.append((state[0], state[1], state[2]))
-                    px, py, pth = history.pop(0)
-                else:
-                    px, py, pth = state[0], state[1], state[2]
-                put(k + 1, t, px + nx[k], py + ny[k], remainder(pth + nth[k], _TWO_PI))
-                actuator.t = t
-                tick(t)                  # its actuate stage commands the valve model
-                true[k] = state_np
-                record[k] = values
-                if kicks and k in kicks:
-                    dvx, dvy, dw = kicks[k]
-                    state[3] += dvx
-                    state[4] += dvy
-                    state[5] += dw
-                step(t, dt)
-                force[k] = force_np
-            if progress is not None:
-                progress(min(n, first + chunk), n)
+
+    if use_compiled:
+        world = compiled.CompiledWorld(plant, model._fmax, n, (nx, ny, nth), delay, kicks,
+                                       RecordLayout(len(max_thrust)).size, dt)
+        actuator = compiled.CompiledValves(world)
+        pipe = Pipeline(cfg, compiled.CompiledPoses(world), actuator, controller=controller)
+        monitor = SafetyMonitor(cfg, pipe, None)
+        pipe.set_monitor(monitor)
+        world.bind(pipe.values, pipe.layout.index["valve_0"], pipe.valves)
+        record, true, force = world.record, world.true, world.force
+        tick = pipe.tick
+        after = compiled.kernel()
+        values, mem = pipe.values, world.mem
+        t0 = time.perf_counter()
+        with gc_paused():
+            for first in range(0, n, chunk):
+                for k in range(first, min(n, first + chunk)):
+                    t = k * dt
+                    tick(t)
+                    after(k, t, values, mem)   # record, command, step, the next pose
+                if progress is not None:
+                    progress(min(n, first + chunk), n)
+    else:
+        poses = LockstepPoses()
+        actuator = PlantValves(model, plant, len(max_thrust))
+        pipe = Pipeline(cfg, poses, actuator, controller=controller)
+        # The run's length is the loop's (n ticks): the monitor watches for faults only.
+        monitor = SafetyMonitor(cfg, pipe, None)
+        pipe.set_monitor(monitor)
+        # the plant's poses of the last ``delay`` ticks (x, y, theta), oldest first:
+        # each tick appends its own and takes the one ``delay`` ticks old
+        history = [(plant.state[0], plant.state[1], plant.state[2])] * delay
+        width = pipe.layout.size
+        record = np.empty((n, width))
+        true = np.empty((n, 6))
+        force = np.empty((n, 3))
+        state = plant.state
+        state_np = plant.state_np
+        force_np = np.frombuffer(plant.force, dtype=np.float64)
+        values = pipe.values
+        put = poses.put
+        tick = pipe.tick
+        step = plant.step
+        remainder = math.remainder
+        t0 = time.perf_counter()
+        with gc_paused():
+            for first in range(0, n, chunk):
+                for k in range(first, min(n, first + chunk)):
+                    t = k * dt
+                    if delay:
+                        history.append((state[0], state[1], state[2]))
+                        px, py, pth = history.pop(0)
+                    else:
+                        px, py, pth = state[0], state[1], state[2]
+                    put(k + 1, t, px + nx[k], py + ny[k], remainder(pth + nth[k], _TWO_PI))
+                    actuator.t = t
+                    tick(t)              # its actuate stage commands the valve model
+                    true[k] = state_np
+                    record[k] = values
+                    if kicks and k in kicks:
+                        dvx, dvy, dw = kicks[k]
+                        state[3] += dvx
+                        state[4] += dvy
+                        state[5] += dw
+                    step(t, dt)
+                    force[k] = force_np
+                if progress is not None:
+                    progress(min(n, first + chunk), n)
     wall = time.perf_counter() - t0
     actuator.close()                 # every way out of a run, as on every host
 

@@ -176,7 +176,10 @@ class Fan:
             return 0.0, 0.0
         dx = x - self.fx0
         dy = y - self.fy0
-        d = math.hypot(dx, dy)
+        # not math.hypot: CPython's own algorithm differs from libm's in the last bit
+        # for about 1 in 160 arguments, and hil.model.compiled must give this force to
+        # the bit; at 1 to 10 m the plain formula neither overflows nor loses digits
+        d = math.sqrt(dx * dx + dy * dy)
         if d <= 0.0:
             return 0.0, 0.0
         ux, uy = dx / d, dy / d

@@ -76,7 +76,9 @@ def test_unknown_valve_model(cfg):
 
 
 # RUN-4: the in-process host flies what the valves stage commands, with the safety
-# monitor in place (as flightsw run and hil serve do).
+# monitor in place (as flightsw run and hil serve do). Shown on the Python models (the
+# valve model's commands are recorded); the compiled world gives the same runs to the
+# bit, these included (tests/hil/test_compiled.py).
 
 def _recorded_commands(monkeypatch):
     """What the plant's valve model is commanded, tick by tick: (t, n duties)."""
@@ -100,7 +102,8 @@ def _cols(r, first, n):
 
 def test_the_plant_gets_exactly_the_valves_stage_command(cfg, monkeypatch):
     got = _recorded_commands(monkeypatch)
-    r = run_scenario(cfg, builtin_scenarios()["perturbation"], "sac", duration_s=6.0)
+    r = run_scenario(cfg, builtin_scenarios()["perturbation"], "sac", duration_s=6.0,
+                     engine="python")
     n = len(cfg.thrusters.nozzle)
     cmd = np.array(got)
     assert cmd.shape == (len(r.t), n + 1)                 # one command a tick
@@ -140,7 +143,7 @@ def test_a_geofence_breach_closes_the_valves_in_process(cfg, monkeypatch):
     got = _recorded_commands(monkeypatch)
     edge = Scenario(name="edge", initial_position_m=(0.35, 1.206), initial_attitude_deg=90.0,
                     initial_velocity_mps=(-0.3, 0.0))
-    r = run_scenario(cfg, edge, "pd", duration_s=3.0)
+    r = run_scenario(cfg, edge, "pd", duration_s=3.0, engine="python")
     assert r.info["state"] == "safe" and r.info["faults"] == ["geofence"]
     k = int(round(r.info["t_safe"] / r.dt))
     x = r.column("est_x")
@@ -165,7 +168,8 @@ def test_a_nan_pose_storm_closes_the_valves_in_process(cfg, monkeypatch):
         return nx, ny, nth
 
     monkeypatch.setattr(runner, "_noise", storm)
-    r = run_scenario(cfg, builtin_scenarios()["nominal"], "pd", duration_s=4.0)
+    r = run_scenario(cfg, builtin_scenarios()["nominal"], "pd", duration_s=4.0,
+                     engine="python")
     assert r.info["state"] == "safe" and r.info["faults"] == ["pose_timeout"]
     assert r.info["t_safe"] == pytest.approx(1.998 + cfg.pose.timeout_s + r.dt, abs=1e-9)
     assert r.last("pose_invalid") > 0 and r.column("pose_accepted")[999] == r.last("pose_accepted")
