@@ -22,7 +22,7 @@
     hil sweep SPEC [--out DIR] [--jobs N | --scheduler tcp://HOST:8786] [--scenarios FILE]
               [--config FILE] [--no-report] [--json]
     hil sweep report DIR [--format png|pdf|svg]
-    hil sweep bench [--tasks N] [--duration S] [--no-dask] [--trial-times] [--json]
+    hil sweep bench [--tasks N] [--duration S] [--no-dask] [--trial-times[-only]] [--json]
     hil scenarios
 
 Exit status: 0 on success, 2 on a usage or configuration error (one line on stderr),
@@ -141,8 +141,11 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--no-dask", action="store_true",
                     help="with 'bench': the local pool only (no loopback Dask cluster)")
     sw.add_argument("--trial-times", action="store_true",
-                    help="with 'bench': also one 180 s trial in process and over the wire "
-                         "(lockstep UDP, sleeping and busy-polling)")
+                    help="with 'bench': also one 180 s trial before and after: in process "
+                         "(the Python and the compiled world) and over the wire (lockstep "
+                         "UDP, sleeping and busy-polling)")
+    sw.add_argument("--trial-times-only", action="store_true",
+                    help="with 'bench': the trial times alone (no scale-out)")
 
     r = sub.add_parser("run", help="one scenario with one controller")
     r.add_argument("--scenario", required=True,
@@ -431,6 +434,13 @@ def cmd_sweep(args) -> int:
 
         say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731
         cfg = load_config(args.config)
+        if args.trial_times_only:
+            from hil.bench.sweep import format_trial_times
+
+            t = trial_times(cfg, say=say)
+            print(json.dumps({"trial": t}, indent=2) if args.json
+                  else "\n".join(format_trial_times(t)))
+            return 0
         b = run_bench(cfg, tasks=args.tasks, duration_s=args.duration, dask=not args.no_dask,
                       say=say)
         if args.trial_times:

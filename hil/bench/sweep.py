@@ -26,7 +26,7 @@ from hil.study.sweep.run import run_sweep
 from hil.study.sweep.spec import parse_sweep
 from hil.study.sweep.store import ResultStore
 
-__all__ = ["bench_spec", "run_bench", "format_bench"]
+__all__ = ["bench_spec", "run_bench", "format_bench", "trial_times", "format_trial_times"]
 
 
 def bench_spec(tasks: int, duration_s: float) -> str:
@@ -69,29 +69,72 @@ def run_bench(cfg: FlightConfig, tasks: int = 12, duration_s: float = 60.0,
     return out
 
 
-def trial_times(cfg: FlightConfig, duration_s: float = 180.0, say=lambda line: None) -> dict:
-    """One trial's time, off-nominal PD for ``duration_s``: in process (the campaign's
-    run_trial: its loop and the whole call) and over the wire in lockstep over UDP
-    (hil bench-run: the shim and an unmodified flightsw run), sleeping on the sockets
-    and busy-polling them. Seconds of wall time."""
+def _timer_cost_us(n: int = 90000) -> float:
+    """What ``time_ticks``' timer adds per tick (its wrapper around a tick that does
+    nothing), in us: it is counted in the "around" figure."""
+    from hil.lockstep.runner import _timed
+
+    acc = [0.0]
+    timed = _timed(lambda t: None, acc)
+    plain = lambda t: None                      # noqa: E731 - the same call, untimed
+    t0 = time.perf_counter()
+    for k in range(n):
+        plain(0.0)
+    base = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for k in range(n):
+        timed(0.0)
+    return max(0.0, (time.perf_counter() - t0 - base) / n * 1e6)
+
+
+def trial_times(cfg: FlightConfig, duration_s: float = 180.0, repeats: int = 2,
+                say=lambda line: None) -> dict:
+    """One trial, off-nominal PD for ``duration_s``, before and after, in one run:
+
+    - in process: the Python world (engine "python", before) and the compiled one
+      (hil.model.compiled, after), each flown ``repeats`` times, alternating, the
+      fastest kept (a shared machine's neighbours only ever slow a run); the whole
+      call, its loop, the seconds inside the flight's ticks (``time_ticks``) and the
+      world around them per tick;
+    - over the wire in lockstep over UDP (hil bench-run: the shim and an unmodified
+      flightsw run): sleeping on the sockets (before) and busy-polling them (after).
+
+    Seconds of wall time; per-tick figures in us."""
     from hil.bench.wire import bench_run
+    from hil.lockstep.runner import run_scenario
+    from hil.model import compiled
     from hil.model.scenario import builtin_scenarios
-    from hil.study.campaign import CampaignSpec, run_trial
 
     scen = builtin_scenarios()["off-nominal"]
-    out = {"duration_s": duration_s}
-    say(f"sweep bench: one in-process trial of {duration_s:g} s")
-    t0 = time.perf_counter()
-    tr = run_trial(cfg, scen, "pd", 0, CampaignSpec(duration_s=duration_s))
-    out["in_process_s"] = round(time.perf_counter() - t0, 3)
-    out["in_process_loop_s"] = round(tr.wall_s, 3)
+    out = {"duration_s": duration_s, "timer_us": round(_timer_cost_us(), 3)}
+    engines = ["python"] + (["compiled"] if compiled.AVAILABLE else [])
+    if compiled.AVAILABLE:
+        run_scenario(cfg, scen, "pd", duration_s=0.1, engine="compiled")   # numba's load
+    best: dict[str, dict] = {}
+    for i in range(repeats):
+        for engine in engines:
+            say(f"sweep bench: one in-process trial of {duration_s:g} s, {engine} world "
+                f"({i + 1} of {repeats})")
+            t0 = time.perf_counter()
+            r = run_scenario(cfg, scen, "pd", duration_s=duration_s, engine=engine,
+                             time_ticks=True)
+            call = time.perf_counter() - t0
+            n = len(r.t)
+            m = {"call_s": round(call, 3), "loop_s": round(r.wall_s, 3),
+                 "ticks_s": round(r.info["tick_s"], 3),
+                 "tick_us": round(r.info["tick_s"] / n * 1e6, 2),
+                 "around_us": round((r.wall_s - r.info["tick_s"]) / n * 1e6, 2),
+                 "steady_max_mm": r.metrics.steady.max_mm}
+            if engine not in best or m["call_s"] < best[engine]["call_s"]:
+                best[engine] = m
+    out["in_process"] = best
     with tempfile.TemporaryDirectory(prefix="hil-sweep-bench-wire-") as tmp:
-        for name, busy in (("wire_sleeping_s", False), ("wire_busy_poll_s", True)):
+        for name, busy in (("sleeping", False), ("busy_poll", True)):
             say(f"sweep bench: one lockstep trial over UDP of {duration_s:g} s"
-                + (", busy-polling" if busy else ""))
+                + (", busy-polling" if busy else ", sleeping"))
             r = bench_run(cfg, scen, "pd", duration_s=duration_s, out_dir=Path(tmp) / name,
                           busy_poll=busy)
-            out[name] = r.get("wall_s")
+            out.setdefault("wire", {})[name] = {"wall_s": r.get("wall_s")}
     return out
 
 
@@ -106,13 +149,30 @@ def format_bench(b: dict) -> str:
                      f"{b['duration_s'] / w['trial_loop_s']:>12.0f}x")
     t = b.get("trial")
     if t:
-        d = t["duration_s"]
-        lines.append(f"one trial, off-nominal PD, {d:g} s:")
-        for label, key in (("in process (run_trial)", "in_process_s"),
-                           ("  its loop", "in_process_loop_s"),
-                           ("over the wire, lockstep UDP, sleeping", "wire_sleeping_s"),
-                           ("over the wire, lockstep UDP, --busy-poll", "wire_busy_poll_s")):
-            v = t.get(key)
-            if v:
-                lines.append(f"  {label:<44}{v:>8.2f} s{d / v:>8.0f}x real time")
+        lines += format_trial_times(t)
     return "\n".join(lines)
+
+
+def format_trial_times(t: dict) -> list[str]:
+    """The before-and-after table of :func:`trial_times`."""
+    d = t["duration_s"]
+    ip, wire = t["in_process"], t["wire"]
+
+    def x(s):
+        return f"{s:7.2f} s {d / s:5.0f}x" if s else f"{'-':>16}"
+
+    lines = [f"one trial, off-nominal PD, {d:g} s{'':<14}{'before':>20}{'after':>20}",
+             f"  in process{'':<28}{'(Python world)':>20}{'(compiled world)':>20}"]
+    py, co = ip.get("python"), ip.get("compiled")
+    rows = [("the whole trial", "call_s", x), ("its loop", "loop_s", x),
+            ("in the flight's ticks, per tick", "tick_us", lambda v: f"{v:13.2f} us"),
+            ("the world around them, per tick", "around_us", lambda v: f"{v:13.2f} us")]
+    for label, key, f in rows:
+        lines.append(f"    {label:<36}{f(py[key]):>20}"
+                     + (f"{f(co[key]):>20}" if co else f"{'(no numba)':>20}"))
+    lines.append(f"    (the tick timer's own cost, in 'around': {t['timer_us']:.2f} us a tick; "
+                 f"steady max {py['steady_max_mm']:.3f} mm both)")
+    lines.append(f"  over the wire, lockstep UDP{'':<11}{'(sleeping)':>20}{'(--busy-poll)':>20}")
+    lines.append(f"    {'the whole trial':<36}{x(wire['sleeping']['wall_s']):>20}"
+                 f"{x(wire['busy_poll']['wall_s']):>20}")
+    return lines

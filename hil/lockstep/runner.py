@@ -173,12 +173,21 @@ def _noise(noise: PoseNoise | None, n: int) -> tuple[list, list, list]:
             rng.normal(0.0, noise.attitude_rad, n).tolist())
 
 
+def _timed(tick, acc: list, _clock=time.perf_counter):
+    """``tick`` timed: its seconds added to ``acc[0]`` (no allocation: a float)."""
+    def timed(t: float) -> None:
+        a = _clock()
+        tick(t)
+        acc[0] += _clock() - a
+    return timed
+
+
 def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None = None, *,
                  duration_s: float | None = None, pose_noise: PoseNoise | None = None,
                  substeps: int = 1, valves: str = "ideal",
                  latency_s: float = 0.0, pose_offsets=(), impulses=(),
                  progress: Callable[[int, int], None] | None = None,
-                 engine: str = "auto") -> RunResult:
+                 engine: str = "auto", time_ticks: bool = False) -> RunResult:
     """Fly ``scenario`` with ``cfg`` (``controller`` overrides ``control.position``).
 
     ``pose_noise`` overrides the scenario's pose noise; ``substeps`` splits each plant
@@ -205,6 +214,11 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     arithmetic compiled (hil.model.compiled, numba from the ``sim`` extra), the same
     numbers to the bit, about 1 us per tick instead of about 10; "auto" (the default):
     compiled when numba is installed. The flight tick is the same either way.
+
+    ``time_ticks``: also time each flight tick (perf_counter around ``Pipeline.tick``),
+    into ``info["tick_s"]``, the loop's seconds inside the flight's ticks: the rest of
+    ``wall_s`` is the world around them (with the timer's own cost, a few tenths of a
+    microsecond a tick). For the benchmark (``hil sweep bench --trial-times``).
     """
     if valves != "ideal":
         raise ValueError(f"run_scenario: valves: expected 'ideal', got {valves!r}")
@@ -241,6 +255,7 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
         raise ValueError(f"run_scenario: latency_s: expected >= 0, got {latency_s!r}")
     t_arr = np.arange(n) * dt
     chunk = 500 if progress is not None else max(n, 1)
+    in_ticks = [0.0]
 
     if use_compiled:
         world = compiled.CompiledWorld(plant, model._fmax, n, (nx, ny, nth), delay, kicks,
@@ -251,7 +266,7 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
         pipe.set_monitor(monitor)
         world.bind(pipe.values, pipe.layout.index["valve_0"], pipe.valves)
         record, true, force = world.record, world.true, world.force
-        tick = pipe.tick
+        tick = _timed(pipe.tick, in_ticks) if time_ticks else pipe.tick
         after = compiled.kernel()
         values, mem = pipe.values, world.mem
         t0 = time.perf_counter()
@@ -282,7 +297,7 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
         force_np = np.frombuffer(plant.force, dtype=np.float64)
         values = pipe.values
         put = poses.put
-        tick = pipe.tick
+        tick = _timed(pipe.tick, in_ticks) if time_ticks else pipe.tick
         step = plant.step
         remainder = math.remainder
         t0 = time.perf_counter()
@@ -321,6 +336,8 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
                     .sum() * dt / 100.0)
     info = {"impulse_ns": impulse, "state": State(monitor.state).name.lower(),
             "faults": Fault.names(monitor.faults), "t_safe": monitor.t_safe}
+    if time_ticks:
+        info["tick_s"] = in_ticks[0]
     return RunResult(scenario=scenario, controller=pipe.controller, dt=dt, t=t_arr,
                      true=true, force=force, record=record, names=pipe.layout.names,
                      error_m=err, metrics=tracking_metrics(t_arr, err), wall_s=wall,

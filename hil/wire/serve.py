@@ -380,23 +380,34 @@ class Shim:
                 if self._stop or left <= 0.0:
                     return 0, ("stopped" if self._stop
                                else "no motion-capture client came")
+        relay = self.relay
         k = 0
-        while k < n_ticks:
-            t = k * dt
+        t = 0.0
+        if n_ticks > 0:
             s = plant.state
             before = board.frames
-            sent = self.relay.send(t, s[0], s[1], s[2])
-            tracked = sent and not self.relay.in_dropout(t)
+            sent = relay.send(t, s[0], s[1], s[2])
+            tracked = sent and not relay.in_dropout(t)
+        while k < n_ticks:
             if not self._wait_answer(before, t, resend=(k == 0)):
                 ended = "flight ended" if not self.alive() else f"no answer at tick {k}"
                 return k, ended
             self._apply_board()
             plant.step(t, dt)
+            # The next tick's pose goes out before this tick is recorded: the flight
+            # computes its tick while the shim records (the round trip is the wait)
+            if k + 1 < n_ticks:
+                t_next = (k + 1) * dt
+                before = board.frames
+                sent_next = relay.send(t_next, s[0], s[1], s[2])
+                tracked_next = sent_next and not relay.in_dropout(t_next)
             self._record(rec, values, k, t, sent, tracked)
             if log is not None:
                 log.append(rec)
             k += 1
             self.ticks = k
+            if k < n_ticks:
+                t, sent, tracked = t_next, sent_next, tracked_next
         return k, "duration"
 
     def _lockstep_flights(self, values, rec, log):
