@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import selectors
 import signal
 import subprocess
 import sys
@@ -86,18 +87,23 @@ def test_a_worker_killed_mid_sweep_and_every_trial_once(tmp_path, cluster, local
     proc = subprocess.Popen([sys.executable, "-m", "hil", "sweep", str(path), "--out", str(out),
                              "--scheduler", cluster.address, "--json", "--no-report"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    parts = out / "trials.parquet"
+    # two tasks back (the progress lines on stderr: "[n/16] point ..."), then the kill
+    seen, early = 0, []
     deadline = time.monotonic() + 300
-    while not (parts.is_dir() and len(list(parts.glob("part-*.parquet"))) >= 2):
-        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
-        time.sleep(0.05)
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stderr, selectors.EVENT_READ)
+        while seen < 2:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            if sel.select(timeout=0.5):
+                line = proc.stderr.readline()
+                early.append(line)
+                seen += line.startswith("[")
     victim = cluster.worker_pids()[0]
     os.kill(victim, signal.SIGKILL)
     stdout, stderr = proc.communicate(timeout=600)
-    assert proc.returncode == 0, stderr[-3000:]
+    assert proc.returncode == 0, "".join(early) + stderr[-3000:]
     summ = json.loads(stdout)
     assert summ["failed_tasks"] == {} and summ["flown"] == 16
-    assert len(list(parts.glob("part-*.parquet"))) == 16          # one task, one trial
     keys = ResultStore(out).table().column("trial_key").to_pylist()
     assert len(keys) == 16 and set(keys) == _expected_keys()
     assert cluster.workers[0].wait(10) == -signal.SIGKILL

@@ -23,6 +23,18 @@ Requirements (tests/e2e/test_sweep_dask.py): SWP-5 a sweep on a real Dask cluste
 (a scheduler and two worker processes on loopback) gives, trial by trial, the local
 pool's results; SWP-6 a worker killed mid-sweep (SIGKILL), the sweep completes with
 every trial exactly once; an interrupted sweep resumed flies only what is missing.
+
+At scale (a design of up to a million points, hil.study.sweep.spec.MAX_POINTS): at
+most WINDOW_PER_WORKER tasks per worker are in flight, on the pool and on the
+cluster, the rest submitted as tasks come back; rows are written in parts of up to
+FLUSH_ROWS, at least every FLUSH_S seconds, and whatever ends a run (its end, an
+error, Ctrl-C) what came back is written first.
+
+Requirements (tests/hil/test_sweep_scale.py): SWP-8 the tasks in flight on a local
+pool never exceed WINDOW_PER_WORKER per process; SWP-9 a task whose rows came back
+before a lost worker broke the pool is not flown again on the new one; SWP-10 rows
+go into parts of at most FLUSH_ROWS, and an interrupted run has written every row
+that came back.
 """
 
 from __future__ import annotations
@@ -31,7 +43,7 @@ import json
 import math
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -153,49 +165,68 @@ def run_sweep(spec: SweepSpec, cfg: FlightConfig, out: Path, *, jobs: int | None
         store.unlock()
 
 
+FLUSH_ROWS = 1024      # rows held before they are written as one part file...
+FLUSH_S = 2.0          # ...or seconds since the last write: what a crash can lose
+
+
 def _run(spec, points, store, out, t0, jobs, scheduler, progress, stop_after) -> SweepRun:
     _write_meta(out, spec, points)
     done = store.done()
     total = len(points) * len(spec.controllers) * spec.trials
-    ours = {trial_key(p.key, c, spec.seed + i) for p in points for c in spec.controllers
-            for i in range(spec.trials)}
-    run = SweepRun(len(points), total, len(done & ours))
     tasks = plan_tasks(spec, points, done)
+    missing = sum(len(t.seeds) for t in tasks)
+    run = SweepRun(len(points), total, total - missing)
     say = progress or (lambda line: None)
     say(f"sweep {spec.name}: {len(points)} points, {total} trials, {run.before} on record, "
-        f"{sum(len(t.seeds) for t in tasks)} to fly in {len(tasks)} tasks")
+        f"{missing} to fly in {len(tasks)} tasks")
     if not tasks:
         run.wall_s = time.perf_counter() - t0
         return run
     recorded = 0
+    held: list[dict] = []            # rows back, not yet in a part file
+    last = [time.monotonic()]
+
+    def flush():
+        if held:
+            run.flown += store.write(held)
+            held.clear()
+        last[0] = time.monotonic()
 
     def got(task, rows=None, error=None):
+        # Rows are written in parts of up to FLUSH_ROWS, at least every FLUSH_S: a
+        # part per task would be 100,000 files for a large sweep (and its resume
+        # reads every one); an interrupted sweep loses at most FLUSH_S of results
         nonlocal recorded
         if error is not None:
             run.failed[task.name] = error
             say(f"task {task.name}: FAILED: {error}")
             return
-        run.flown += store.write(rows)
+        held.extend(rows)
         recorded += 1
-        say(f"[{len(store.done() & ours)}/{total}] point {task.index} {task.controller} "
-            f"seeds {task.seeds[0]}..{task.seeds[-1]}")
+        if len(held) >= FLUSH_ROWS or time.monotonic() - last[0] >= FLUSH_S:
+            flush()
+        say(f"[{run.before + run.flown + len(held)}/{total}] point {task.index} "
+            f"{task.controller} seeds {task.seeds[0]}..{task.seeds[-1]}")
 
-    if scheduler:
-        run.where = f"dask {scheduler}"
-        _on_dask(scheduler, tasks, got, stop_after=stop_after)
-    else:
-        jobs = max(1, min(jobs or os.cpu_count() or 1, len(tasks)))
-        run.where = f"local pool of {jobs}"
-        if jobs == 1:
-            for task in tasks:
-                try:
-                    got(task, run_task(task))
-                except Exception as exc:  # noqa: BLE001 - named, counted, the sweep goes on
-                    got(task, error=f"{type(exc).__name__}: {exc}")
-                if stop_after is not None and recorded >= stop_after:
-                    break
+    try:
+        if scheduler:
+            run.where = f"dask {scheduler}"
+            _on_dask(scheduler, tasks, got, stop_after=stop_after)
         else:
-            _on_pool(jobs, tasks, got, lambda: recorded, stop_after, say)
+            jobs = max(1, min(jobs or os.cpu_count() or 1, len(tasks)))
+            run.where = f"local pool of {jobs}"
+            if jobs == 1:
+                for task in tasks:
+                    try:
+                        got(task, run_task(task))
+                    except Exception as exc:  # noqa: BLE001 - named, counted, goes on
+                        got(task, error=f"{type(exc).__name__}: {exc}")
+                    if stop_after is not None and recorded >= stop_after:
+                        break
+            else:
+                _on_pool(jobs, tasks, got, lambda: recorded, stop_after, say)
+    finally:
+        flush()                      # whatever ends the run: what came back is kept
     run.wall_s = time.perf_counter() - t0
     return run
 
@@ -203,32 +234,53 @@ def _run(spec, points, store, out, t0, jobs, scheduler, progress, stop_after) ->
 POOL_REBUILDS = 3       # a local worker lost (killed, out of memory): a new pool, so often
 
 
-def _on_pool(jobs, tasks, got, recorded, stop_after, say) -> None:
-    """The tasks on a local process pool; a pool broken by a lost worker is rebuilt
-    (up to POOL_REBUILDS times) and the tasks not yet back go to the new one."""
+WINDOW_PER_WORKER = 4   # tasks in flight per worker: enough to keep it busy, and a
+                        # million-task sweep is not a million futures at once
+
+
+def _on_pool(jobs, tasks, got, recorded, stop_after, say, fn=None) -> None:
+    """The tasks on a local process pool, at most WINDOW_PER_WORKER x ``jobs`` in
+    flight; a pool broken by a lost worker is rebuilt (up to POOL_REBUILDS times) and
+    the tasks not yet back go to the new one (those back are not flown again).
+    ``fn``: what a worker runs (run_task)."""
     from concurrent.futures.process import BrokenProcessPool
 
+    fn = fn or run_task
     left = list(tasks)
+    window = WINDOW_PER_WORKER * jobs
     for attempt in range(POOL_REBUILDS + 1):
         broken = False
+        back = set()
         with ProcessPoolExecutor(jobs) as pool:
-            futs = {pool.submit(run_task, t): t for t in left}
-            back = set()
-            try:
-                for fut in as_completed(futs):
-                    t = futs[fut]
-                    try:
-                        rows = fut.result()
-                    except BrokenProcessPool:
-                        broken = True
-                        break
-                    except Exception as exc:  # noqa: BLE001 - named, counted, goes on
-                        got(t, error=f"{type(exc).__name__}: {exc}")
-                    else:
-                        got(t, rows)
-                    back.add(id(t))
-                    if stop_after is not None and recorded() >= stop_after:
+            queue = iter(left)
+            futs: dict = {}
+
+            def top_up():
+                while len(futs) < window:
+                    t = next(queue, None)
+                    if t is None:
                         return
+                    futs[pool.submit(fn, t)] = t
+            top_up()
+            try:
+                while futs and not broken:
+                    finished, _ = wait(futs, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        t = futs.pop(fut)
+                        try:
+                            rows = fut.result()
+                        except BrokenProcessPool:
+                            broken = True
+                            continue
+                        except Exception as exc:  # noqa: BLE001 - named, counted, goes on
+                            got(t, error=f"{type(exc).__name__}: {exc}")
+                        else:
+                            got(t, rows)
+                        back.add(id(t))
+                        if stop_after is not None and recorded() >= stop_after:
+                            return
+                    if not broken:
+                        top_up()
             finally:
                 for f in futs:
                     f.cancel()
@@ -257,12 +309,28 @@ def _on_dask(address: str, tasks, got, stop_after=None) -> None:
         raise ConnectionError(f"--scheduler: cannot reach {address} ({exc}): is `dask "
                               f"scheduler` running there?") from None
     with client:
-        futs = {client.submit(run_task, t, pure=False, key=f"hil-sweep-{t.name}"): t
-                for t in tasks}
+        queue = iter(tasks)
+        futs: dict = {}
+        flowing = dask_completed()
+
+        def window() -> int:
+            # the cluster's threads now (workers come and go): so many tasks each
+            return WINDOW_PER_WORKER * max(1, sum(client.nthreads().values()))
+
+        def top_up(limit: int):
+            while len(futs) < limit:
+                t = next(queue, None)
+                if t is None:
+                    return
+                f = client.submit(run_task, t, pure=False, key=f"hil-sweep-{t.name}")
+                futs[f] = t
+                flowing.add(f)
+        limit = window()
+        top_up(limit)
         n = 0
         try:
-            for fut in dask_completed(list(futs)):
-                t = futs[fut]
+            for fut in flowing:
+                t = futs.pop(fut)
                 try:
                     got(t, fut.result())
                     n += 1
@@ -270,6 +338,9 @@ def _on_dask(address: str, tasks, got, stop_after=None) -> None:
                     got(t, error=f"{type(exc).__name__}: {exc}")
                 if stop_after is not None and n >= stop_after:
                     break
+                if n % 32 == 0:
+                    limit = window()
+                top_up(limit)
         finally:
             client.cancel(list(futs))
 

@@ -47,6 +47,9 @@ expected and the actual value; SWP-2 the grid is the product of the values, the 
 hypercube has one sample in each of its strata per parameter, the list is its points;
 SWP-3 a point's key changes with any of its values, the code's version or the
 configuration, and with nothing else.
+
+Requirements (tests/hil/test_sweep_scale.py): SWP-11 a configuration is built and
+checked once per distinct set of its overrides (a grid's points share them).
 """
 
 from __future__ import annotations
@@ -166,6 +169,12 @@ class SweepSpec:
                               f"{self.scenario!r}")
         version = version or code_version()
         base = json.dumps(known[self.scenario], sort_keys=True, default=str)
+        # The configuration in the key is the base one with the point's values (which
+        # are in the key): the same thing as the derived one, dumped once instead of
+        # per point. A configuration is built (and checked) once per distinct set of
+        # its overrides: a grid's points share them.
+        cfg_text = dumps(cfg)
+        configs: dict[tuple, FlightConfig] = {}
         out = []
         seen: dict[tuple, int] = {}
         for i, swept in enumerate(self.designed()):
@@ -191,11 +200,15 @@ class SweepSpec:
                     dotted[rest] = v
             scen = derive_scenario(self.scenario, nested, name=f"{self.name}-{i}",
                                    source=where, known=known)
-            try:
-                pcfg = with_overrides(cfg, **dotted) if dotted else cfg
-            except ConfigError as exc:
-                raise ConfigError(f"{where}: {exc}") from None
-            key = point_key(base, values, self, dumps(pcfg), version)
+            over = tuple(sorted((k, type(v).__name__, v) for k, v in dotted.items()))
+            pcfg = configs.get(over)
+            if pcfg is None:
+                try:
+                    pcfg = with_overrides(cfg, **dotted) if dotted else cfg
+                except ConfigError as exc:
+                    raise ConfigError(f"{where}: {exc}") from None
+                configs[over] = pcfg
+            key = point_key(base, values, self, cfg_text, version)
             out.append(Point(i, dict(swept), key, scen, pcfg))
         return out
 
