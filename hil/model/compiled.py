@@ -49,6 +49,7 @@ from __future__ import annotations
 import array
 import importlib.util
 import math
+import threading
 
 import numpy as np
 
@@ -305,6 +306,7 @@ def first_pose(mem):
 
 
 _KERNEL = None
+_KERNEL_LOCK = threading.Lock()
 
 
 def kernel():
@@ -314,16 +316,18 @@ def kernel():
     cache when that folder is read-only). Each function is compiled as the module's
     global of its name, so that the others call the compiled one."""
     global _KERNEL
-    if _KERNEL is None:
-        if not AVAILABLE:
-            raise RuntimeError("hil.model.compiled needs numba: pip install 'flightsw[sim]'")
-        import numba
-        jit = numba.njit(cache=True, nogil=True)
-        g = globals()
-        for name in ("_remainder", "_fan_force", "_step", "_pose", "_world_tick", "_views",
-                     "after_tick", "first_pose"):
-            g[name] = jit(g[name])
-        _KERNEL = g["after_tick"]
+    with _KERNEL_LOCK:                 # (a Dask worker may run tasks in threads)
+        if _KERNEL is None:
+            if not AVAILABLE:
+                raise RuntimeError("hil.model.compiled needs numba: pip install "
+                                   "'flightsw[sim]'")
+            import numba
+            jit = numba.njit(cache=True, nogil=True)
+            g = globals()
+            for name in ("_remainder", "_fan_force", "_step", "_pose", "_world_tick",
+                         "_views", "after_tick", "first_pose"):
+                g[name] = jit(g[name])
+            _KERNEL = g["after_tick"]
     return _KERNEL
 
 
