@@ -228,7 +228,9 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     if engine == "compiled" and not compiled.AVAILABLE:
         raise ValueError("run_scenario: engine: 'compiled' needs numba (pip install "
                          "'flightsw[sim]'), which is not installed")
-    use_compiled = engine == "compiled" or (engine == "auto" and compiled.AVAILABLE)
+    # "auto": compiled if numba imports here (an installed numba that does not import
+    # is warned about once, and the Python models fly)
+    use_compiled = engine == "compiled" or (engine == "auto" and compiled.usable())
     cfg = ideal_valves_config(cfg)
     dt = cfg.period_s
     duration = duration_s if duration_s is not None else scenario.duration(cfg)

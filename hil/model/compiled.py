@@ -305,8 +305,33 @@ def first_pose(mem):
     _pose(0, 0.0, work, par, noise)
 
 
+_PYTHON = {name: globals()[name] for name in (
+    "_remainder", "_fan_force", "_step", "_pose", "_world_tick", "_views", "after_tick",
+    "first_pose")}
 _KERNEL = None
 _KERNEL_LOCK = threading.Lock()
+_UNUSABLE: str | None = None           # why numba, though installed, cannot be used
+
+
+def usable() -> bool:
+    """Whether the compiled world can fly here: numba installed *and* importable (an
+    installed numba can fail to import, e.g. beside a NumPy newer than it supports).
+    The first failure is warned about once; "auto" then flies the Python models."""
+    global _UNUSABLE
+    if not AVAILABLE:
+        return False
+    if _UNUSABLE is None:
+        try:
+            kernel()
+        except Exception as exc:       # noqa: BLE001 - any import failure: Python models
+            _UNUSABLE = f"{type(exc).__name__}: {exc}"
+            import warnings
+            warnings.warn(f"hil.model.compiled: numba is installed but cannot be used "
+                          f"({_UNUSABLE}); the Python models fly instead", RuntimeWarning,
+                          stacklevel=2)
+            return False
+        _UNUSABLE = ""
+    return not _UNUSABLE
 
 
 def kernel():
@@ -324,9 +349,8 @@ def kernel():
             import numba
             jit = numba.njit(cache=True, nogil=True)
             g = globals()
-            for name in ("_remainder", "_fan_force", "_step", "_pose", "_world_tick",
-                         "_views", "after_tick", "first_pose"):
-                g[name] = jit(g[name])
+            for name, fn in _PYTHON.items():     # (from the Python functions: again
+                g[name] = jit(fn)                # after a reset, never jit of a jit)
             _KERNEL = g["after_tick"]
     return _KERNEL
 
@@ -500,14 +524,19 @@ class CompiledValves:
     def __init__(self, world: CompiledWorld):
         self._work = world.work
         self._n = world.n
+        self._closed = False
         self.counters = array.array("d", bytes(24))
 
     def write(self, command) -> None:
+        if self._closed:               # a command after close() flies, as PlantValves'
+            self._closed = False
+            self._work[W_CLOSED] = 0.0
         c = self.counters
         c[0] = c[0] + 1.0
 
     def close(self) -> None:
         w = self._work
+        self._closed = True
         w[W_CLOSED] = 1.0
         w[W_THRUST:W_THRUST + self._n] = 0.0
         w[W_FLOATING] = 0.0

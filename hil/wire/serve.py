@@ -399,7 +399,16 @@ class Shim:
             if k + 1 < n_ticks:
                 t_next = (k + 1) * dt
                 before = board.frames
-                sent_next = relay.send(t_next, s[0], s[1], s[2])
+                try:
+                    sent_next = relay.send(t_next, s[0], s[1], s[2])
+                except BaseException:
+                    # this tick was flown (its command applied, the plant stepped):
+                    # on record before the failure goes on up
+                    self._record(rec, values, k, t, sent, tracked)
+                    if log is not None:
+                        log.append(rec)
+                    self.ticks = k + 1
+                    raise
                 tracked_next = sent_next and not relay.in_dropout(t_next)
             self._record(rec, values, k, t, sent, tracked)
             if log is not None:

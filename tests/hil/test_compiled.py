@@ -178,3 +178,62 @@ def test_refusals(cfg, monkeypatch):
                      engine="compiled")
     r = run_scenario(cfg, builtin_scenarios()["nominal"], "pd", duration_s=0.1)
     assert len(r.t) == 50                              # auto: the Python models
+
+
+def test_a_command_after_close_flies_as_with_the_python_ports(cfg):
+    """COMP-3: close() (valves shut, landed) then a command: both ports fly it again."""
+    from flightsw.tick import RecordLayout
+    from hil.lockstep.runner import PlantValves, make_plant
+    from hil.model.valves import IdealValves
+
+    sc = builtin_scenarios()["nominal"]
+    fmax = [nz.max_thrust_n for nz in cfg.thrusters.nozzle]
+    n, N, dt = len(fmax), 40, 0.002
+    layout = RecordLayout(n)
+    v0 = layout.index["valve_0"]
+    m = IdealValves(fmax)
+    plant = make_plant(cfg, sc, m)
+    port = PlantValves(m, plant, n)
+    m2 = IdealValves(fmax)
+    world = compiled.CompiledWorld(make_plant(cfg, sc, m2), m2._fmax, N, ([0.0] * N,) * 3, 0,
+                                   {}, layout.size, dt)
+    cport = compiled.CompiledValves(world)
+    values = np.zeros(layout.size)
+    world.bind(values, v0, memoryview(values)[v0:v0 + n + 1])
+    cmd = memoryview(values)[v0:v0 + n + 1]
+    for k in range(N):
+        values[v0:v0 + n] = 60.0
+        values[v0 + n] = 1.0
+        port.t = k * dt
+        port.write(cmd)
+        cport.write(cmd)
+        if k in (20, 30):
+            port.close()
+            cport.close()
+        plant.step(k * dt, dt)
+        world.after_tick(k, k * dt)
+        assert np.array_equal(world.work[:6], plant.state_np), k
+    assert plant.state_np[3] != 0.0                 # flying again after the closes
+
+
+def test_auto_flies_the_python_models_when_numba_does_not_import(cfg, monkeypatch):
+    """COMP-5: numba installed but failing to import: one warning, the Python models."""
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_numba(name, *a, **kw):
+        if name == "numba" or name.startswith("numba."):
+            raise ImportError("numba built for another NumPy")
+        return real_import(name, *a, **kw)
+
+    monkeypatch.setattr(compiled, "_KERNEL", None)
+    monkeypatch.setattr(compiled, "_UNUSABLE", None)
+    monkeypatch.setattr(builtins, "__import__", no_numba)
+    with pytest.warns(RuntimeWarning, match="numba is installed but cannot be used "
+                                            r"\(ImportError: numba built for another NumPy\)"):
+        r = run_scenario(cfg, builtin_scenarios()["nominal"], "pd", duration_s=0.1)
+    assert len(r.t) == 50 and not compiled.usable()
+    monkeypatch.setattr(builtins, "__import__", real_import)
+    monkeypatch.setattr(compiled, "_UNUSABLE", None)
+    assert compiled.usable()                        # (numba back: compiled again)

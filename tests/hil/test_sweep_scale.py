@@ -158,3 +158,27 @@ def test_a_grids_configurations_are_built_once_each(monkeypatch):
     assert {hz: len(ids) for hz, ids in by_hz.items()} == {10.0: 1, 20.0: 1, 40.0: 1}
     assert [p.cfg.actuator.pwm_hz for p in pts[:4]] == [10.0] * 4
     assert len({p.key for p in pts}) == 12
+
+
+def test_rows_do_not_wait_for_the_next_task(tmp_path, monkeypatch):
+    """SWP-10: the first task's rows are on disk while the second is still flying
+    (FLUSH_S 0.2 s here; the second task waits for them, up to 30 s)."""
+    import time
+
+    out = tmp_path / "out"
+    seen = []
+
+    def slow_second(task):
+        if seen:                                   # the second task and later
+            deadline = time.monotonic() + 30.0
+            while not ResultStore(out).parts() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            seen.append(len(ResultStore(out).done()))
+        else:
+            seen.append(0)
+        return _fake_run_task(task)
+
+    monkeypatch.setattr(sweep_run, "run_task", slow_second)
+    monkeypatch.setattr(sweep_run, "FLUSH_S", 0.2)
+    run_sweep(parse_sweep(SMALL), default_config(), out, jobs=1)
+    assert seen[1] == 1                # the first task's row, written by the thread

@@ -42,6 +42,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -183,31 +184,50 @@ def _run(spec, points, store, out, t0, jobs, scheduler, progress, stop_after) ->
         run.wall_s = time.perf_counter() - t0
         return run
     recorded = 0
+    # Rows are written in parts of up to FLUSH_ROWS, none held longer than FLUSH_S: a
+    # part per task would be 100,000 files for a large sweep (and its resume reads
+    # every one); a sweep killed loses at most FLUSH_S of results. A thread writes
+    # what has waited FLUSH_S while no task comes back (a long task, a slow cluster).
     held: list[dict] = []            # rows back, not yet in a part file
-    last = [time.monotonic()]
+    since = [0.0]                    # when the oldest held row came back (monotonic)
+    lock = threading.Lock()
+    stop = threading.Event()
+    failure: list[BaseException] = []
 
-    def flush():
+    def flush():                     # (under the lock)
         if held:
             run.flown += store.write(held)
             held.clear()
-        last[0] = time.monotonic()
+
+    def flusher():
+        while not stop.wait(FLUSH_S / 4):
+            with lock:
+                if held and time.monotonic() - since[0] >= FLUSH_S and not failure:
+                    try:
+                        flush()
+                    except BaseException as exc:  # the run's thread raises it
+                        failure.append(exc)
 
     def got(task, rows=None, error=None):
-        # Rows are written in parts of up to FLUSH_ROWS, at least every FLUSH_S: a
-        # part per task would be 100,000 files for a large sweep (and its resume
-        # reads every one); an interrupted sweep loses at most FLUSH_S of results
         nonlocal recorded
-        if error is not None:
-            run.failed[task.name] = error
-            say(f"task {task.name}: FAILED: {error}")
-            return
-        held.extend(rows)
-        recorded += 1
-        if len(held) >= FLUSH_ROWS or time.monotonic() - last[0] >= FLUSH_S:
-            flush()
-        say(f"[{run.before + run.flown + len(held)}/{total}] point {task.index} "
-            f"{task.controller} seeds {task.seeds[0]}..{task.seeds[-1]}")
+        with lock:
+            if failure:
+                raise failure[0]
+            if error is not None:
+                run.failed[task.name] = error
+                say(f"task {task.name}: FAILED: {error}")
+                return
+            if not held:
+                since[0] = time.monotonic()
+            held.extend(rows)
+            recorded += 1
+            if len(held) >= FLUSH_ROWS or time.monotonic() - since[0] >= FLUSH_S:
+                flush()
+            say(f"[{run.before + run.flown + len(held)}/{total}] point {task.index} "
+                f"{task.controller} seeds {task.seeds[0]}..{task.seeds[-1]}")
 
+    writer = threading.Thread(target=flusher, name="hil-sweep-flush", daemon=True)
+    writer.start()
     try:
         if scheduler:
             run.where = f"dask {scheduler}"
@@ -226,7 +246,12 @@ def _run(spec, points, store, out, t0, jobs, scheduler, progress, stop_after) ->
             else:
                 _on_pool(jobs, tasks, got, lambda: recorded, stop_after, say)
     finally:
-        flush()                      # whatever ends the run: what came back is kept
+        stop.set()
+        writer.join()
+        with lock:
+            flush()                  # whatever ends the run: what came back is kept
+            # (a write that failed in the thread stopped the run at the next task;
+            # its rows were held, and are written here or this raises)
     run.wall_s = time.perf_counter() - t0
     return run
 
