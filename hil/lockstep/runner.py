@@ -76,7 +76,9 @@ class RunResult:
         wall_s: wall-clock time of the loop, s
         info: ``impulse_ns`` (the nozzles' total impulse, N s), ``state`` and
               ``faults`` (the safety monitor's at the end: "running" unless a fault
-              ended the run; fault names), ``t_safe`` (tick time of SAFE, or None)
+              ended the run; fault names), ``t_safe`` (tick time of SAFE, or None),
+              ``engine`` (what flew the world: "compiled" or "python"), with
+              ``time_ticks`` ``tick_s``
     """
 
     scenario: Scenario
@@ -337,7 +339,8 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     impulse = float((record[:, first:first + len(max_thrust)] @ np.asarray(max_thrust))
                     .sum() * dt / 100.0)
     info = {"impulse_ns": impulse, "state": State(monitor.state).name.lower(),
-            "faults": Fault.names(monitor.faults), "t_safe": monitor.t_safe}
+            "faults": Fault.names(monitor.faults), "t_safe": monitor.t_safe,
+            "engine": "compiled" if use_compiled else "python"}
     if time_ticks:
         info["tick_s"] = in_ticks[0]
     return RunResult(scenario=scenario, controller=pipe.controller, dt=dt, t=t_arr,

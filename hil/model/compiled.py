@@ -90,10 +90,12 @@ P_NOZZLES = 48                         # 4 x n, then 4 per kick (tick, dvx, dvy,
 
 def _remainder(x, y):
     """CPython's ``math.remainder`` for finite ``y > 0`` (Modules/mathmodule.c,
-    m_remainder): exact, as IEEE 754's remainder is; NaN for a NaN or infinite x
-    (where Python raises)."""
-    if not math.isfinite(x):
-        return math.nan
+    m_remainder): exact, as IEEE 754's remainder is; a NaN is returned as it is (its
+    sign bit too), an infinity raises ValueError("math domain error") as Python's."""
+    if math.isnan(x):
+        return x
+    if math.isinf(x):
+        raise ValueError("math domain error")
     absx = abs(x)
     absy = abs(y)
     m = np.fmod(absx, absy)

@@ -30,7 +30,9 @@ def _same(a, b) -> None:
         assert x.shape == y.shape, name
         assert np.array_equal(_bits(x), _bits(y)), \
             f"{name} differs first at {np.argwhere(_bits(x) != _bits(y))[:1]}"
-    assert a.info == b.info and a.names == b.names
+    assert (a.info["engine"], b.info["engine"]) == ("python", "compiled")
+    assert {k: v for k, v in a.info.items() if k != "engine"} == \
+        {k: v for k, v in b.info.items() if k != "engine"} and a.names == b.names
     assert repr(a.metrics) == repr(b.metrics)          # (NaN windows of a short run)
 
 
@@ -74,11 +76,13 @@ def test_substeps_noise_latency_offsets_and_kicks_to_the_bit(cfg):
     py, co = _both(cfg, builtin_scenarios()["fan"], "pd", duration_s=18.0, substeps=3,
                    pose_noise=PoseNoise(position_m=(2e-4, 1e-4), attitude_rad=2e-3, seed=5),
                    latency_s=0.01, pose_offsets=((0.5, 0.01, -0.02, 0.03), (9.0, 0, 0, 7.0)),
-                   impulses=((0.7, 0.1, 0.0, 0.0), (0.7, 0.0, -0.05, 0.2), (16.0, 0, 0, 1.0),
-                             (99.0, 1.0, 1.0, 1.0)))
+                   impulses=((-1.0, 5.0, 5.0, 5.0), (0.7, 0.1, 0.0, 0.0), (0.7, 0.0, -0.05, 0.2),
+                             (16.0, 0, 0, 1.0), (99.0, 1.0, 1.0, 1.0)))
     _same(py, co)
     k = int(round(16.0 / py.dt))
     assert py.true[k + 1, 5] - py.true[k, 5] == pytest.approx(1.0, abs=0.01)
+    j = int(round(0.7 / py.dt))                    # (the kick before the run: none)
+    assert co.true[j + 1, 4] - co.true[j, 4] == pytest.approx(-0.05, abs=2e-3)
 
 
 def _fly_to_the_edge(cfg, engine, **over):
@@ -120,7 +124,7 @@ def test_a_nan_pose_storm_to_the_bit(cfg, monkeypatch):
         nx, ny, nth = real(noise, n)
         nx, nth = list(nx), list(nth)
         nx[1000:] = [math.nan] * (n - 1000)
-        nth[1500:] = [math.nan] * (n - 1500)
+        nth[1500:] = [math.nan, -math.nan] * ((n - 1500) // 2)   # both signs of NaN
         return nx, ny, nth
 
     monkeypatch.setattr(runner, "_noise", storm)
@@ -145,7 +149,15 @@ def test_the_wrap_is_cpythons_remainder():
         want = math.remainder(x, two_pi)
         got = rem(x, two_pi)
         assert got == want and math.copysign(1.0, got) == math.copysign(1.0, want), x
-    assert math.isnan(rem(math.nan, two_pi)) and math.isnan(rem(math.inf, two_pi))
+    for nan in (math.nan, -math.nan):              # returned as it is, sign bit too
+        got = rem(nan, two_pi)
+        assert np.float64(got).view(np.uint64) == np.float64(nan).view(np.uint64) \
+            == np.float64(math.remainder(nan, two_pi)).view(np.uint64)
+    for inf in (math.inf, -math.inf):              # Python's error, not a number
+        with pytest.raises(ValueError, match="math domain error"):
+            math.remainder(inf, two_pi)
+        with pytest.raises(ValueError, match="math domain error"):
+            rem(inf, two_pi)
 
 
 def test_refusals(cfg, monkeypatch):
@@ -237,3 +249,35 @@ def test_auto_flies_the_python_models_when_numba_does_not_import(cfg, monkeypatc
     monkeypatch.setattr(builtins, "__import__", real_import)
     monkeypatch.setattr(compiled, "_UNUSABLE", None)
     assert compiled.usable()                        # (numba back: compiled again)
+
+
+@pytest.mark.parametrize("change", [
+    {"medium_from_deg": 150.0, "low_from_deg": 150.0, "bearing_sd_deg": 0.0},  # C = D
+    {"medium_from_deg": 250.0, "low_from_deg": 100.0},                        # C > D
+    {"spinup_s": 0.0, "spindown_s": 0.0},                                     # no motor
+    {"gust_sd": 2.0, "gust_tau_s": 0.05},                                     # the floor
+    {"falloff": 0.0, "low_n": 0.0},
+], ids=["c-equals-d", "c-after-d", "no-motor", "gust-floor", "no-falloff-no-low"])
+def test_the_fans_corners_to_the_bit(cfg, change):
+    """COMP-1: the fan's corners (on from the start, 60 s: LOW, MEDIUM and LOW again)."""
+    import dataclasses
+
+    fan = dataclasses.replace(builtin_scenarios()["fan"].fan, on_s=0.0, on_sd_s=0.0,
+                              seed=3, **change)
+    scen = dataclasses.replace(builtin_scenarios()["fan"], fan=fan)
+    py, co = _both(cfg, scen, "pd", duration_s=60.0)
+    _same(py, co)
+
+
+def test_auto_is_the_compiled_world_and_time_ticks_splits_the_loop(cfg):
+    """COMP-5: with numba "auto" flies the compiled world; ``time_ticks`` puts the
+    seconds inside the flight's ticks in info (a part of the loop's, never more)."""
+    r = run_scenario(cfg, builtin_scenarios()["nominal"], "pd", duration_s=1.0,
+                     time_ticks=True)
+    assert r.info["engine"] == "compiled"
+    assert 0.0 < r.info["tick_s"] < r.wall_s
+    p = run_scenario(cfg, builtin_scenarios()["nominal"], "pd", duration_s=1.0,
+                     engine="python", time_ticks=True)
+    assert p.info["engine"] == "python" and 0.0 < p.info["tick_s"] < p.wall_s
+    assert "tick_s" not in run_scenario(cfg, builtin_scenarios()["nominal"], "pd",
+                                        duration_s=0.1).info

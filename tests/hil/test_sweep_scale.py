@@ -19,13 +19,16 @@ from hil.study.sweep import ResultStore, parse_sweep, run_sweep
 
 def mark_and_return(task):
     """A task: (name, folder, kill_once). Counts its runs in the folder; the task with
-    kill_once set exits its worker the first time (a lost worker: the pool breaks)."""
+    kill_once set exits its worker the first time (a lost worker: the pool breaks);
+    a task named "bad..." raises."""
     name, folder, kill_once = task
     runs = Path(folder) / f"{name}.runs"
     with open(runs, "a") as f:
         f.write("x")
     if kill_once and runs.stat().st_size == 1:
         os._exit(1)
+    if name.startswith("bad"):
+        raise ValueError(f"{name} fails")
     return [{"trial_key": name}]
 
 
@@ -67,6 +70,7 @@ def test_a_task_back_before_the_pool_broke_is_not_flown_again(tmp_path):
     one takes what had not come back. Every task that had come back ran once; every
     task is back once, with its rows."""
     tasks = [(f"t{i:02d}", str(tmp_path), i == 11) for i in range(24)]
+    tasks[1] = ("bad01", str(tmp_path), False)       # back (failed) long before the break
     events = []                       # ("back", name) and ("lost", line), in order
     sweep_run._on_pool(2, tasks,
                        lambda t, rows=None, error=None: events.append(("back", t[0], rows, error)),
@@ -75,9 +79,12 @@ def test_a_task_back_before_the_pool_broke_is_not_flown_again(tmp_path):
     lost = [i for i, e in enumerate(events) if e[0] == "lost"]
     assert len(lost) == 1 and "a local worker was lost" in events[lost[0]][1]
     back = [e for e in events if e[0] == "back"]
-    assert sorted(e[1] for e in back) == [t[0] for t in tasks]           # once each
-    assert all(e[3] is None and e[2] == [{"trial_key": e[1]}] for e in back)
+    assert sorted(e[1] for e in back) == sorted(t[0] for t in tasks)     # once each
+    assert [e[1] for e in back if e[3] is not None] == ["bad01"]
+    assert "ValueError: bad01 fails" in next(e[3] for e in back if e[1] == "bad01")
+    assert all(e[3] is None and e[2] == [{"trial_key": e[1]}] for e in back if e[1] != "bad01")
     runs = {t[0]: (tmp_path / f"{t[0]}.runs").stat().st_size for t in tasks}
+    assert runs["bad01"] == 1
     before = [e[1] for e in events[:lost[0]]]
     assert before and all(runs[n] == 1 for n in before), (before, runs)
     assert runs["t11"] == 2 and max(runs.values()) <= 2
@@ -182,3 +189,35 @@ def test_rows_do_not_wait_for_the_next_task(tmp_path, monkeypatch):
     monkeypatch.setattr(sweep_run, "FLUSH_S", 0.2)
     run_sweep(parse_sweep(SMALL), default_config(), out, jobs=1)
     assert seen[1] == 1                # the first task's row, written by the thread
+
+
+def test_a_batch_with_a_row_twice_counts_it_once(tmp_path, monkeypatch):
+    """SWP-10: the rows written are the store's count, a trial key once."""
+    def twice(task):
+        rows = _fake_run_task(task)
+        return rows + rows
+
+    monkeypatch.setattr(sweep_run, "run_task", twice)
+    run = run_sweep(parse_sweep(SMALL), default_config(), tmp_path / "out", jobs=1)
+    assert run.flown == 10 and len(ResultStore(tmp_path / "out").table()) == 10
+
+
+def test_on_record_before_counts_trials_not_tasks(tmp_path, monkeypatch):
+    """SWP-10: trials 3 in groups of 2 (a point's tasks: seeds 0-1, then 2); after an
+    interruption in the third task, the run again finds the first two tasks' 3 trials
+    on record, not 2 (the tasks) and flies the 27 others."""
+    spec = SMALL.replace("trials = 1\ngroup = 1", "trials = 3\ngroup = 2")
+    calls = []
+
+    def interrupted(task):
+        calls.append(task)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return _fake_run_task(task)
+
+    monkeypatch.setattr(sweep_run, "run_task", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(parse_sweep(spec), default_config(), tmp_path / "out", jobs=1)
+    monkeypatch.setattr(sweep_run, "run_task", _fake_run_task)
+    again = run_sweep(parse_sweep(spec), default_config(), tmp_path / "out", jobs=1)
+    assert (again.trials, again.before, again.flown) == (30, 3, 27)

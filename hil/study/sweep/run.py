@@ -320,6 +320,8 @@ def _on_pool(jobs, tasks, got, recorded, stop_after, say, fn=None) -> None:
 
 
 CONNECT_TIMEOUT_S = 20.0
+WINDOW_REFRESH_S = 1.0  # the cluster's threads asked again at most this often (as
+                        # tasks come back, failed or not): workers that join are used
 
 
 def _on_dask(address: str, tasks, got, stop_after=None) -> None:
@@ -351,6 +353,7 @@ def _on_dask(address: str, tasks, got, stop_after=None) -> None:
                 futs[f] = t
                 flowing.add(f)
         limit = window()
+        asked = time.monotonic()
         top_up(limit)
         n = 0
         try:
@@ -363,8 +366,8 @@ def _on_dask(address: str, tasks, got, stop_after=None) -> None:
                     got(t, error=f"{type(exc).__name__}: {exc}")
                 if stop_after is not None and n >= stop_after:
                     break
-                if n % 32 == 0:
-                    limit = window()
+                if time.monotonic() - asked >= WINDOW_REFRESH_S:
+                    limit, asked = window(), time.monotonic()
                 top_up(limit)
         finally:
             client.cancel(list(futs))
