@@ -35,6 +35,7 @@ import numpy as np
 from flightsw.config import FlightConfig
 
 from ground.campaign.stats import KE_FIELDS, SERIES, Campaign, ControllerStats, Trial, write_outputs
+from hil.model import compiled
 from hil.lockstep.runner import run_scenario
 from hil.model.scenario import PoseNoise, Scenario
 
@@ -136,6 +137,7 @@ def run_campaign(cfg: FlightConfig, scenario: Scenario, controllers=("pd", "sac"
         for key in keys:
             got(key, run_trial(cfg, scenario, key[0], key[1], spec))
     else:
+        compiled.usable()     # numba loaded once here: forked workers inherit it
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             futs = {pool.submit(run_trial, cfg, scenario, c, s, spec): (c, s) for c, s in keys}
             for f in as_completed(futs):

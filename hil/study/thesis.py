@@ -27,6 +27,7 @@ from typing import Callable
 
 from flightsw.config import FlightConfig
 
+from hil.model import compiled
 from hil.study import figures
 from hil.study.results import summary, write_csv, write_json, write_mat
 from hil.lockstep.runner import run_scenario
@@ -142,6 +143,7 @@ def run_thesis(cfg: FlightConfig, out_dir: Path | None = None, *, jobs: int | No
             for i, key in enumerate(RUNS):
                 done(key, run_one(cfg, *key, out_dir, csv_every, i, mat_dir, mat_force))
         else:
+            compiled.usable()     # numba loaded once here: forked workers inherit it
             with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker,
                                      initargs=(counts,)) as pool:
                 futures = {pool.submit(run_one, cfg, *key, out_dir, csv_every, i, mat_dir,

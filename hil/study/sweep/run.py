@@ -51,6 +51,7 @@ from typing import Callable
 
 from flightsw.config import FlightConfig
 
+from hil.model import compiled
 from hil.model.scenario import Scenario
 from hil.study.campaign import CampaignSpec, run_trial
 from hil.study.sweep.spec import Point, SweepSpec, code_version, trial_key
@@ -276,6 +277,7 @@ def _on_pool(jobs, tasks, got, recorded, stop_after, say, fn=None) -> None:
     for attempt in range(POOL_REBUILDS + 1):
         broken = False
         back = set()
+        compiled.usable()     # numba loaded once here: forked workers inherit it
         with ProcessPoolExecutor(jobs) as pool:
             queue = iter(left)
             futs: dict = {}
