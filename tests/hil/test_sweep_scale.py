@@ -103,6 +103,18 @@ def _fake_run_task(task):
              "seed": s, "steady_max_mm": 1.0} for s in task.seeds]
 
 
+def _ctrl_c_in_task(n: int):
+    """run_task's stand-in: Ctrl-C in the n-th task (1-based), _fake_run_task before."""
+    calls = []
+
+    def interrupted(task):
+        calls.append(task)
+        if len(calls) == n:
+            raise KeyboardInterrupt
+        return _fake_run_task(task)
+    return interrupted
+
+
 def test_rows_go_into_bounded_parts(tmp_path, monkeypatch):
     """SWP-10: ten trials (five points, two controllers), parts of at most 4 rows."""
     monkeypatch.setattr(sweep_run, "run_task", _fake_run_task)
@@ -121,15 +133,7 @@ def test_rows_go_into_bounded_parts(tmp_path, monkeypatch):
 def test_an_interrupted_run_has_written_what_came_back(tmp_path, monkeypatch):
     """SWP-10: Ctrl-C in the fourth task: the three before it are on record, though no
     part was due yet; the run again flies only the seven others."""
-    calls = []
-
-    def interrupted(task):
-        calls.append(task)
-        if len(calls) == 4:
-            raise KeyboardInterrupt
-        return _fake_run_task(task)
-
-    monkeypatch.setattr(sweep_run, "run_task", interrupted)
+    monkeypatch.setattr(sweep_run, "run_task", _ctrl_c_in_task(4))
     monkeypatch.setattr(sweep_run, "FLUSH_S", 1e9)
     with pytest.raises(KeyboardInterrupt):
         run_sweep(parse_sweep(SMALL), default_config(), tmp_path / "out", jobs=1)
@@ -207,15 +211,7 @@ def test_on_record_before_counts_trials_not_tasks(tmp_path, monkeypatch):
     interruption in the third task, the run again finds the first two tasks' 3 trials
     on record, not 2 (the tasks) and flies the 27 others."""
     spec = SMALL.replace("trials = 1\ngroup = 1", "trials = 3\ngroup = 2")
-    calls = []
-
-    def interrupted(task):
-        calls.append(task)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return _fake_run_task(task)
-
-    monkeypatch.setattr(sweep_run, "run_task", interrupted)
+    monkeypatch.setattr(sweep_run, "run_task", _ctrl_c_in_task(3))
     with pytest.raises(KeyboardInterrupt):
         run_sweep(parse_sweep(spec), default_config(), tmp_path / "out", jobs=1)
     monkeypatch.setattr(sweep_run, "run_task", _fake_run_task)
