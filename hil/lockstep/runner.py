@@ -19,6 +19,10 @@ valves stage runs as ``hil bench-run`` runs it for ideal valves
 (hil.bench.wire.bench_config): PWM at the loop rate, no minimum on-time
 (:func:`ideal_valves_config`); it then passes allocation's duties on tick by tick.
 
+With numba (the ``sim`` extra) steps 1 and 3 and the recording run compiled
+(hil.model.compiled: its pose source and actuator port stand in for LockstepPoses
+and PlantValves, one call per tick does the rest), the same numbers to the bit.
+
 This is PX4's lockstep: the simulator steps only after the flight code has answered.
 Time series go into arrays allocated before the run; the cyclic GC is off during it.
 
@@ -214,8 +218,9 @@ def run_scenario(cfg: FlightConfig, scenario: Scenario, controller: str | None =
     ``engine``: what flies the world around the flight tick. "python": the Python
     models (hil.model.plant, valves, fan), the reference; "compiled": the same
     arithmetic compiled (hil.model.compiled, numba from the ``sim`` extra), the same
-    numbers to the bit, about 1 us per tick instead of about 10; "auto" (the default):
-    compiled when numba is installed. The flight tick is the same either way.
+    numbers to the bit, 2.5 to 3.5 us per tick around the flight's instead of 10 to 14
+    (``hil sweep bench --trial-times``); "auto" (the default): compiled when numba is
+    installed and imports. The flight tick is the same either way.
 
     ``time_ticks``: also time each flight tick (perf_counter around ``Pipeline.tick``),
     into ``info["tick_s"]``, the loop's seconds inside the flight's ticks: the rest of

@@ -18,26 +18,29 @@ operation, so a run gives the same numbers to the bit (tests/hil/test_compiled.p
   with CPython's ``math.remainder`` (:func:`_remainder`, its algorithm; numba has no
   ``math.remainder``); and the runner's velocity kicks.
 
-Why: a 180 s trial is 90,000 ticks. The flight tick (Python, unmodified, about 11 us)
-is what a trial must cost; the Python plant, valve model, pose and row copies around
-it cost as much again. Here they cost one call (about 1 us: numba's dispatch of the
-arrays, measured by ``hil sweep bench --trial-times``).
+Why: a 180 s trial is 90,000 ticks. The flight tick (Python, unmodified, 11 to 30 us
+with the machine) is what a trial must cost; the Python plant, valve model, pose and row copies around
+it cost as much again. Here they cost one call, mostly numba's dispatch of its two
+arrays: 2.5 to 3.5 us a tick around the flight's, against 10 to 14 for the Python
+models (``hil sweep bench --trial-times``, this 2-vCPU VM).
 
 numba is in the ``sim`` extra: without it :data:`AVAILABLE` is False and the runner
 flies the Python models (hil.lockstep.runner, ``engine``). The function is compiled
-on first use in each process (``cache=True``: numba keeps the machine code beside this
-file, or in its user cache when that is read-only), a second or two once.
+on first use (about 6 s, once: ``cache=True`` keeps the machine code beside this file,
+or in numba's user cache when that is read-only); a process after that loads it in
+under a second (the process pools load it before they fork their workers).
 
 Requirements (tests/hil/test_compiled.py): COMP-1 every built-in scenario, both
 controllers, gives the Python models' run to the bit (record, true state, force),
 the fan's whole schedule included; COMP-2 so do sub-steps, pose noise, latency, pose
 offsets and velocity kicks; COMP-3 so does a run a fault ends (the valves shut, the
 platform landed or floating as safety.air_bearing_in_safe says, the fan's gusts drawn
-only while it floats); COMP-4 the attitude wrap is CPython's math.remainder, ties and
-signed zeros included; COMP-5 a command that is not the record's valve group, an
+only while it floats; a command after close() flies again); COMP-4 the attitude wrap
+is CPython's math.remainder, ties, signed zeros, NaNs of either sign and infinities
+(ValueError) included; COMP-5 a command that is not the record's valve group, an
 unknown engine, and 'compiled' without numba are refused with a clear error.
 
-Arrays (float64): ``work`` the world's state (the ``W_*`` offsets), ``par`` its
+Arrays (float64, parts of one arena, :attr:`CompiledWorld.mem`): ``work`` the world's state (the ``W_*`` offsets), ``par`` its
 constants (``P_*``, then per nozzle bx, by, bt, F_max/100, then the kicks), ``noise``
 (N, 3 + substeps) per tick the pose noise (x m, y m, theta rad) and the fan's gust
 normals, ``record`` (N, W), ``tf`` (N, 9) the true state (x, y, theta, vx, vy, omega)
