@@ -56,6 +56,8 @@ import threading
 
 import numpy as np
 
+from flightsw.tick import ActuatorBase, PoseSourceBase
+
 __all__ = ["AVAILABLE", "CompiledWorld", "CompiledPoses", "CompiledValves", "kernel"]
 
 # numba is the sim extra's; it is imported (0.5 s) and the kernel compiled or loaded
@@ -493,13 +495,12 @@ class CompiledWorld:
         return int(self.work[W_DRAWS])
 
 
-class CompiledPoses:
+class CompiledPoses(PoseSourceBase):
     """The pose source of a compiled run: every tick delivers the pose the world
     staged for it (:attr:`CompiledWorld.pose`), as hil.lockstep.runner's ``put``
     then LockstepPoses' ``poll`` deliver it (fresh, seq k + 1, t_k, x, y, theta
-    wrapped, quality 1)."""
-
-    filtering = None
+    wrapped, quality 1). The rest of the port is the base's (nothing to count, to
+    forget or to release)."""
 
     def __init__(self, world: CompiledWorld):
         self._slot = memoryview(world.pose)
@@ -507,20 +508,8 @@ class CompiledPoses:
     def poll(self, out) -> None:
         out[0:7] = self._slot
 
-    def attach(self, counters) -> None:
-        """Counts nothing."""
 
-    def reset(self) -> None:
-        """Nothing to forget."""
-
-    def close(self) -> None:
-        """Nothing to release."""
-
-    def kernel_drops(self):
-        return None
-
-
-class CompiledValves:
+class CompiledValves(ActuatorBase):
     """The actuator port of a compiled run: the world reads the command from the
     record after each tick (:meth:`CompiledWorld.bind` checked it is that memory), so
     ``write`` only counts; ``close()`` closes every valve and lands the platform.

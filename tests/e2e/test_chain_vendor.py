@@ -50,7 +50,11 @@ def chain(tmp_path, kind: str, duration: str = DURATION, hil_args=()):
         "pose.bind": "127.0.0.1", "pose.port": pose, "pose.key_file": str(key),
         "pose.require_signed": True, "actuator.kind": "udp", "actuator.udp.port": board,
         "actuator.udp.rate_hz": 500.0, "actuator.pwm_hz": 500.0,
-        "actuator.min_on_time_s": 0.0, "telemetry.port": tel})
+        "actuator.min_on_time_s": 0.0, "telemetry.port": tel,
+        # four processes on CI's two cores: a tick descheduled for 20 ms (the default
+        # watchdog) ended a run in SAFE with the watchdog fault once; the chain, not
+        # the watchdog, is under test here (tests/flightsw/host: the watchdog's own)
+        "loop.watchdog_s": 0.1})
     flight_cfg = tmp_path / "platform.toml"
     flight_cfg.write_text(dumps(cfg))
     procs = []

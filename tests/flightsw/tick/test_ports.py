@@ -35,12 +35,12 @@ BASES = {PoseSource: PoseSourceBase, Actuator: ActuatorBase, TelemetrySink: Tele
 # search below and must be added here).
 KNOWN = {
     PoseSource: {"flightsw.io.posein.UdpPoseSource", "flightsw.tick.ports.LockstepPoses",
-                 "flightsw.host.bench._StuckPoses"},
+                 "flightsw.host.bench._StuckPoses", "hil.model.compiled.CompiledPoses"},
     Actuator: {"flightsw.io.actuators.framed.FramedValves",
                "flightsw.io.actuators.serial_board.SerialValves",
                "flightsw.io.actuators.udp.UdpValves", "flightsw.io.actuators.gpio.GpioValves",
                "flightsw.tick.ports.NullActuator", "flightsw.host.bench._TimedValves",
-               "hil.lockstep.runner.PlantValves"},
+               "hil.lockstep.runner.PlantValves", "hil.model.compiled.CompiledValves"},
     TelemetrySink: {"flightsw.io.telemetry.Telemetry", "flightsw.io.telemetry.LiveStream",
                     "flightsw.tick.ports.NullTelemetry"},
     Clock: {"flightsw.io.clock.MonotonicClock", "flightsw.io.clock.VirtualClock",
