@@ -4,7 +4,8 @@ hil.bench: it flies the wire bench too).
 The same sweep (``tasks`` points of the nominal scenario, one trial each per task, the
 proportional gain varied a hair so that every point is its own) flown three ways, each
 into a fresh folder: one local process, two local processes, and a Dask cluster of two
-single-threaded workers on loopback (hil.study.sweep.cluster). Printed per way: the
+single-threaded workers on loopback (hil.study.sweep.cluster), each of which has
+loaded numba before the timing, as the local pool's parent has. Printed per way: the
 trials, the wall time, trials per second, and the scaling efficiency (trials per
 second over the one process's, per worker), with the in-process trial's own time
 (its loop, over the run's simulated time: times real time). With ``trial``, one
@@ -36,6 +37,18 @@ def bench_spec(tasks: int, duration_s: float) -> str:
             f'key = "config.control.pd.kp"\nvalues = [{kps}]\n')
 
 
+def _warm(address: str) -> None:
+    """Each worker of the cluster loads numba and the compiled world once before the
+    timing, as the local pool's parent does before it forks (a long sweep pays that
+    second once per worker; a 12-task bench would show it as lost efficiency)."""
+    from distributed import Client
+
+    from hil.model import compiled
+
+    with Client(address, timeout="20s") as client:
+        client.run(compiled.usable)
+
+
 def run_bench(cfg: FlightConfig, tasks: int = 12, duration_s: float = 60.0,
               dask: bool = True, say=lambda line: None) -> dict:
     spec = parse_sweep(bench_spec(tasks, duration_s), "bench")
@@ -47,6 +60,7 @@ def run_bench(cfg: FlightConfig, tasks: int = 12, duration_s: float = 60.0,
             from hil.study.sweep.cluster import LoopbackCluster
 
             cluster = LoopbackCluster(2, log=Path(tmp) / "cluster.log").__enter__()
+            _warm(cluster.address)
             ways.append(("Dask, 2 workers (loopback)", {"scheduler": cluster.address}, 2))
         try:
             for i, (name, kw, workers) in enumerate(ways):
