@@ -47,13 +47,14 @@ async def _connected(tmp_path, behaviour):
     return server, pl
 
 
-def test_a_request_in_flight_when_the_platform_dies_says_it_closed_the_link(tmp_path):
-    async def read_then_die(link):
-        await link.recv()                 # the request arrives; no answer, the end
-        link.writer.close()
+async def _read_then_die(link):
+    await link.recv()                     # the request arrives; no answer, the end
+    link.writer.close()
 
+
+def test_a_request_in_flight_when_the_platform_dies_says_it_closed_the_link(tmp_path):
     async def main():
-        server, pl = await _connected(tmp_path, read_then_die)
+        server, pl = await _connected(tmp_path, _read_then_die)
         try:
             with pytest.raises(ConnectionError, match="not reachable"):
                 await pl.call({"cmd": "ping"}, timeout=5.0)
@@ -65,12 +66,8 @@ def test_a_request_in_flight_when_the_platform_dies_says_it_closed_the_link(tmp_
 
 
 def test_a_clock_sample_in_flight_when_the_platform_dies_says_the_same(tmp_path):
-    async def read_then_die(link):
-        await link.recv()
-        link.writer.close()
-
     async def main():
-        server, pl = await _connected(tmp_path, read_then_die)
+        server, pl = await _connected(tmp_path, _read_then_die)
         try:
             assert await pl.measure_clock(n=2) is None
             assert pl.lost == "the platform closed the link"
